@@ -1,0 +1,1 @@
+"""Environment families. Each module imports its simulator itself; ``bcmdp.envs`` imports none."""

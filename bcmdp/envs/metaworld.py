@@ -1,0 +1,333 @@
+"""Meta-World v3 tasks as block contextual MDPs. The only module of bcmdp that imports metaworld.
+
+One :class:`MetaWorldBCMDP` serves the tasks of a suite's split, one task per episode; it builds each
+task's MuJoCo model the first time the task is used. :func:`make_vector_env` builds one sub-env per task
+(Gymnasium's ``vector_entry_point``). Goal variations come from the shipped table of
+``scripts/make_variation_table.py`` (Meta-World's own 50 per task), so no env resets 50 times to draw them.
+"""
+
+from __future__ import annotations
+
+import copy
+import ctypes.util
+import functools
+import os
+import pickle
+import sys
+import warnings
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import metaworld  # noqa: F401  (registers Meta-World's own ids too)
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.sawyer_xyz_env import SawyerXYZEnv
+from metaworld.types import Task
+
+from bcmdp._errors import unknown
+from bcmdp.context import TaskContexts
+from bcmdp.envs.common import TaskSampler, env_tasks, resolve_suite, sub_env_tasks, task_in_suite
+from bcmdp.suites import Suite
+from bcmdp.tasks import get_task
+
+VARIATION_TABLE = Path(__file__).resolve().parents[1] / "data" / "variations" / "metaworld-v3.npz"
+N_VARIATIONS = 50
+GOALS = ("resample", "fixed")
+REWARD_VERSIONS = ("v2", "v1")
+OBS_DIM = 39
+GOAL_SLICE = slice(36, 39)
+_FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+_SIM_EPISODE_ATTRS = ("_prev_obs", "curr_path_length", "_last_stable_obs", "_did_see_sim_exception")
+"""What a Meta-World env changes while stepping besides the physics (restored when unpickling)."""
+
+
+@functools.cache
+def variation_table() -> dict[str, dict[str, np.ndarray]]:
+    """The shipped goal variations: ``{env_name: {"rand_vec", "reset_obs", "goal_space"}}``."""
+    if not VARIATION_TABLE.exists():
+        raise FileNotFoundError(
+            f"{VARIATION_TABLE} is missing; regenerate it with `python scripts/make_variation_table.py`"
+        )
+    table: dict[str, dict[str, np.ndarray]] = {}
+    with np.load(VARIATION_TABLE) as data:
+        for key in data.files:
+            if "/" in key:
+                env_name, field = key.split("/")
+                table.setdefault(env_name, {})[field] = data[key]
+    return table
+
+
+def state_space(tasks: Iterable[str]) -> spaces.Box:
+    """A 39-d Box that contains every observation of these tasks.
+
+    Meta-World declares goal bounds of [0, 0] and clips step observations (not reset ones) to the
+    task's ``goal_space``; here the goal bounds are the union of each task's goal space and the goals
+    its reset observations show over all 50 variations.
+    """
+    hand = SawyerXYZEnv._HAND_SPACE
+    block_low = np.concatenate([hand.low, [-1.0], np.full(14, -np.inf)])
+    block_high = np.concatenate([hand.high, [1.0], np.full(14, np.inf)])
+    goal_low, goal_high = np.full(3, np.inf), np.full(3, -np.inf)
+    table = variation_table()
+    for task in tasks:
+        entry = table[get_task(task).env_name]
+        goals = entry["reset_obs"][:, GOAL_SLICE]
+        goal_low = np.minimum(goal_low, np.minimum(entry["goal_space"][0], goals.min(axis=0)))
+        goal_high = np.maximum(goal_high, np.maximum(entry["goal_space"][1], goals.max(axis=0)))
+    low = np.concatenate([block_low, block_low, goal_low])
+    high = np.concatenate([block_high, block_high, goal_high])
+    return spaces.Box(low, high, dtype=np.float64)
+
+
+def _choose_offscreen_backend() -> None:
+    """Pick an OpenGL backend for offscreen rendering when the user has not (``MUJOCO_GL``).
+
+    Without a display, GLFW cannot start; EGL needs a GPU driver; OSMesa (Debian: ``libosmesa6``)
+    renders on the CPU anywhere. PyOpenGL reads its platform once, so this runs before the first render.
+    """
+    if "MUJOCO_GL" in os.environ or os.environ.get("DISPLAY"):
+        return
+    backend = "osmesa" if ctypes.util.find_library("OSMesa") else "egl"
+    os.environ["MUJOCO_GL"] = backend
+    os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+
+
+class MetaWorldBCMDP(gym.Env):
+    """A Meta-World suite (or one of its splits) as a single environment, one task per episode.
+
+    Observations are ``Dict(observation=Box(39), **context)`` (see :mod:`bcmdp.context`). Each reset
+    chooses the task (``options={"task": name}``, else the seeded task sampler) and its goal variation
+    (``options={"variation": i}``, else ``goals="resample"``: uniform over the 50, or ``"fixed"``: one per
+    task, drawn from the last ``reset(seed=...)``). Episode length is Gymnasium's TimeLimit
+    (``max_episode_steps``, 500 by default); ``terminated`` is always False, as in Meta-World.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
+
+    def __init__(
+        self,
+        suite: str = "MT10",
+        split: str | None = None,
+        task: str | None = None,
+        task_sampling: str = "round-robin",
+        context: str | Iterable[str] | None = None,
+        embedding_model: str | None = None,
+        descriptions: Mapping[str, str] | None = None,
+        embedding_cache_dir: str | None = None,
+        goals: str = "resample",
+        reward_version: str = "v2",
+        render_mode: str | None = None,
+        camera_name: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        _contexts: TaskContexts | None = None,
+    ) -> None:
+        self.suite: Suite = resolve_suite(suite, task)
+        self.tasks = env_tasks(self.suite, split, task)
+        if goals not in GOALS:
+            raise unknown("goals mode", goals, GOALS)
+        if reward_version not in REWARD_VERSIONS:
+            raise unknown("reward_version", reward_version, REWARD_VERSIONS)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise unknown("render_mode", render_mode, self.metadata["render_modes"])
+        if render_mode is not None:
+            _choose_offscreen_backend()
+        self.goals = goals
+        self.reward_version = reward_version
+        self.render_mode = render_mode
+        self._render_kwargs = {"camera_name": camera_name, "width": width, "height": height}
+        self.sampler = TaskSampler(self.tasks, task_sampling)
+        self.contexts = _contexts or TaskContexts(
+            self.suite, context, embedding_model, descriptions, embedding_cache_dir
+        )
+        self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self._sims: dict[str, SawyerXYZEnv] = {}
+        self._fixed_seed: int | None = None
+        self.task: str | None = None
+        self.task_id: int | None = None
+        self.variation: int | None = None
+
+    # -- simulation -------------------------------------------------------------------------------------
+    def _sim(self, task: str) -> SawyerXYZEnv:
+        sim = self._sims.get(task)
+        if sim is None:
+            env_cls = ALL_V3_ENVIRONMENTS[get_task(task).env_name]
+            sim = env_cls(
+                reward_function_version=self.reward_version,
+                render_mode=self.render_mode,
+                **self._render_kwargs,
+            )
+            # Episode length is the TimeLimit's job; Meta-World's own limit would raise past 500 steps.
+            sim.max_path_length = sys.maxsize
+            self._sims[task] = sim
+        return sim
+
+    @staticmethod
+    def _set_variation(sim: SawyerXYZEnv, task: str, variation: int) -> None:
+        env_name = get_task(task).env_name
+        rand_vec = variation_table()[env_name]["rand_vec"][variation]
+        data = {"env_cls": type(sim), "rand_vec": rand_vec, "partially_observable": False}
+        sim.set_task(Task(env_name=env_name, data=pickle.dumps(data)))
+
+    def _fixed_variation(self, task: str) -> int:
+        task_id = self.suite.task_id(task)
+        return int(np.random.default_rng([self._fixed_seed, task_id]).integers(N_VARIATIONS))
+
+    # -- gymnasium API ----------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        if seed is not None or self._fixed_seed is None:
+            self.sampler.reseed()
+            self._fixed_seed = int(self.np_random.integers(2**63))
+        task = options.pop("task", None)
+        task = self.sampler.sample(self.np_random) if task is None else task_in_suite(self.suite, task)
+        variation = options.pop("variation", None)
+        if variation is None:
+            variation = (
+                int(self.np_random.integers(N_VARIATIONS))
+                if self.goals == "resample"
+                else self._fixed_variation(task)
+            )
+        elif not (isinstance(variation, int | np.integer) and 0 <= variation < N_VARIATIONS):
+            raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
+        if options:
+            raise unknown("reset option", next(iter(options)), ("task", "variation"))
+
+        sim = self._sim(task)
+        self._set_variation(sim, task, variation)
+        state, sim_info = sim.reset()
+        self.task, self.task_id, self.variation = task, self.suite.task_id(task), int(variation)
+        info = {**sim_info, **self._task_info()}
+        return self.contexts.observation(state, self.task_id), info
+
+    def step(self, action):
+        if self.task is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (4,):
+            raise ValueError(f"action must have shape (4,), got {action.shape}")
+        state, reward, _, _, sim_info = self._sims[self.task].step(action)
+        info = {**sim_info, **self._task_info()}
+        return self.contexts.observation(state, self.task_id), float(reward), False, False, info
+
+    def _task_info(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "task_id": self.task_id,
+            "description": self.contexts.descriptions[self.task_id],
+            "variation": self.variation,
+        }
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to make")
+            return None
+        if self.task is None:
+            raise gym.error.ResetNeeded("call reset() before render()")
+        return self._sims[self.task].render()
+
+    # -- pickling: Meta-World's own pickle does not restore the physics mid-episode --------------------
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        sims = state.pop("_sims")
+        state["_sims"] = {}
+        state["_sim_state"] = None
+        if self.task is not None:
+            sim = sims[self.task]
+            physics = np.empty(mujoco.mj_stateSize(sim.model, _FULL_STATE))
+            mujoco.mj_getState(sim.model, sim.data, physics, _FULL_STATE)
+            attrs = {k: copy.deepcopy(getattr(sim, k)) for k in _SIM_EPISODE_ATTRS}
+            state["_sim_state"] = (physics, attrs)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        sim_state = state.pop("_sim_state")
+        self.__dict__.update(state)
+        if sim_state is not None:
+            physics, attrs = sim_state
+            sim = self._sim(self.task)
+            self._set_variation(sim, self.task, self.variation)
+            sim.reset()
+            mujoco.mj_setState(sim.model, sim.data, physics, _FULL_STATE)
+            mujoco.mj_forward(sim.model, sim.data)
+            mujoco.mj_setState(sim.model, sim.data, physics, _FULL_STATE)
+            for key, value in attrs.items():
+                setattr(sim, key, value)
+
+    def close(self) -> None:
+        for sim in self._sims.values():
+            sim.close()
+        self._sims.clear()
+
+
+def make_vector_env(
+    suite: str = "MT10",
+    split: str | None = None,
+    task: str | None = None,
+    num_envs: int = 1,
+    max_episode_steps: int | None = 500,
+    vector_strategy: str = "sync",
+    autoreset_mode: str | gym.vector.AutoresetMode = gym.vector.AutoresetMode.NEXT_STEP,
+    **env_kwargs: Any,
+) -> gym.vector.VectorEnv:
+    """One sub-env per task of the split (``num_envs`` a multiple of the task count: copies per task).
+
+    Sub-env ``i`` serves one task; ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i`` (Gymnasium's
+    rule), so every sub-env has its own seed stream. ``vector_strategy`` is ``"sync"`` or ``"async"``
+    (one process per sub-env).
+    """
+    if vector_strategy not in ("sync", "async"):
+        raise unknown("vector_strategy", vector_strategy, ("sync", "async"))
+    suite_obj = resolve_suite(suite, task)
+    tasks = sub_env_tasks(env_tasks(suite_obj, split, task), num_envs)
+    # Validate every keyword (and compute or fetch embeddings) once, here, not in each sub-env.
+    contexts = TaskContexts(
+        suite_obj,
+        env_kwargs.pop("context", None),
+        env_kwargs.pop("embedding_model", None),
+        env_kwargs.pop("descriptions", None),
+        env_kwargs.pop("embedding_cache_dir", None),
+    )
+    env_kwargs.pop("task_sampling", None)  # one task per sub-env: nothing to sample
+    fns = [
+        functools.partial(
+            _make_sub_env,
+            suite=suite,
+            task=t,
+            max_episode_steps=max_episode_steps,
+            _contexts=contexts,
+            **env_kwargs,
+        )
+        for t in tasks
+    ]
+    vector_cls = gym.vector.SyncVectorEnv if vector_strategy == "sync" else gym.vector.AsyncVectorEnv
+    envs = vector_cls(fns, autoreset_mode=autoreset_mode)
+    envs.tasks = tuple(tasks)
+    envs.task_ids = np.array([suite_obj.task_id(t) for t in tasks])
+    return envs
+
+
+def _make_sub_env(max_episode_steps: int | None, **kwargs: Any) -> gym.Env:
+    env = MetaWorldBCMDP(**kwargs)
+    return gym.wrappers.TimeLimit(env, max_episode_steps) if max_episode_steps else env
+
+
+@functools.cache
+def _scripted_policy(env_name: str):
+    from metaworld.policies import ENV_POLICY_MAP
+
+    return ENV_POLICY_MAP[env_name]()
+
+
+def scripted_action(task: str, state: np.ndarray) -> np.ndarray:
+    """Meta-World's hand-written policy for ``task`` applied to a 39-d state (an oracle for demos/tests)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Constant.*too high")  # Meta-World's own notice
+        action = _scripted_policy(get_task(task).env_name).get_action(state)
+    return np.clip(action, -1.0, 1.0).astype(np.float32)

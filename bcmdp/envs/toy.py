@@ -1,0 +1,593 @@
+"""A MuJoCo-free block contextual MDP family with the same contract as the Meta-World environments.
+
+The arena is the square ``[-1, 1]^2``. Each episode places an agent point, four coloured markers (red,
+green, blue, yellow) and a goal uniformly at random. The 12-d state is the same for every task, but which
+slots matter, and how, depends on the task (the "block" of the BC-MDP):
+
+====================  ====================================
+slots                 content
+====================  ====================================
+``0:2``               agent xy
+``2:4``               red marker xy
+``4:6``               green marker xy
+``6:8``               blue marker xy
+``8:10``              yellow marker xy
+``10:12``             goal xy
+====================  ====================================
+
+A task ``f"{skill}-{colour}"`` with marker ``m`` and goal ``g`` has the target ``m`` (``reach``),
+``(m + g) / 2`` (``halfway``) or ``-m`` (``mirror``). The agent moves by ``0.1 * clip(action, -1, 1)`` per
+step and stays in the arena; the reward is ``-distance(agent, target)`` every step and the episode is a
+success (``info["success"] == 1.0``) at any step where that distance is below 0.1. ``terminated`` is always
+False (as in Meta-World): episodes end by the registered 50-step time limit.
+
+:class:`ToyBCMDP` is the single environment (one task per episode); :func:`make_vector_env` builds the
+per-task vector environment, natively batched in numpy (:class:`ToyVectorEnv`). :func:`oracle_action`
+is a scripted policy that solves every task from the state and the task id.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from bcmdp._errors import unknown
+from bcmdp.context import TaskContexts
+from bcmdp.envs.common import TaskSampler, env_tasks, resolve_suite, sub_env_tasks, task_in_suite
+from bcmdp.suites import get_suite
+
+SKILLS = ("reach", "halfway", "mirror")
+"""Toy skills, in the order of the suite's task list."""
+COLOURS = ("red", "green", "blue", "yellow")
+"""Marker colours, in the order of their state slots."""
+
+STATE_DIM = 12
+ARENA = 1.0
+"""The agent stays in ``[-ARENA, ARENA]^2``."""
+SPAWN = 0.9
+"""Markers, goal and the agent's start are drawn from ``[-SPAWN, SPAWN]^2``."""
+MIN_SEPARATION = 0.3
+"""Minimum distance between any two of the four markers and the goal."""
+MIN_START_DISTANCE = 0.3
+"""The agent starts at least this far from the task's target (no episode is solved at reset)."""
+STEP_SIZE = 0.1
+SUCCESS_RADIUS = 0.1
+GOALS = ("resample", "fixed")
+VECTOR_STRATEGIES = ("sync", "async")
+
+_MARKER_WEIGHT = np.array([1.0, 0.5, -1.0])
+"""target = _MARKER_WEIGHT[skill] * marker + _GOAL_WEIGHT[skill] * goal."""
+_GOAL_WEIGHT = np.array([0.0, 0.5, 0.0])
+_RENDER_SIZE = 96
+_RENDER_COLOURS = {
+    "red": (220, 40, 40),
+    "green": (40, 170, 60),
+    "blue": (40, 80, 220),
+    "yellow": (230, 200, 30),
+}
+
+
+def parse_task(task: str) -> tuple[int, int]:
+    """``(skill index, colour index)`` of a toy task name such as ``"halfway-blue"``."""
+    skill, _, colour = task.rpartition("-")
+    if skill not in SKILLS or colour not in COLOURS:
+        raise ValueError(f"{task!r} is not a toy task: expected '<skill>-<colour>' with skill in {SKILLS}")
+    return SKILLS.index(skill), COLOURS.index(colour)
+
+
+def _target(state: np.ndarray, skill: int, colour: int) -> np.ndarray:
+    marker = state[2 + 2 * colour : 4 + 2 * colour]
+    return _MARKER_WEIGHT[skill] * marker + _GOAL_WEIGHT[skill] * state[10:12]
+
+
+def _batch_targets(states: np.ndarray, skill: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """Targets of a batch: ``states`` (N, 12), ``skill`` and ``colour`` (N,) integer arrays."""
+    cols = 2 + 2 * colour[:, None] + np.arange(2)
+    markers = np.take_along_axis(states, cols, axis=1)
+    return _MARKER_WEIGHT[skill][:, None] * markers + _GOAL_WEIGHT[skill][:, None] * states[:, 10:12]
+
+
+def _distance(delta: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (one formula for the single and the batched env)."""
+    return np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
+
+
+def sample_layout(rng: np.random.Generator, skill: int, colour: int) -> np.ndarray:
+    """A fresh 12-d state: markers and goal ``MIN_SEPARATION`` apart, the agent away from the target."""
+    while True:
+        points = rng.uniform(-SPAWN, SPAWN, size=(5, 2))
+        diff = points[:, None, :] - points[None, :, :]
+        dist = np.sqrt((diff * diff).sum(-1)) + np.eye(5)
+        if dist.min() >= MIN_SEPARATION:
+            break
+    state = np.empty(STATE_DIM, dtype=np.float64)
+    state[2:] = points.reshape(-1)
+    target = _target(state, skill, colour)
+    while True:
+        agent = rng.uniform(-SPAWN, SPAWN, size=2)
+        if _distance(agent - target) >= MIN_START_DISTANCE:
+            break
+    state[0:2] = agent
+    return state
+
+
+def render_state(state: np.ndarray, size: int = _RENDER_SIZE) -> np.ndarray:
+    """An RGB image (``size`` x ``size`` x 3, uint8) of a state: markers as coloured discs, the goal as a
+    black ring, the agent as a dark grey disc. The task's target is not drawn."""
+    centres = (np.arange(size) + 0.5) / size * 2.0 - 1.0
+    x = centres[None, :]
+    y = centres[::-1, None]
+    img = np.full((size, size, 3), 245, dtype=np.uint8)
+
+    def disc(xy: np.ndarray, radius: float) -> np.ndarray:
+        return (x - xy[0]) ** 2 + (y - xy[1]) ** 2 <= radius**2
+
+    goal = state[10:12]
+    ring = disc(goal, 0.09) & ~disc(goal, 0.05)
+    img[ring] = (0, 0, 0)
+    for i, colour in enumerate(COLOURS):
+        img[disc(state[2 + 2 * i : 4 + 2 * i], 0.06)] = _RENDER_COLOURS[colour]
+    img[disc(state[0:2], 0.05)] = (70, 70, 70)
+    return img
+
+
+def _state_space() -> spaces.Box:
+    return spaces.Box(-ARENA, ARENA, shape=(STATE_DIM,), dtype=np.float64)
+
+
+def _check_render_mode(render_mode: str | None, modes: Sequence[str]) -> None:
+    if render_mode is not None and render_mode not in modes:
+        raise unknown("render_mode", render_mode, modes)
+
+
+def _check_goals(goals: str) -> None:
+    if goals not in GOALS:
+        raise unknown("goals", goals, GOALS)
+
+
+def _check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> dict[str, Any]:
+    options = dict(options or {})
+    for key in options:
+        if key not in valid:
+            raise unknown("reset option", key, valid)
+    return options
+
+
+def _pickle_state(obj: object) -> dict[str, Any]:
+    """``obj.__dict__`` with the :class:`~bcmdp.suites.Suite` replaced by its name (a Suite holds a
+    mappingproxy, which does not pickle); :func:`_unpickle_state` looks it up again."""
+    state = dict(obj.__dict__)
+    if not isinstance(state["suite"], str):
+        state["suite"] = state["suite"].name
+        contexts = copy.copy(state["contexts"])
+        contexts.suite = state["suite"]
+        state["contexts"] = contexts
+    return state
+
+
+def _unpickle_state(obj: object, state: dict[str, Any]) -> None:
+    if isinstance(state["suite"], str):
+        suite = resolve_suite(state["suite"], None)
+        state["suite"] = suite
+        state["contexts"].suite = suite
+    obj.__dict__.update(state)
+
+
+class ToyBCMDP(gym.Env):
+    """The single toy environment: one task per episode, drawn by a seeded task sampler.
+
+    Args:
+        suite: ``"Toy"`` or ``"Toy-ZS"``.
+        split: the split whose tasks the sampler draws from (default: the suite's default split).
+        task: serve this one task only (any task of the suite).
+        task_sampling: ``"round-robin"`` (from a seeded random start) or ``"uniform"``.
+        context, embedding_model, descriptions, embedding_cache_dir: the context half of the observation,
+            see :class:`bcmdp.context.TaskContexts`.
+        goals: ``"resample"`` draws a new layout every episode; ``"fixed"`` draws one layout per task per
+            seed and reuses it for every episode of that task until the next ``reset(seed=...)``.
+        render_mode: ``None`` or ``"rgb_array"``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        suite: str = "Toy",
+        split: str | None = None,
+        task: str | None = None,
+        task_sampling: str = "round-robin",
+        context: str | Iterable[str] | None = None,
+        embedding_model: str | None = None,
+        descriptions: Mapping[str, str] | None = None,
+        embedding_cache_dir: str | None = None,
+        goals: str = "resample",
+        render_mode: str | None = None,
+    ) -> None:
+        _check_render_mode(render_mode, self.metadata["render_modes"])
+        _check_goals(goals)
+        self.suite = resolve_suite(suite, task)
+        self.tasks = env_tasks(self.suite, split, task)
+        self.sampler = TaskSampler(self.tasks, task_sampling)
+        self.contexts = TaskContexts(
+            self.suite,
+            context=context,
+            embedding_model=embedding_model,
+            descriptions=descriptions,
+            embedding_cache_dir=embedding_cache_dir,
+        )
+        self.goals = goals
+        self.render_mode = render_mode
+        self.observation_space = self.contexts.observation_space(_state_space())
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self._codes = {t: parse_task(t) for t in self.suite.tasks}
+        self._fixed: dict[str, np.ndarray] = {}
+        self._state: np.ndarray | None = None
+        self._target = np.zeros(2)
+        self._task = self.tasks[0]
+        self._task_id = self.suite.task_id(self._task)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return _pickle_state(self)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        _unpickle_state(self, state)
+
+    @property
+    def task(self) -> str:
+        """The task of the current episode."""
+        return self._task
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Start an episode; ``options={"task": name}`` picks its task (the sampler is not advanced)."""
+        super().reset(seed=seed)
+        options = _check_options(options, ("task",))
+        if seed is not None:
+            self.sampler.reseed()
+            self._fixed.clear()
+        if options.get("task") is not None:
+            task = task_in_suite(self.suite, options["task"])
+        else:
+            task = self.sampler.sample(self.np_random)
+        self._task = task
+        self._task_id = self.suite.task_id(task)
+        skill, colour = self._codes[task]
+        if self.goals == "fixed" and task in self._fixed:
+            state = self._fixed[task].copy()
+        else:
+            state = sample_layout(self.np_random, skill, colour)
+            if self.goals == "fixed":
+                self._fixed[task] = state.copy()
+        self._state = state
+        self._target = _target(state, skill, colour)
+        return self._observation(), self._info()
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        if self._state is None:
+            raise RuntimeError("ToyBCMDP.step() called before reset()")
+        action = np.asarray(action, dtype=np.float64).reshape(2)
+        if not np.isfinite(action).all():
+            raise ValueError(f"action must be finite, got {action}")
+        agent = self._state[0:2] + STEP_SIZE * np.clip(action, -1.0, 1.0)
+        self._state[0:2] = np.clip(agent, -ARENA, ARENA)
+        distance = float(_distance(self._state[0:2] - self._target))
+        success = float(distance < SUCCESS_RADIUS)
+        return self._observation(), -distance, False, False, self._info(success=success)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        if self._state is None:
+            raise RuntimeError("ToyBCMDP.render() called before reset()")
+        return render_state(self._state)
+
+    def _observation(self) -> dict[str, Any]:
+        return self.contexts.observation(self._state.copy(), self._task_id)
+
+    def _info(self, **extra: float) -> dict[str, Any]:
+        return {
+            "task": self._task,
+            "task_id": self._task_id,
+            "description": self.contexts.descriptions[self._task_id],
+            **extra,
+        }
+
+
+class ToyVectorEnv(VectorEnv):
+    """The per-task toy vector environment, every sub-env stepped at once with numpy array operations.
+
+    Sub-env ``i`` serves task ``tasks[i]`` for ever (see :func:`bcmdp.envs.common.sub_env_tasks`) and has
+    its own random generator; ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i`` (as Gymnasium's vector
+    envs do), so sub-env ``i`` follows exactly the trajectory of ``ToyBCMDP(suite, task=tasks[i])`` reset
+    with seed ``s + i`` and given the same actions, across autoresets too. Episodes are truncated after
+    ``max_episode_steps``; autoreset follows ``autoreset_mode`` (``NEXT_STEP``, Gymnasium's default,
+    ``SAME_STEP`` or ``DISABLED``).
+    """
+
+    def __init__(
+        self,
+        suite: str = "Toy",
+        split: str | None = None,
+        num_envs: int = 1,
+        max_episode_steps: int = 50,
+        task: str | None = None,
+        task_sampling: str = "round-robin",
+        context: str | Iterable[str] | None = None,
+        embedding_model: str | None = None,
+        descriptions: Mapping[str, str] | None = None,
+        embedding_cache_dir: str | None = None,
+        goals: str = "resample",
+        render_mode: str | None = None,
+        autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+    ) -> None:
+        _check_render_mode(render_mode, ToyBCMDP.metadata["render_modes"])
+        _check_goals(goals)
+        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer):
+            raise TypeError(f"max_episode_steps must be an int, got {max_episode_steps!r}")
+        if max_episode_steps <= 0:
+            raise ValueError(f"max_episode_steps must be positive, got {max_episode_steps}")
+        if not isinstance(autoreset_mode, AutoresetMode):
+            valid = [m.value for m in AutoresetMode]
+            if autoreset_mode not in valid:
+                raise unknown("autoreset_mode", autoreset_mode, valid)
+            autoreset_mode = AutoresetMode(autoreset_mode)
+        self.autoreset_mode = autoreset_mode
+        self.suite = resolve_suite(suite, task)
+        self.split_tasks = env_tasks(self.suite, split, task)
+        self.tasks = tuple(sub_env_tasks(self.split_tasks, num_envs))
+        self.num_envs = len(self.tasks)
+        self.max_episode_steps = int(max_episode_steps)
+        self.goals = goals
+        self.render_mode = render_mode
+        self.metadata = {**ToyBCMDP.metadata, "autoreset_mode": autoreset_mode}
+        self.contexts = TaskContexts(
+            self.suite,
+            context=context,
+            embedding_model=embedding_model,
+            descriptions=descriptions,
+            embedding_cache_dir=embedding_cache_dir,
+        )
+        self.single_observation_space = self.contexts.observation_space(_state_space())
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+        n = self.num_envs
+        self.task_ids = np.array([self.suite.task_id(t) for t in self.tasks], dtype=np.int64)
+        codes = np.array([parse_task(t) for t in self.tasks], dtype=np.int64).reshape(n, 2)
+        self._skill, self._colour = codes[:, 0].copy(), codes[:, 1].copy()
+        self._samplers = [TaskSampler((t,), task_sampling) for t in self.tasks]
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._fixed: list[np.ndarray | None] = [None] * n
+        self._states = np.zeros((n, STATE_DIM), dtype=np.float64)
+        self._targets = np.zeros((n, 2), dtype=np.float64)
+        self._elapsed = np.zeros(n, dtype=np.int64)
+        self._autoreset = np.zeros(n, dtype=bool)
+        self._needs_reset = True
+
+        per_env = [self.contexts.observation(None, int(i)) for i in self.task_ids]
+        self._context: dict[str, Any] = {}
+        for key in self.contexts.keys:
+            values = [o[key] for o in per_env]
+            self._context[key] = tuple(values) if key == "text" else np.stack(values)
+        self._info_task = np.array(self.tasks, dtype=object)
+        self._info_description = np.array(
+            [self.contexts.descriptions[i] for i in self.task_ids], dtype=object
+        )
+        self._all = np.ones(n, dtype=bool)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return _pickle_state(self)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        _unpickle_state(self, state)
+
+    # --- Gymnasium API -------------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Reset all sub-envs (or those of ``options["reset_mask"]``); ``seed=s`` seeds sub-env i with s+i."""
+        n = self.num_envs
+        options = _check_options(options, ("reset_mask",))
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(
+                    f"seed must be an int or a list of num_envs={n} seeds, got length {len(seeds)}"
+                )
+        mask = options.get("reset_mask")
+        if mask is None:
+            mask = self._all
+        else:
+            mask = np.asarray(mask)
+            if mask.shape != (n,) or mask.dtype != np.bool_:
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
+        for i in np.flatnonzero(mask):
+            if seeds[i] is not None or self._rngs[i] is None:
+                self._rngs[i], _ = seeding.np_random(seeds[i])
+                self._samplers[i].reseed()
+                self._fixed[i] = None
+            self._reset_sub_env(i)
+        self._autoreset[mask] = False
+        self._needs_reset = False
+        info = self._base_info(mask)
+        return self._observation(), info
+
+    def step(self, actions: np.ndarray) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray, dict]:
+        if self._needs_reset:
+            raise RuntimeError("ToyVectorEnv.step() called before reset()")
+        n = self.num_envs
+        actions = np.asarray(actions, dtype=np.float64).reshape(n, 2)
+        if not np.isfinite(actions).all():
+            raise ValueError("actions must be finite")
+        autoreset = self._autoreset
+        if self.autoreset_mode == AutoresetMode.DISABLED and autoreset.any():
+            raise RuntimeError(
+                f"sub-envs {np.flatnonzero(autoreset).tolist()} have ended; with autoreset_mode=DISABLED "
+                "call reset(options={'reset_mask': ...}) first"
+            )
+        states = self._states
+        agent = states[:, 0:2] + STEP_SIZE * np.clip(actions, -1.0, 1.0)
+        np.clip(agent, -ARENA, ARENA, out=agent)
+        states[:, 0:2] = agent
+        distance = _distance(agent - self._targets)
+        rewards = -distance
+        success = (distance < SUCCESS_RADIUS).astype(np.float64)
+        self._elapsed += 1
+        terminated = np.zeros(n, dtype=bool)
+        truncated = self._elapsed >= self.max_episode_steps
+        info: dict[str, Any]
+
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            if autoreset.any():
+                reset_ids = np.flatnonzero(autoreset)
+                for i in reset_ids:
+                    self._reset_sub_env(i)
+                rewards[reset_ids] = 0.0
+                truncated[reset_ids] = False
+                success[reset_ids] = 0.0
+                stepped = ~autoreset
+            else:
+                stepped = self._all
+            info = self._base_info(self._all)
+            info["success"], info["_success"] = success, stepped.copy()
+            obs = self._observation()
+        elif self.autoreset_mode == AutoresetMode.SAME_STEP:
+            info = self._base_info(self._all)
+            info["success"], info["_success"] = success, self._all.copy()
+            done = truncated | terminated
+            if done.any():
+                done_ids = np.flatnonzero(done)
+                final = self._observation()
+                final_obs = np.full(n, None, dtype=object)
+                for i in done_ids:
+                    final_obs[i] = {k: v[i] for k, v in final.items()}
+                final_info = self._base_info(done)
+                final_info["success"], final_info["_success"] = success.copy(), done.copy()
+                for i in done_ids:
+                    self._reset_sub_env(i)
+                info["success"] = np.where(done, 0.0, success)
+                info["_success"] = ~done
+                info["final_obs"], info["_final_obs"] = final_obs, done.copy()
+                info["final_info"], info["_final_info"] = final_info, done.copy()
+            obs = self._observation()
+        else:
+            info = self._base_info(self._all)
+            info["success"], info["_success"] = success, self._all.copy()
+            obs = self._observation()
+
+        self._autoreset = truncated | terminated
+        return obs, rewards, terminated, truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One frame per sub-env (like :class:`gymnasium.vector.SyncVectorEnv`) in ``rgb_array`` mode."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._needs_reset:
+            raise RuntimeError("ToyVectorEnv.render() called before reset()")
+        return tuple(render_state(s) for s in self._states)
+
+    # --- internals -----------------------------------------------------------------------------------
+
+    def _reset_sub_env(self, i: int) -> None:
+        rng = self._rngs[i]
+        self._samplers[i].sample(rng)  # draws exactly what ToyBCMDP(task=...)'s sampler draws
+        skill, colour = int(self._skill[i]), int(self._colour[i])
+        if self.goals == "fixed" and self._fixed[i] is not None:
+            state = self._fixed[i].copy()
+        else:
+            state = sample_layout(rng, skill, colour)
+            if self.goals == "fixed":
+                self._fixed[i] = state.copy()
+        self._states[i] = state
+        self._targets[i] = _target(state, skill, colour)
+        self._elapsed[i] = 0
+
+    def _observation(self) -> dict[str, Any]:
+        obs: dict[str, Any] = {"observation": self._states.copy()}
+        for key, value in self._context.items():
+            obs[key] = value if key == "text" else value.copy()
+        return obs
+
+    def _base_info(self, mask: np.ndarray) -> dict[str, Any]:
+        mask = np.asarray(mask, dtype=bool)
+        return {
+            "task": self._info_task.copy(),
+            "_task": mask.copy(),
+            "task_id": self.task_ids.copy(),
+            "_task_id": mask.copy(),
+            "description": self._info_description.copy(),
+            "_description": mask.copy(),
+        }
+
+
+def make_vector_env(
+    suite: str = "Toy",
+    split: str | None = None,
+    num_envs: int = 1,
+    max_episode_steps: int = 50,
+    vector_strategy: str = "sync",
+    autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+    **kwargs: Any,
+) -> ToyVectorEnv:
+    """The registered ``vector_entry_point``: one sub-env per task of the split (or copies per task).
+
+    ``vector_strategy`` (``"sync"`` or ``"async"``) is accepted for parity with the Meta-World ids and
+    validated, but the toy env is always the natively batched :class:`ToyVectorEnv` (one process; it is
+    faster than either). Other keyword arguments are those of :class:`ToyVectorEnv`.
+    """
+    if vector_strategy not in VECTOR_STRATEGIES:
+        raise unknown("vector_strategy", vector_strategy, VECTOR_STRATEGIES)
+    return ToyVectorEnv(
+        suite=suite,
+        split=split,
+        num_envs=num_envs,
+        max_episode_steps=max_episode_steps,
+        autoreset_mode=autoreset_mode,
+        **kwargs,
+    )
+
+
+@functools.cache
+def _suite_codes(suite: str) -> np.ndarray:
+    """``(skill, colour)`` of every task of a toy suite, indexed by task id."""
+    codes = np.array([parse_task(t) for t in get_suite(suite).tasks], dtype=np.int64)
+    codes.setflags(write=False)
+    return codes
+
+
+def oracle_action(obs: Mapping[str, Any], suite: str = "Toy") -> np.ndarray:
+    """The scripted oracle: a step straight at the task's target, from the state slots and the task id.
+
+    ``obs`` is a single observation or a batch (as a vector env returns it); it needs ``observation``
+    and either ``task_id`` or ``one_hot``. Returns float32 actions of shape (2,) or (N, 2).
+    """
+    state = np.asarray(obs["observation"], dtype=np.float64)
+    single = state.ndim == 1
+    states = state.reshape(-1, STATE_DIM)
+    if "task_id" in obs:
+        task_ids = np.asarray(obs["task_id"], dtype=np.int64).reshape(-1)
+    elif "one_hot" in obs:
+        task_ids = np.asarray(obs["one_hot"]).reshape(len(states), -1).argmax(-1)
+    else:
+        raise KeyError("oracle_action needs the 'task_id' or 'one_hot' context key in the observation")
+    codes = _suite_codes(suite)
+    skill, colour = codes[task_ids, 0], codes[task_ids, 1]
+    delta = _batch_targets(states, skill, colour) - states[:, 0:2]
+    actions = np.clip(delta / STEP_SIZE, -1.0, 1.0).astype(np.float32)
+    return actions[0] if single else actions

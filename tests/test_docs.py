@@ -1,0 +1,41 @@
+"""README and docs examples run; generated pages are up to date."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+BLOCK = re.compile(r"```python\n(.*?)```", re.S)
+
+
+def python_blocks(path: Path) -> list[str]:
+    return BLOCK.findall(path.read_text())
+
+
+def test_pages_have_examples():
+    assert python_blocks(ROOT / "README.md") and python_blocks(ROOT / "docs" / "quickstart.md")
+
+
+@pytest.mark.parametrize("page", [p for p in PAGES if python_blocks(p)], ids=lambda p: p.name)
+def test_page_examples_run(page, tmp_path, monkeypatch):
+    """Each page's blocks run in order in one namespace, as a reader would paste them."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("BCMDP_CACHE_DIR", str(tmp_path / "cache"))
+    namespace: dict = {"__name__": "__docs__"}
+    for i, block in enumerate(python_blocks(page)):
+        try:
+            exec(compile(block, f"{page.name}[block {i}]", "exec"), namespace)
+        except Exception as err:  # pragma: no cover - the message is the point
+            raise AssertionError(f"{page.name} block {i} failed: {err!r}\n{block}") from err
+
+
+def test_generated_pages_are_current():
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_env_docs.py"), "--check"],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr

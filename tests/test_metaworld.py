@@ -1,0 +1,218 @@
+"""Meta-World specifics: fidelity to Meta-World, goals, seeding, keywords, every task, bad input."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.types import Task
+
+import bcmdp  # noqa: F401
+from bcmdp.envs.metaworld import N_VARIATIONS, scripted_action, state_space, variation_table
+from bcmdp.suites import SUITES
+from bcmdp.tasks import get_task
+
+
+def test_steps_match_metaworld_exactly():
+    """Same goal variation and actions: bcmdp's observation and reward are Meta-World's."""
+    env = gym.make("bcmdp/MT10-v0")
+    obs, info = env.reset(seed=0, options={"task": "pick-place", "variation": 7})
+    cls = ALL_V3_ENVIRONMENTS["pick-place-v3"]
+    ref = cls()
+    rand_vec = variation_table()["pick-place-v3"]["rand_vec"][7]
+    ref.set_task(Task("pick-place-v3", pickle.dumps({"env_cls": cls, "rand_vec": rand_vec,
+                                                     "partially_observable": False})))
+    ref_obs, _ = ref.reset()
+    np.testing.assert_array_equal(obs["observation"], ref_obs)
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
+    for a in actions:
+        obs, reward, *_ , info = env.step(a)
+        ref_obs, ref_reward, _, _, ref_info = ref.step(a)
+        np.testing.assert_array_equal(obs["observation"], ref_obs)
+        assert reward == ref_reward
+        assert info["success"] == ref_info["success"]
+
+
+def test_shipped_variations_are_metaworlds_and_distinct():
+    table = variation_table()
+    assert list(table) == [get_task(t).env_name for t in SUITES["MT50"].tasks]
+    for env_name, entry in table.items():
+        assert entry["rand_vec"].shape[0] == N_VARIATIONS
+        assert np.unique(entry["rand_vec"], axis=0).shape[0] == N_VARIATIONS, env_name
+
+
+def test_state_space_contains_every_reset_observation():
+    space = state_space(SUITES["MT50"].tasks)
+    for env_name, entry in variation_table().items():
+        for obs in entry["reset_obs"]:
+            assert space.contains(obs), env_name
+
+
+def test_observation_space_goal_bounds_are_not_metaworlds_zeros():
+    space = state_space(SUITES["MT10"].tasks)
+    assert np.all(space.high[36:39] > space.low[36:39])
+
+
+@pytest.mark.parametrize("task", ["reach", "drawer-open", "window-close", "button-press-topdown"])
+def test_scripted_policy_succeeds_through_bcmdp(task):
+    env = gym.make("bcmdp/MT10-v0", max_episode_steps=150)
+    obs, _ = env.reset(seed=0, options={"task": task})
+    success = False
+    for _ in range(150):
+        obs, _, _, truncated, info = env.step(scripted_action(task, obs["observation"]))
+        success |= info["success"] > 0
+    assert success and truncated
+
+
+def test_goals_fixed_one_per_task_per_seed_and_resample_varies():
+    fixed = gym.make("bcmdp/MT10-v0", goals="fixed")
+    first = [fixed.reset(seed=11, options={"task": "reach"})[1]["variation"]]
+    first += [fixed.reset(options={"task": "reach"})[1]["variation"] for _ in range(5)]
+    assert len(set(first)) == 1
+    assert fixed.reset(seed=11, options={"task": "reach"})[1]["variation"] == first[0]
+    seeds = {fixed.reset(seed=s, options={"task": "reach"})[1]["variation"] for s in range(20)}
+    assert len(seeds) > 5
+    resample = gym.make("bcmdp/MT10-v0")
+    resample.reset(seed=11)
+    variations = {resample.reset(options={"task": "reach"})[1]["variation"] for _ in range(20)}
+    assert len(variations) > 5
+
+
+def test_reset_seed_is_honoured_and_task_sampling():
+    env = gym.make("bcmdp/MT10-v0")
+    seq = lambda seed: [env.reset(seed=seed)[1]["task"]] + [env.reset()[1]["task"] for _ in range(19)]  # noqa: E731
+    a, b = seq(0), seq(0)
+    assert a == b
+    assert sorted(set(a)) == sorted(SUITES["MT10"].tasks)
+    assert a[:10] == a[10:20]  # round-robin
+    assert seq(1) != a
+    uniform = gym.make("bcmdp/MT10-v0", task_sampling="uniform")
+    uniform.reset(seed=0)
+    draws = [uniform.reset()[1]["task"] for _ in range(30)]
+    assert draws[:10] != draws[10:20]
+
+
+def test_zero_shot_split_and_held_out_ids():
+    suite = SUITES["MT10-ZS"]
+    env = gym.make("bcmdp/MT10-ZS-v0")
+    seen = {env.reset(seed=s)[1]["task"] for s in range(40)}
+    assert seen == set(suite.split("train"))
+    test_env = gym.make("bcmdp/MT10-ZS-v0", split="test")
+    obs, info = test_env.reset(seed=0)
+    assert info["task"] in ("drawer-open", "window-open")
+    assert obs["task_id"] == suite.task_id(info["task"])
+
+
+def test_max_episode_steps_and_longer_than_metaworld():
+    env = gym.make("bcmdp/MT1-v0", task="reach", max_episode_steps=600)
+    env.reset(seed=0)
+    for t in range(600):
+        *_, truncated, _ = env.step(env.action_space.sample())
+        assert truncated == (t == 599)
+    envs = gym.make_vec("bcmdp/MT10-v0", max_episode_steps=3)
+    envs.reset(seed=0)
+    for t in range(3):
+        *_, truncated, _ = envs.step(envs.action_space.sample())
+    assert truncated.all()
+
+
+def test_reward_versions_differ():
+    rewards = {}
+    for version in ("v1", "v2"):
+        env = gym.make("bcmdp/MT1-v0", task="push", reward_version=version)
+        env.reset(seed=0)
+        rewards[version] = [env.step(np.full(4, 0.5, np.float32))[1] for _ in range(5)]
+    assert rewards["v1"] != rewards["v2"]
+
+
+def test_context_keys_one_hot_and_text():
+    env = gym.make("bcmdp/MT10-v0", context=("task_id", "one_hot", "text"))
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"observation", "task_id", "one_hot", "text"}
+    assert obs["one_hot"].argmax() == obs["task_id"]
+    assert obs["text"] == info["description"] == get_task(info["task"]).description
+    assert env.observation_space.contains(obs)
+
+
+def test_descriptions_override_changes_text_and_embedding(tmp_path):
+    base = gym.make("bcmdp/MT10-v0")
+    custom = gym.make("bcmdp/MT10-v0", descriptions={"reach": "Touch the red ball with the gripper."},
+                      embedding_cache_dir=str(tmp_path))
+    o1, i1 = base.reset(seed=0, options={"task": "reach"})
+    o2, i2 = custom.reset(seed=0, options={"task": "reach"})
+    assert i2["description"] == "Touch the red ball with the gripper."
+    assert not np.allclose(o1["embedding"], o2["embedding"])
+    o3, _ = base.reset(seed=0, options={"task": "push"})
+    o4, _ = custom.reset(seed=0, options={"task": "push"})
+    np.testing.assert_allclose(o3["embedding"], o4["embedding"], atol=1e-5)
+
+
+def test_render_rgb_array_offscreen():
+    env = gym.make("bcmdp/MT1-v0", task="reach", render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 1
+
+
+def test_vector_env_copies_distinct_seed_streams_and_async():
+    envs = gym.make_vec("bcmdp/MT10-v0", num_envs=20)
+    _, info = envs.reset(seed=0)
+    assert list(info["task"][::2]) == list(SUITES["MT10"].tasks)
+    v = info["variation"]
+    assert sum(v[0::2] != v[1::2]) >= 7  # copies of a task draw their own goals
+    envs.close()
+    a = gym.make_vec("bcmdp/MT10-ZS-v0", split="test", vector_strategy="async")
+    s = gym.make_vec("bcmdp/MT10-ZS-v0", split="test")
+    oa, _ = a.reset(seed=5)
+    os_, _ = s.reset(seed=5)
+    np.testing.assert_array_equal(oa["observation"], os_["observation"])
+    act = np.zeros((2, 4), np.float32)
+    np.testing.assert_array_equal(a.step(act)[0]["observation"], s.step(act)[0]["observation"])
+    a.close()
+    s.close()
+
+
+def test_every_metaworld_task_builds_steps_and_pickles():
+    envs = gym.make_vec("bcmdp/MT50-v0")
+    obs, info = envs.reset(seed=0)
+    assert list(info["task"]) == list(SUITES["MT50"].tasks)
+    for _ in range(3):
+        obs, reward, *_ = envs.step(envs.action_space.sample())
+        assert envs.observation_space.contains(obs)
+        assert np.isfinite(reward).all()
+    for sub in envs.envs[::7]:
+        clone = pickle.loads(pickle.dumps(sub))
+        a = np.full(4, 0.3, np.float32)
+        np.testing.assert_array_equal(sub.step(a)[0]["observation"], clone.step(a)[0]["observation"])
+    envs.close()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "fragment"),
+    [
+        ({"split": "tset"}, "did you mean 'test'"),
+        ({"task": "drawer-opn"}, "did you mean 'drawer-open'"),
+        ({"context": ("task_id", "embeding")}, "did you mean 'embedding'"),
+        ({"descriptions": {"drawer-opn": "x"}}, "did you mean 'drawer-open'"),
+        ({"goals": "fix"}, "did you mean 'fixed'"),
+        ({"task_sampling": "roundrobin"}, "did you mean 'round-robin'"),
+    ],
+)
+def test_bad_input_names_the_closest_value(kwargs, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        gym.make("bcmdp/MT10-ZS-v0", **kwargs)
+
+
+def test_bad_reset_options_and_num_envs():
+    env = gym.make("bcmdp/MT10-v0")
+    with pytest.raises(ValueError, match="did you mean 'reach'"):
+        env.reset(options={"task": "reahc"})
+    with pytest.raises(ValueError, match="variation"):
+        env.reset(options={"variation": 50})
+    with pytest.raises(ValueError, match="multiple of 10"):
+        gym.make_vec("bcmdp/MT10-v0", num_envs=15)
+    with pytest.raises(ValueError, match="task="):
+        gym.make("bcmdp/MT1-v0")
