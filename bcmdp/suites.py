@@ -8,9 +8,8 @@ depends on the split, so a held-out task has an id that training never saw. Spli
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
 
 from bcmdp._errors import unknown
 from bcmdp.tasks import all_tasks, canonical_name, get_task
@@ -30,6 +29,30 @@ __all__ = [
     "mt1_suite",
     "suite_names",
 ]
+
+
+class _Splits(Mapping[str, tuple[str, ...]]):
+    """A read-only, picklable mapping from split name to its tasks (``MappingProxyType`` cannot pickle)."""
+
+    __slots__ = ("_data",)
+
+    def __init__(self, data: Mapping[str, tuple[str, ...]]) -> None:
+        self._data = dict(data)
+
+    def __getitem__(self, key: str) -> tuple[str, ...]:
+        return self._data[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def __repr__(self) -> str:
+        return repr(self._data)
+
+    def __reduce__(self):
+        return (_Splits, (self._data,))
 
 
 @dataclass(frozen=True)
@@ -69,7 +92,7 @@ class Suite:
         if self.default_split not in splits:
             raise unknown("split", self.default_split, splits)
         object.__setattr__(self, "tasks", tasks)
-        object.__setattr__(self, "splits", MappingProxyType(splits))
+        object.__setattr__(self, "splits", _Splits(splits))
 
     @property
     def n_tasks(self) -> int:

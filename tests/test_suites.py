@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import re
 from pathlib import Path
 
@@ -226,3 +227,14 @@ def test_suite_validation():
     assert suite.split("t") == ("reach", "push")
     with pytest.raises(TypeError):
         suite.splits["t"] = ()
+
+
+@pytest.mark.parametrize("name", list(SUITES))
+def test_suites_pickle(name):
+    suite = SUITES[name]
+    clone = pickle.loads(pickle.dumps(suite))
+    assert clone == suite
+    assert dict(clone.splits) == dict(suite.splits)
+    assert clone.split(clone.default_split) == suite.split(suite.default_split)
+    mt1 = get_suite("MT1", task="reach")
+    assert pickle.loads(pickle.dumps(mt1)) == mt1

@@ -101,7 +101,7 @@ class MetaWorldBCMDP(gym.Env):
 
     Observations are ``Dict(observation=Box(39), **context)`` (see :mod:`bcmdp.context`). Each reset
     chooses the task (``options={"task": name}``, else the seeded task sampler) and its goal variation
-    (``options={"variation": i}``, else ``goals="resample"``: uniform over the 50, or ``"fixed"``: one per
+    (``options={"variation": i}`` or ``{"variation": {task: i, ...}}``, else ``goals="resample"``: uniform over the 50, or ``"fixed"``: one per
     task, drawn from the last ``reset(seed=...)``). Episode length is Gymnasium's TimeLimit
     (``max_episode_steps``, 500 by default); ``terminated`` is always False, as in Meta-World.
     """
@@ -188,6 +188,8 @@ class MetaWorldBCMDP(gym.Env):
         task = options.pop("task", None)
         task = self.sampler.sample(self.np_random) if task is None else task_in_suite(self.suite, task)
         variation = options.pop("variation", None)
+        if isinstance(variation, Mapping):  # {task: variation}, so one reset call can serve a vector env
+            variation = {get_task(k).name: v for k, v in variation.items()}.get(task)
         if variation is None:
             variation = (
                 int(self.np_random.integers(N_VARIATIONS))

@@ -21,6 +21,14 @@ step and stays in the arena; the reward is ``-distance(agent, target)`` every st
 success (``info["success"] == 1.0``) at any step where that distance is below 0.1. ``terminated`` is always
 False (as in Meta-World): episodes end by the registered 50-step time limit.
 
+Like a Meta-World task, every toy task has ``N_VARIATIONS = 50`` numbered goal variations: fixed layouts
+(agent start, markers and goal) drawn from ``np.random.default_rng([variation, skill * 4 + colour,
+12345])``, the same on every machine and in both toy suites. ``reset(options={"variation": i})`` starts
+the episode from variation ``i``; ``options={"variation": {task: i, ...}}`` lets one vector reset give each
+sub-env its task's entry (tasks missing from the mapping draw as usual). An explicit variation wins over
+``goals="fixed"`` and consumes no randomness. Without one, the layout is a fresh random draw (a
+continuum, not one of the 50) and ``info["variation"]`` is ``-1``.
+
 :class:`ToyBCMDP` is the single environment (one task per episode); :func:`make_vector_env` builds the
 per-task vector environment, natively batched in numpy (:class:`ToyVectorEnv`). :func:`oracle_action`
 is a scripted policy that solves every task from the state and the task id.
@@ -62,6 +70,11 @@ MIN_START_DISTANCE = 0.3
 STEP_SIZE = 0.1
 SUCCESS_RADIUS = 0.1
 GOALS = ("resample", "fixed")
+N_VARIATIONS = 50
+"""Numbered goal variations per task, as in Meta-World (see :func:`variation_layout`)."""
+NO_VARIATION = -1
+"""``info["variation"]`` of an episode whose layout was drawn fresh rather than picked by number."""
+_VARIATION_SALT = 12345
 VECTOR_STRATEGIES = ("sync", "async")
 
 _MARKER_WEIGHT = np.array([1.0, 0.5, -1.0])
@@ -118,6 +131,38 @@ def sample_layout(rng: np.random.Generator, skill: int, colour: int) -> np.ndarr
             break
     state[0:2] = agent
     return state
+
+
+def variation_layout(task: str, variation: int) -> np.ndarray:
+    """The 12-d start state of goal variation ``variation`` (0..49) of a toy task (a fresh copy)."""
+    skill, colour = parse_task(task)
+    return _variation_layout(skill, colour, variation).copy()
+
+
+@functools.cache
+def _variation_layout(skill: int, colour: int, variation: int) -> np.ndarray:
+    rng = np.random.default_rng([variation, skill * len(COLOURS) + colour, _VARIATION_SALT])
+    state = sample_layout(rng, skill, colour)
+    state.setflags(write=False)
+    return state
+
+
+def _requested_variation(options: Mapping[str, Any], task: str) -> int | None:
+    """The variation ``options`` asks for ``task``: an int, a ``{task: int}`` entry, or None."""
+    variation = options.get("variation")
+    if isinstance(variation, Mapping):
+        names = {}
+        for key, value in variation.items():
+            skill, colour = parse_task(str(key))
+            names[f"{SKILLS[skill]}-{COLOURS[colour]}"] = value
+        variation = names.get(task)
+    if variation is None:
+        return None
+    if isinstance(variation, bool) or not isinstance(variation, int | np.integer):
+        raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
+    if not 0 <= variation < N_VARIATIONS:
+        raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
+    return int(variation)
 
 
 def render_state(state: np.ndarray, size: int = _RENDER_SIZE) -> np.ndarray:
@@ -234,6 +279,7 @@ class ToyBCMDP(gym.Env):
         self._target = np.zeros(2)
         self._task = self.tasks[0]
         self._task_id = self.suite.task_id(self._task)
+        self._variation = NO_VARIATION
 
     def __getstate__(self) -> dict[str, Any]:
         return _pickle_state(self)
@@ -249,9 +295,10 @@ class ToyBCMDP(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Start an episode; ``options={"task": name}`` picks its task (the sampler is not advanced)."""
+        """Start an episode; ``options={"task": name}`` picks its task (the sampler is not advanced) and
+        ``options={"variation": i}`` (or ``{"variation": {task: i}}``) its goal variation."""
         super().reset(seed=seed)
-        options = _check_options(options, ("task",))
+        options = _check_options(options, ("task", "variation"))
         if seed is not None:
             self.sampler.reseed()
             self._fixed.clear()
@@ -262,7 +309,11 @@ class ToyBCMDP(gym.Env):
         self._task = task
         self._task_id = self.suite.task_id(task)
         skill, colour = self._codes[task]
-        if self.goals == "fixed" and task in self._fixed:
+        variation = _requested_variation(options, task)
+        self._variation = NO_VARIATION if variation is None else variation
+        if variation is not None:
+            state = _variation_layout(skill, colour, variation).copy()
+        elif self.goals == "fixed" and task in self._fixed:
             state = self._fixed[task].copy()
         else:
             state = sample_layout(self.np_random, skill, colour)
@@ -299,6 +350,7 @@ class ToyBCMDP(gym.Env):
             "task": self._task,
             "task_id": self._task_id,
             "description": self.contexts.descriptions[self._task_id],
+            "variation": self._variation,
             **extra,
         }
 
@@ -372,6 +424,7 @@ class ToyVectorEnv(VectorEnv):
         self._states = np.zeros((n, STATE_DIM), dtype=np.float64)
         self._targets = np.zeros((n, 2), dtype=np.float64)
         self._elapsed = np.zeros(n, dtype=np.int64)
+        self._variation = np.full(n, NO_VARIATION, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
         self._needs_reset = True
 
@@ -397,9 +450,11 @@ class ToyVectorEnv(VectorEnv):
     def reset(
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Reset all sub-envs (or those of ``options["reset_mask"]``); ``seed=s`` seeds sub-env i with s+i."""
+        """Reset all sub-envs (or those of ``options["reset_mask"]``); ``seed=s`` seeds sub-env i with s+i.
+
+        ``options["variation"]``: an int for every reset sub-env, or ``{task: int}`` per task."""
         n = self.num_envs
-        options = _check_options(options, ("reset_mask",))
+        options = _check_options(options, ("reset_mask", "variation"))
         if seed is None:
             seeds: list[int | None] = [None] * n
         elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
@@ -417,12 +472,13 @@ class ToyVectorEnv(VectorEnv):
             mask = np.asarray(mask)
             if mask.shape != (n,) or mask.dtype != np.bool_:
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
+        variations = [_requested_variation(options, self.tasks[i]) for i in range(n)]
         for i in np.flatnonzero(mask):
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
                 self._samplers[i].reseed()
                 self._fixed[i] = None
-            self._reset_sub_env(i)
+            self._reset_sub_env(i, variations[i])
         self._autoreset[mask] = False
         self._needs_reset = False
         info = self._base_info(mask)
@@ -504,11 +560,14 @@ class ToyVectorEnv(VectorEnv):
 
     # --- internals -----------------------------------------------------------------------------------
 
-    def _reset_sub_env(self, i: int) -> None:
+    def _reset_sub_env(self, i: int, variation: int | None = None) -> None:
         rng = self._rngs[i]
         self._samplers[i].sample(rng)  # draws exactly what ToyBCMDP(task=...)'s sampler draws
         skill, colour = int(self._skill[i]), int(self._colour[i])
-        if self.goals == "fixed" and self._fixed[i] is not None:
+        self._variation[i] = NO_VARIATION if variation is None else variation
+        if variation is not None:
+            state = _variation_layout(skill, colour, variation).copy()
+        elif self.goals == "fixed" and self._fixed[i] is not None:
             state = self._fixed[i].copy()
         else:
             state = sample_layout(rng, skill, colour)
@@ -533,6 +592,8 @@ class ToyVectorEnv(VectorEnv):
             "_task_id": mask.copy(),
             "description": self._info_description.copy(),
             "_description": mask.copy(),
+            "variation": self._variation.copy(),
+            "_variation": mask.copy(),
         }
 
 
