@@ -140,10 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from bcmdp.embeddings import EmbeddingError
+
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError, OSError) as err:
+    except (ValueError, TypeError, OSError, EmbeddingError) as err:
         print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

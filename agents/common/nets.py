@@ -1,0 +1,76 @@
+"""Network building blocks. Ensembles (twin critics, the k CARE encoders) are one batched matmul per
+layer (``torch.baddbmm`` over a leading member axis), never a Python loop over members."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def orthogonal_init(module: nn.Module, generator: torch.Generator | None = None) -> None:
+    """Orthogonal weights and zero biases for every ``nn.Linear`` and :class:`EnsembleLinear` inside
+    ``module`` (the reference implementation's initialisation), drawn from ``generator``."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.orthogonal_(m.weight, generator=generator)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, EnsembleLinear):
+            with torch.no_grad():
+                for w in m.weight:  # init only; the forward pass has no loop
+                    # (in, out) -> orthogonal on the (out, in) view, like nn.Linear
+                    nn.init.orthogonal_(w.T, generator=generator)
+                m.bias.zero_()
+
+
+class EnsembleLinear(nn.Module):
+    """``n`` independent linear layers applied in one ``baddbmm``.
+
+    Weight ``(n, in, out)``, bias ``(n, 1, out)``. Input ``(n, B, in)`` (one batch per member) or
+    ``(B, in)`` (the same batch for every member, broadcast without a copy); output ``(n, B, out)``.
+    """
+
+    def __init__(self, n: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.n, self.in_features, self.out_features = n, in_features, out_features
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.n, -1, -1)
+        return torch.baddbmm(self.bias, x, self.weight)
+
+    def extra_repr(self) -> str:
+        return f"n={self.n}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class EnsembleMLP(nn.Module):
+    """``n`` MLPs of identical shape evaluated together: ``in -> hidden x layers -> out``, ReLU between
+    layers, none after the last. ``layers`` counts the hidden layers (0 means a single linear map)."""
+
+    def __init__(self, n: int, in_features: int, hidden: int, out_features: int, layers: int) -> None:
+        super().__init__()
+        dims = [in_features] + [hidden] * layers + [out_features]
+        self.layers = nn.ModuleList(EnsembleLinear(n, a, b) for a, b in zip(dims[:-1], dims[1:]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.layers):
+            if i:
+                x = torch.relu(x)
+            x = layer(x)
+        return x
+
+
+def mlp(in_features: int, hidden: int, out_features: int, layers: int) -> nn.Sequential:
+    """A plain MLP ``in -> hidden x layers -> out`` with ReLU between layers (``layers`` hidden layers)."""
+    dims = [in_features] + [hidden] * layers + [out_features]
+    mods: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        if i:
+            mods.append(nn.ReLU())
+        mods.append(nn.Linear(a, b))
+    return nn.Sequential(*mods)
