@@ -30,17 +30,18 @@ def build_mt50() -> dict[str, float]:
     import metaworld  # noqa: F401
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
+    from bcmdp.context import TaskContexts
     from bcmdp.envs.metaworld import variation_table
+    from bcmdp.suites import SUITES
 
     results = {}
-    _, results["bcmdp: variation table load"] = timed(variation_table)
 
     def bcmdp_build():
         envs = gym.make_vec("bcmdp/MT50-v0")
         envs.reset(seed=0)
         return envs
 
-    envs, results["bcmdp MT50 build + reset"] = timed(bcmdp_build)
+    envs, results["bcmdp MT50 build + reset"] = timed(bcmdp_build)  # cold: first use of the tables
     envs.close()
 
     def compile_only():
@@ -48,7 +49,14 @@ def build_mt50() -> dict[str, float]:
         for s in sims:
             s.close()
 
+    variation_table.cache_clear()
+    _, results["  of which: variation table load"] = timed(variation_table)
+    _, results["  of which: contexts (embedding table lookup)"] = timed(lambda: TaskContexts(SUITES["MT50"]))
     _, results["  of which: constructing the 50 MuJoCo envs (compile)"] = timed(compile_only)
+    accounted = sum(v for k, v in results.items() if k.startswith("  of which"))
+    results["  of which: the rest (50 resets, vector env, wrappers)"] = (
+        results["bcmdp MT50 build + reset"] - accounted
+    )
 
     def async_build():
         envs = gym.make_vec("bcmdp/MT50-v0", vector_strategy="async")

@@ -216,3 +216,17 @@ def test_bad_reset_options_and_num_envs():
         gym.make_vec("bcmdp/MT10-v0", num_envs=15)
     with pytest.raises(ValueError, match="task="):
         gym.make("bcmdp/MT1-v0")
+
+
+def test_rng_state_round_trip_continues_exactly():
+    import json
+
+    env = gym.make("bcmdp/MT10-v0", goals="fixed")
+    env.reset(seed=3)
+    state = json.loads(json.dumps(env.unwrapped.get_rng_state()))
+    expected = [env.reset()[1] for _ in range(4)]
+    other = gym.make("bcmdp/MT10-v0", goals="fixed")
+    other.reset(seed=99)
+    other.unwrapped.set_rng_state(state)
+    got = [other.reset()[1] for _ in range(4)]
+    assert [(i["task"], i["variation"]) for i in got] == [(i["task"], i["variation"]) for i in expected]

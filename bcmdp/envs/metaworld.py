@@ -234,6 +234,24 @@ class MetaWorldBCMDP(gym.Env):
             raise gym.error.ResetNeeded("call reset() before render()")
         return self._sims[self.task].render()
 
+    # -- exact resume without pickle: every random state as plain, JSON-serialisable data --------------
+    def get_rng_state(self) -> dict[str, Any]:
+        """The env's random state (task sampler, goal draws, fixed-goal seed) as plain data.
+
+        With :meth:`set_rng_state` at an episode boundary, a restored env continues exactly; trainers
+        store this in safe (non-pickle) checkpoints.
+        """
+        return {
+            "np_random": self.np_random.bit_generator.state,
+            "sampler_next": self.sampler._next,
+            "fixed_seed": self._fixed_seed,
+        }
+
+    def set_rng_state(self, state: Mapping[str, Any]) -> None:
+        self.np_random.bit_generator.state = dict(state["np_random"])
+        self.sampler._next = state["sampler_next"]
+        self._fixed_seed = state["fixed_seed"]
+
     # -- pickling: Meta-World's own pickle does not restore the physics mid-episode --------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

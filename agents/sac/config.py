@@ -1,0 +1,116 @@
+"""Multi-task SAC hyperparameters: one frozen dataclass, the single source of defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Multi-task SAC (Meta-World's MT-SAC as used in the CARE paper, appendix tables 1-2).
+
+    Defaults are the paper's where it states them; where it does not, the reference implementation's
+    value is used and marked "(ref)". ``docs/agents.md`` has the table beside the paper's column.
+    """
+
+    name: str = "sac"
+    """Algorithm name (``make_agent`` dispatches on it)."""
+    hidden_dim: int = 400
+    """Units per hidden layer of actor and critics (paper: 400)."""
+    hidden_layers: int = 3
+    """Hidden layers of actor and critics (paper: three fully connected layers, ReLU)."""
+    task_input: str = "one_hot"
+    """What tells the networks the task: ``"one_hot"`` appends a one-hot task id to the state (MT-SAC),
+    ``"none"`` gives the state only (single-task use)."""
+    batch_per_task: int = 128
+    """Transitions sampled per task per update (paper: batch 128 x number of tasks)."""
+    init_steps: int = 1500
+    """Vector-env steps of uniformly random actions before learning starts (paper: 1500)."""
+    updates_per_step: int = 1
+    """Gradient updates per vector-env step (paper: 1 env step / 1 training step)."""
+    buffer_capacity: int = 1_000_000
+    """Replay capacity in transitions, split evenly over the task ids (ref: 1M)."""
+    discount: float = 0.99
+    """Discount gamma (paper: 0.99)."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this in the critic target (paper: 1.0)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics (and of the target encoder, for agents that have one) (ref: 0.005)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the policy (paper: 3e-4)."""
+    actor_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam betas of the policy (paper: (0.9, 0.999))."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the Q functions (paper: 3e-4)."""
+    critic_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam betas of the Q functions (paper: (0.9, 0.999))."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of the per-task log temperature (not in the paper; ref: 3e-4)."""
+    alpha_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam betas of the temperature (not in the paper; ref: (0.9, 0.999))."""
+    init_temperature: float = 1.0
+    """Initial temperature alpha of every task (not in the paper; ref: 1.0)."""
+    target_entropy: float | None = None
+    """Target entropy of the temperature loss; ``None`` means -|A| (SAC's heuristic)."""
+    log_std_min: float = -20.0
+    """Lower bound of the policy's log standard deviation (tanh-rescaled into the bounds) (ref: -20)."""
+    log_std_max: float = 2.0
+    """Upper bound of the policy's log standard deviation (ref: 2)."""
+    actor_update_freq: int = 1
+    """Update the actor and temperature every this many critic updates (ref: 1)."""
+    critic_target_update_freq: int = 1
+    """Polyak-update the targets every this many critic updates (ref: 1)."""
+    bf16: bool = False
+    """Run forward and backward matmuls under bfloat16 autocast (weights, optimiser state and losses stay
+    float32). Several times faster on CPUs with AMX and on recent GPUs; see docs/agents.md for its
+    measured learning effect."""
+    num_threads: int | None = None
+    """If set, ``torch.set_num_threads`` at agent construction (process-wide). ``None`` leaves torch's
+    default. On the 2-vCPU dev machines 1 thread was as fast as 2 (see benchmarks/bench_updates.py)."""
+    extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
+    """Free-form notes carried into logs (not read by the agent)."""
+
+    def __post_init__(self) -> None:
+        if self.task_input not in ("one_hot", "none"):
+            raise ValueError(f"task_input must be 'one_hot' or 'none', got {self.task_input!r}")
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError("log_std_min must be below log_std_max")
+        for f in ("batch_per_task", "hidden_dim", "actor_update_freq", "critic_target_update_freq"):
+            if getattr(self, f) < 1:
+                raise ValueError(f"{f} must be >= 1")
+
+    def replace(self, **changes: Any) -> SACConfig:
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-friendly dict of every field (for the logged hyperparameter table)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SACConfig:
+        """Inverse of :meth:`to_dict` (tuples restored from lists)."""
+        kw = dict(d)
+        for f in dataclasses.fields(cls):
+            if f.name in kw and isinstance(kw[f.name], list):
+                kw[f.name] = tuple(kw[f.name])
+        return cls(**kw)
+
+    @staticmethod
+    def field_docs(cls_: type | None = None) -> dict[str, str]:
+        """Field name -> its docstring (for ``--help`` text and the hyperparameter table)."""
+        import ast
+        import inspect
+
+        docs: dict[str, str] = {}
+        for klass in reversed((cls_ or SACConfig).__mro__):
+            if not dataclasses.is_dataclass(klass):
+                continue
+            tree = ast.parse(inspect.getsource(klass))
+            body = tree.body[0].body  # type: ignore[attr-defined]
+            for a, b in zip(body, body[1:]):
+                if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                    docs[a.target.id] = " ".join(str(b.value.value).split())  # type: ignore[union-attr]
+        return docs

@@ -1,0 +1,265 @@
+"""Result records: the JSON document an evaluation produces, checked on the way in and out.
+
+A record is a plain JSON object (see ``result.schema.json`` beside this file and ``docs/evaluation.md``).
+Everything in it except the ``run`` section (wall-clock time, throughput, creation date, host software)
+is a function of the policy, the env id, the protocol and the seed, so two evaluations with the same
+inputs give records that :func:`comparable` maps to equal objects.
+
+Records are written atomically (a temporary file in the same folder, then ``os.replace``), so an
+interrupted run leaves either the previous file or none, never half a record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+SCHEMA = "bcmdp.evaluation.result"
+SCHEMA_VERSION = 1
+"""Bumped whenever a field changes meaning or a required field is added."""
+SCHEMA_FILE = Path(__file__).with_name("result.schema.json")
+
+_REQUIRED = {
+    "schema": str,
+    "schema_version": int,
+    "method": str,
+    "policy": str,
+    "env_id": str,
+    "split": str,
+    "seed": int,
+    "protocol": dict,
+    "env_kwargs": dict,
+    "versions": dict,
+    "embedding_model": dict,
+    "tasks": list,
+    "overall": dict,
+}
+_TASK_REQUIRED = {
+    "task": str,
+    "task_id": int,
+    "episodes": int,
+    "success_rate": (int, float),
+    "mean_return": (int, float),
+    "mean_length": (int, float),
+    "variations": list,
+    "successes": list,
+    "returns": list,
+}
+_PROTOCOL_REQUIRED = {"name": str, "episodes_per_task": int, "max_episode_steps": int, "goals": str}
+
+
+class ResultFileError(ValueError):
+    """A result file that cannot be read as a bcmdp result record; the message names the file and the fix."""
+
+
+class EvaluationResult(dict):
+    """A result record (a ``dict``, so ``json.dump`` takes it as is) with a few conveniences."""
+
+    @property
+    def success(self) -> float:
+        """Mean success rate over the tasks (each task weighs the same)."""
+        return float(self["overall"]["success_rate"])
+
+    @property
+    def task_success(self) -> dict[str, float]:
+        """``{task: success rate}`` in the split's order."""
+        return {t["task"]: float(t["success_rate"]) for t in self["tasks"]}
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the record to ``path`` atomically; returns the path."""
+        return save_result(self, path)
+
+    def comparable(self) -> dict[str, Any]:
+        """The record without its ``run`` section: equal for equal inputs."""
+        return comparable(self)
+
+
+def comparable(record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` without the parts that change from run to run (the ``run`` section)."""
+    return {k: v for k, v in record.items() if k != "run"}
+
+
+def _type_name(t: type | tuple[type, ...]) -> str:
+    if isinstance(t, tuple):
+        return " or ".join(x.__name__ for x in t)
+    return t.__name__
+
+
+def _check_fields(obj: Mapping[str, Any], required: Mapping[str, Any], where: str) -> None:
+    for key, kind in required.items():
+        if key not in obj:
+            raise ValueError(f"{where} has no {key!r}")
+        value = obj[key]
+        if isinstance(value, bool) and kind is not bool or not isinstance(value, kind):
+            raise ValueError(f"{where}[{key!r}] should be {_type_name(kind)}, got {type(value).__name__}")
+
+
+def validate_record(record: Any) -> None:
+    """Raise ``ValueError`` naming the first thing that makes ``record`` not a valid result record."""
+    if not isinstance(record, Mapping):
+        raise ValueError(f"a result record is a JSON object, got {type(record).__name__}")
+    if record.get("schema") != SCHEMA:
+        raise ValueError(f"not a bcmdp result record (its 'schema' is {record.get('schema')!r}, not {SCHEMA!r})")
+    version = record.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ValueError(
+            f"result schema version {version!r} is not the version this bcmdp reads ({SCHEMA_VERSION}); "
+            "re-run the evaluation with this version, or read it with the bcmdp that wrote it"
+        )
+    _check_fields(record, _REQUIRED, "record")
+    _check_fields(record["protocol"], _PROTOCOL_REQUIRED, "record['protocol']")
+    if not record["tasks"]:
+        raise ValueError("record['tasks'] is empty")
+    for i, task in enumerate(record["tasks"]):
+        where = f"record['tasks'][{i}]"
+        if not isinstance(task, Mapping):
+            raise ValueError(f"{where} should be an object")
+        _check_fields(task, _TASK_REQUIRED, where)
+        n = task["episodes"]
+        for key in ("variations", "successes", "returns"):
+            if len(task[key]) != n:
+                raise ValueError(f"{where}[{key!r}] has {len(task[key])} entries for {n} episodes")
+        if not 0.0 <= task["success_rate"] <= 1.0:
+            raise ValueError(f"{where}['success_rate'] = {task['success_rate']} is outside [0, 1]")
+    if "success_rate" not in record["overall"]:
+        raise ValueError("record['overall'] has no 'success_rate'")
+    series = record.get("time_series")
+    if series is not None:
+        check_time_series(series, [t["task"] for t in record["tasks"]])
+
+
+def check_time_series(series: Any, tasks: Sequence[str] | None = None) -> None:
+    """Check a ``time_series`` section: equal lengths, increasing steps, successes in [0, 1]."""
+    if not isinstance(series, Mapping) or "steps_per_task" not in series or "success" not in series:
+        raise ValueError("time_series must be an object with 'steps_per_task' and 'success' lists")
+    steps, success = list(series["steps_per_task"]), list(series["success"])
+    if not steps or len(steps) != len(success):
+        raise ValueError(
+            f"time_series has {len(steps)} steps and {len(success)} success values; they must match (and "
+            "not be empty)"
+        )
+    if any(b <= a for a, b in zip(steps, steps[1:])):
+        raise ValueError("time_series['steps_per_task'] must be strictly increasing")
+    if any(not (isinstance(s, int | float) and 0.0 <= s <= 1.0) for s in success):
+        raise ValueError("time_series['success'] values must be numbers in [0, 1]")
+    per_task = series.get("task_success")
+    if per_task is not None:
+        if tasks is not None and set(per_task) - set(tasks):
+            raise ValueError(f"time_series['task_success'] names tasks not in the record: {set(per_task) - set(tasks)}")
+        for task, values in per_task.items():
+            if len(values) != len(steps):
+                raise ValueError(f"time_series['task_success'][{task!r}] has {len(values)} values for {len(steps)} steps")
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays, tuples and paths turned into JSON types; NaN kept out."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, bool | str) or value is None:
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return _jsonable(value.tolist())
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if hasattr(value, "value") and isinstance(getattr(value, "value"), str | int):  # enums
+        return value.value
+    return repr(value)
+
+
+def save_result(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
+    """Validate ``record`` and write it to ``path`` atomically (temp file in the same folder + ``os.replace``)."""
+    record = _jsonable(record)
+    validate_record(record)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(record, indent=1, allow_nan=False) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_result(path: str | os.PathLike[str]) -> EvaluationResult:
+    """Read and check a result file; a :class:`ResultFileError` says which file and what to do."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ResultFileError(f"{path}: no such result file; check the path") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ResultFileError(f"{path}: cannot read it ({err}); pass a JSON file written by `bcmdp evaluate`") from None
+    try:
+        record = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ResultFileError(
+            f"{path}: not JSON ({err.msg} at line {err.lineno}); pass a file written by `bcmdp evaluate`"
+        ) from None
+    try:
+        validate_record(record)
+    except ValueError as err:
+        raise ResultFileError(f"{path}: {err}; pass a file written by `bcmdp evaluate`") from None
+    return EvaluationResult(record)
+
+
+def with_time_series(
+    record: Mapping[str, Any],
+    steps_per_task: Sequence[int],
+    success: Sequence[float],
+    task_success: Mapping[str, Sequence[float]] | None = None,
+) -> EvaluationResult:
+    """A copy of ``record`` with a learning curve: mean success after ``steps_per_task[i]`` env steps per task.
+
+    The curve's last point should be the evaluation ``record`` itself reports (the "final" figure).
+    """
+    series: dict[str, Any] = {
+        "steps_per_task": [int(s) for s in steps_per_task],
+        "success": [float(s) for s in success],
+    }
+    if task_success is not None:
+        series["task_success"] = {t: [float(x) for x in v] for t, v in task_success.items()}
+    check_time_series(series, [t["task"] for t in record["tasks"]])
+    out = EvaluationResult(record)
+    out["time_series"] = series
+    return out
+
+
+def training_record(evaluations: Sequence[tuple[int, Mapping[str, Any]]]) -> EvaluationResult:
+    """One record for a training run from its periodic evaluations ``[(steps_per_task, record), ...]``.
+
+    The last evaluation is the record's own figures ("final"); every evaluation becomes a point of the
+    time series, so the report can also show the best mean over training.
+    """
+    if not evaluations:
+        raise ValueError("training_record needs at least one (steps_per_task, record) pair")
+    evaluations = sorted(evaluations, key=lambda e: e[0])
+    final = evaluations[-1][1]
+    tasks = [t["task"] for t in final["tasks"]]
+    per_task: dict[str, list[float]] = {t: [] for t in tasks}
+    for _, rec in evaluations:
+        rates = {t["task"]: t["success_rate"] for t in rec["tasks"]}
+        for t in tasks:
+            per_task[t].append(float(rates[t]))
+    return with_time_series(
+        final,
+        [s for s, _ in evaluations],
+        [float(r["overall"]["success_rate"]) for _, r in evaluations],
+        per_task,
+    )
