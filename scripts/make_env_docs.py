@@ -1,7 +1,7 @@
 """Generate docs/environments.md and docs/observations.md from the registry and the task metadata.
 
-    python scripts/make_env_docs.py          # rewrite both pages
-    python scripts/make_env_docs.py --check  # exit 1 if either page is out of date (run by the tests)
+python scripts/make_env_docs.py          # rewrite both pages
+python scripts/make_env_docs.py --check  # exit 1 if either page is out of date (run by the tests)
 """
 
 from __future__ import annotations
@@ -72,8 +72,10 @@ def main() -> int:
     parser.add_argument("--check", action="store_true")
     args = parser.parse_args()
     stale = []
-    for path, text in ((DOCS / "environments.md", environments_page()),
-                       (DOCS / "observations.md", observations_page())):
+    for path, text in (
+        (DOCS / "environments.md", environments_page()),
+        (DOCS / "observations.md", observations_page()),
+    ):
         if args.check:
             if not path.exists() or path.read_text() != text:
                 stale.append(path.name)

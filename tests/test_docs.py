@@ -36,6 +36,9 @@ def test_page_examples_run(page, tmp_path, monkeypatch):
 
 
 def test_generated_pages_are_current():
-    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_env_docs.py"), "--check"],
-                            capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "make_env_docs.py"), "--check"],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 0, result.stderr

@@ -23,13 +23,17 @@ def test_steps_match_metaworld_exactly():
     cls = ALL_V3_ENVIRONMENTS["pick-place-v3"]
     ref = cls()
     rand_vec = variation_table()["pick-place-v3"]["rand_vec"][7]
-    ref.set_task(Task("pick-place-v3", pickle.dumps({"env_cls": cls, "rand_vec": rand_vec,
-                                                     "partially_observable": False})))
+    ref.set_task(
+        Task(
+            "pick-place-v3",
+            pickle.dumps({"env_cls": cls, "rand_vec": rand_vec, "partially_observable": False}),
+        )
+    )
     ref_obs, _ = ref.reset()
     np.testing.assert_array_equal(obs["observation"], ref_obs)
     actions = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
     for a in actions:
-        obs, reward, *_ , info = env.step(a)
+        obs, reward, *_, info = env.step(a)
         ref_obs, ref_reward, _, _, ref_info = ref.step(a)
         np.testing.assert_array_equal(obs["observation"], ref_obs)
         assert reward == ref_reward
@@ -114,7 +118,7 @@ def test_max_episode_steps_and_longer_than_metaworld():
         assert truncated == (t == 599)
     envs = gym.make_vec("bcmdp/MT10-v0", max_episode_steps=3)
     envs.reset(seed=0)
-    for t in range(3):
+    for _ in range(3):
         *_, truncated, _ = envs.step(envs.action_space.sample())
     assert truncated.all()
 
@@ -139,8 +143,11 @@ def test_context_keys_one_hot_and_text():
 
 def test_descriptions_override_changes_text_and_embedding(tmp_path):
     base = gym.make("bcmdp/MT10-v0")
-    custom = gym.make("bcmdp/MT10-v0", descriptions={"reach": "Touch the red ball with the gripper."},
-                      embedding_cache_dir=str(tmp_path))
+    custom = gym.make(
+        "bcmdp/MT10-v0",
+        descriptions={"reach": "Touch the red ball with the gripper."},
+        embedding_cache_dir=str(tmp_path),
+    )
     o1, i1 = base.reset(seed=0, options={"task": "reach"})
     o2, i2 = custom.reset(seed=0, options={"task": "reach"})
     assert i2["description"] == "Touch the red ball with the gripper."

@@ -101,9 +101,10 @@ class MetaWorldBCMDP(gym.Env):
 
     Observations are ``Dict(observation=Box(39), **context)`` (see :mod:`bcmdp.context`). Each reset
     chooses the task (``options={"task": name}``, else the seeded task sampler) and its goal variation
-    (``options={"variation": i}`` or ``{"variation": {task: i, ...}}``, else ``goals="resample"``: uniform over the 50, or ``"fixed"``: one per
-    task, drawn from the last ``reset(seed=...)``). Episode length is Gymnasium's TimeLimit
-    (``max_episode_steps``, 500 by default); ``terminated`` is always False, as in Meta-World.
+    (``options={"variation": i}`` or ``{"variation": {task: i, ...}}``, else ``goals="resample"``:
+    uniform over the 50, or ``"fixed"``: one per task, drawn from the last ``reset(seed=...)``).
+    Episode length is Gymnasium's TimeLimit (``max_episode_steps``, 500 by default); ``terminated`` is
+    always False, as in Meta-World.
     """
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
