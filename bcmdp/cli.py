@@ -1,4 +1,4 @@
-"""The ``bcmdp`` command line: ``list``, ``describe``, ``embed``, ``demo``."""
+"""The ``bcmdp`` command line: ``list``, ``describe``, ``embed``, ``demo``, ``evaluate``, ``report``."""
 
 from __future__ import annotations
 
@@ -107,6 +107,72 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(f"success rate {succeeded.mean():.2f}; {args.steps * len(envs.tasks) / elapsed:.0f} env steps/s")
 
 
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    import json
+
+    from bcmdp.evaluation import evaluate, save_result
+
+    env_kwargs = {}
+    if args.env_kwargs:
+        try:
+            env_kwargs = json.loads(args.env_kwargs)
+        except json.JSONDecodeError as err:
+            raise ValueError(
+                f'--env-kwargs is not JSON ({err.msg}); e.g. --env-kwargs \'{{"task": "reach"}}\''
+            ) from None
+        if not isinstance(env_kwargs, dict):
+            raise ValueError(
+                '--env-kwargs must be a JSON object, e.g. \'{"context": ["task_id", "embedding"]}\''
+            )
+    if args.task:
+        env_kwargs["task"] = args.task
+    try:
+        result = evaluate(
+            args.policy,
+            args.env,
+            split=args.split,
+            episodes_per_task=args.episodes,
+            seed=args.seed,
+            protocol=args.protocol,
+            max_episode_steps=args.steps,
+            goals=args.goals,
+            envs_per_task=args.envs_per_task,
+            vector_strategy=args.vector_strategy,
+            env_kwargs=env_kwargs,
+            out_of_range=args.out_of_range,
+            method=args.method,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        print(f"bcmdp evaluate: interrupted; nothing was written to {args.out}", file=sys.stderr)
+        raise SystemExit(130) from None
+    path = save_result(result, args.out)
+    p = result["protocol"]
+    print(
+        f"{result['method']} on {result['env_id']} ({result['split']}), protocol {p['name']} "
+        f"({p['episodes_per_task']} episodes/task, {p['max_episode_steps']} steps, goals {p['goals']}), "
+        f"seed {result['seed']}"
+    )
+    for task in result["tasks"]:
+        print(
+            f"  {task['task']:28s} success {task['success_rate']:.2f}  return {task['mean_return']:9.1f}  "
+            f"length {task['mean_length']:.0f}"
+        )
+    run = result["run"]
+    print(
+        f"mean success {result.success:.3f} over {len(result['tasks'])} tasks; "
+        f"{run['env_steps_per_s']:.0f} env steps/s; wrote {path}"
+    )
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    from bcmdp.evaluation.report import write_report
+
+    md = write_report(args.results, args.out, reference=args.reference, plots=not args.no_plots)
+    print(md.read_text(), end="")
+    print(f"wrote {md}" + ("" if args.no_plots else f" and its plots in {md.parent}"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bcmdp", description="Block contextual MDPs on Meta-World.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -136,6 +202,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="evaluate a policy on every task of a split under a fixed protocol; writes a JSON result",
+        description="Evaluate a policy on every task of an id's split (goal variations covered without "
+        "replacement, success at any step) and write a versioned JSON result record.",
+    )
+    p.add_argument(
+        "--policy",
+        required=True,
+        help="'module:attribute' or 'file.py:attribute' (a policy or a factory), a saved model "
+        "(Stable-Baselines3 .zip), or 'random', 'zeros', 'oracle'",
+    )
+    p.add_argument(
+        "--env", required=True, help="env id, e.g. bcmdp/MT10-ZS-v0 (the bcmdp/ prefix may be left out)"
+    )
+    p.add_argument(
+        "--split", default=None, help="split to evaluate (default: the id's default, 'train' for -ZS ids)"
+    )
+    p.add_argument("--protocol", default="metaworld", help="preset: 'metaworld' (default) or 'care'")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per task (overrides the preset)")
+    p.add_argument("--steps", type=int, default=None, help="max episode steps (overrides the preset)")
+    p.add_argument("--goals", default=None, help="'resample' or 'fixed' (overrides the preset)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default=None, help="the task, for bcmdp/MT1-v0")
+    p.add_argument("--method", default=None, help="label for reports (default: the --policy value)")
+    p.add_argument(
+        "--envs-per-task", type=int, default=1, help="sub-envs per task (episodes run in parallel)"
+    )
+    p.add_argument(
+        "--vector-strategy", default=None, help="'sync' or 'async' (default: async for Meta-World)"
+    )
+    p.add_argument(
+        "--out-of-range",
+        default="clip",
+        help="actions outside the action space: 'clip' (default, with a warning and a count) or 'raise'",
+    )
+    p.add_argument("--env-kwargs", default=None, help="more make_vec keywords as a JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, help="result file to write (JSON, written atomically)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "report",
+        help="Markdown table, IQM with CIs and plots from result files",
+        description="Compare result files (one per method and seed): a Markdown table (success mean ± "
+        "stderr, Welch's t-test mark, IQM with 95%% bootstrap CI) and PNG plots.",
+    )
+    p.add_argument("results", nargs="+", help="result files written by `bcmdp evaluate`")
+    p.add_argument("--out", required=True, help="folder for report.md and the plots")
+    p.add_argument("--reference", default=None, help="method the t-test compares to (default: the best one)")
+    p.add_argument("--no-plots", action="store_true", help="only the Markdown report")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

@@ -77,7 +77,7 @@ def test_splits_partition_and_keep_suite_order(name):
 
 
 def test_metaworld_orders_match_metaworld():
-    env_dict = pytest.importorskip("metaworld.env_dict")
+    import metaworld.env_dict as env_dict
     assert list(SUITES["MT10"].tasks) == _short(env_dict.MT10_V3)
     assert list(SUITES["MT50"].tasks) == _short(env_dict.ALL_V3_ENVIRONMENTS)
     assert list(SUITES["MT50"].tasks) == _short(env_dict.MT50_V3)
@@ -89,7 +89,7 @@ def test_metaworld_orders_match_metaworld():
 
 
 def test_ml45_matches_metaworld():
-    env_dict = pytest.importorskip("metaworld.env_dict")
+    import metaworld.env_dict as env_dict
     suite = SUITES["ML45-ZS"]
     assert set(suite.split("train")) == set(_short(env_dict.ML45_V3["train"]))
     assert set(suite.split("test")) == set(_short(env_dict.ML45_V3["test"]))

@@ -30,7 +30,7 @@ SLOT_KEYS = ("object_1", "object_2", "goal")
 
 
 def test_metaworld_names_and_order_match_all_v3_environments():
-    env_dict = pytest.importorskip("metaworld.env_dict")
+    import metaworld.env_dict as env_dict
     expected = list(env_dict.ALL_V3_ENVIRONMENTS)
     assert len(METAWORLD_TASKS) == 50
     assert [spec.env_name for spec in METAWORLD_TASKS.values()] == expected
@@ -114,7 +114,7 @@ def test_vocabularies_are_used_and_unique():
 @pytest.fixture(scope="module")
 def simulated():
     """Build every Meta-World v3 env once (~10 s) and record what its observation slots hold."""
-    env_dict = pytest.importorskip("metaworld.env_dict")
+    import metaworld.env_dict as env_dict
     records = {}
     for env_name, cls in env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE.items():
         env = cls(seed=0)

@@ -62,7 +62,7 @@ def test_gymnasium_check_env(env_id: str) -> None:
 
 @pytest.mark.parametrize("env_id", TOY_IDS)
 def test_sb3_check_env(env_id: str) -> None:
-    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    import stable_baselines3.common.env_checker as sb3_checker
     env = gym.make(env_id)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -55,9 +55,9 @@ class SACConfig:
     target_entropy: float | None = None
     """Target entropy of the temperature loss; ``None`` means -|A| (SAC's heuristic)."""
     log_std_min: float = -20.0
-    """Lower bound of the policy's log standard deviation (tanh-rescaled into the bounds) (ref: -20)."""
+    """Lower clamp of the policy's log standard deviation (ref: -20)."""
     log_std_max: float = 2.0
-    """Upper bound of the policy's log standard deviation (ref: 2)."""
+    """Upper clamp of the policy's log standard deviation (ref: 2)."""
     actor_update_freq: int = 1
     """Update the actor and temperature every this many critic updates (ref: 1)."""
     critic_target_update_freq: int = 1

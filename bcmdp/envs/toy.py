@@ -287,6 +287,24 @@ class ToyBCMDP(gym.Env):
     def __setstate__(self, state: dict[str, Any]) -> None:
         _unpickle_state(self, state)
 
+    # -- exact resume without pickle: the random state as plain, JSON-serialisable data ---------------
+    def get_rng_state(self) -> dict[str, Any]:
+        """The env's random state (generator, task sampler position, fixed layouts) as plain data.
+
+        With :meth:`set_rng_state` at an episode boundary, a restored env continues exactly.
+        """
+        return {
+            "np_random": self.np_random.bit_generator.state,
+            "sampler_next": self.sampler._next,
+            "fixed": {t: s.tolist() for t, s in self._fixed.items()},
+        }
+
+    def set_rng_state(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`get_rng_state` returned."""
+        self.np_random.bit_generator.state = dict(state["np_random"])
+        self.sampler._next = state["sampler_next"]
+        self._fixed = {t: np.asarray(s, dtype=np.float64) for t, s in state["fixed"].items()}
+
     @property
     def task(self) -> str:
         """The task of the current episode."""
@@ -444,6 +462,37 @@ class ToyVectorEnv(VectorEnv):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         _unpickle_state(self, state)
+
+    # --- exact resume without pickle -----------------------------------------------------------------
+
+    def get_rng_state(self) -> list[dict[str, Any]]:
+        """One JSON-serialisable dict per sub-env (generator, sampler position, fixed layout).
+
+        With :meth:`set_rng_state` at an episode boundary (then ``reset()`` without a seed), a restored
+        env continues exactly as the original would have.
+        """
+        return [
+            {
+                "np_random": None if rng is None else rng.bit_generator.state,
+                "sampler_next": sampler._next,
+                "fixed": None if fixed is None else fixed.tolist(),
+            }
+            for rng, sampler, fixed in zip(self._rngs, self._samplers, self._fixed)
+        ]
+
+    def set_rng_state(self, state: Sequence[Mapping[str, Any]]) -> None:
+        """Restore what :meth:`get_rng_state` returned (one entry per sub-env)."""
+        if len(state) != self.num_envs:
+            raise ValueError(f"expected {self.num_envs} sub-env RNG states, got {len(state)}")
+        for i, s in enumerate(state):
+            if s["np_random"] is None:
+                self._rngs[i] = None
+            else:
+                rng, _ = seeding.np_random(0)
+                rng.bit_generator.state = dict(s["np_random"])
+                self._rngs[i] = rng
+            self._samplers[i]._next = s["sampler_next"]
+            self._fixed[i] = None if s["fixed"] is None else np.asarray(s["fixed"], dtype=np.float64)
 
     # --- Gymnasium API -------------------------------------------------------------------------------
 

@@ -231,8 +231,8 @@ def evaluate(
         raise unknown("goals", goals, GOALS)
     if episodes < 1 or steps < 1 or envs_per_task < 1:
         raise ValueError(
-            f"episodes_per_task ({episodes}), max_episode_steps ({steps}) and envs_per_task ({envs_per_task}) "
-            "must all be at least 1"
+            f"episodes_per_task ({episodes}), max_episode_steps ({steps}) and envs_per_task "
+            f"({envs_per_task}) must all be at least 1"
         )
 
     tasks = suite.split(split)
@@ -409,11 +409,15 @@ def _run(
             ep = np.minimum(episode, episodes - 1)
             wanted = schedule[row, ep]
             obs = info = None
+            # A full reset gives every sub-env copy 0's variations (and the seed, in round 0); copy j > 0 is
+            # then reset again alone, since {task: variation} cannot tell copies of one task apart.
             for j in range(copies):
-                options: dict[str, Any] = {"variation": {tasks[k]: int(wanted[k * copies + j]) for k in range(n_tasks)}}
-                if copies > 1:
+                options: dict[str, Any] = {
+                    "variation": {tasks[k]: int(wanted[k * copies + j]) for k in range(n_tasks)}
+                }
+                if j > 0:
                     options["reset_mask"] = copy == j
-                obs, info = envs.reset(seed=seed if r == 0 else None, options=options)
+                obs, info = envs.reset(seed=seed if r == 0 and j == 0 else None, options=options)
                 if "variation" in info:
                     got = np.asarray(info["variation"])
                     mask = copy == j
@@ -458,8 +462,8 @@ def _run(
                 if t < steps - 1 and done.any():
                     i = int(np.flatnonzero(done)[0])
                     raise RuntimeError(
-                        f"task {sub_tasks[i]!r} ended its episode at step {t + 1} of {steps}; evaluation runs "
-                        "every sub-env in lockstep and needs episodes that end by the time limit"
+                        f"task {sub_tasks[i]!r} ended its episode at step {t + 1} of {steps}; evaluation "
+                        "runs every sub-env in lockstep and needs episodes that end by the time limit"
                     )
             rows, eps = row[valid], episode[valid]
             successes[rows, eps] = hit[valid]
@@ -487,8 +491,8 @@ def _check_actions(
         arr = np.asarray(actions, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise PolicyError(
-            f"policy returned {type(actions).__name__} at step {step}, which is not an array of numbers ({err}); "
-            f"return an array of shape {shape} (one row per sub-env, tasks in order {list(tasks[:3])}...)"
+            f"policy returned {type(actions).__name__} at step {step}, which is not an array of numbers "
+            f"({err}); return an array of shape {shape} (one row per sub-env)"
         ) from None
     if arr.shape != shape:
         raise PolicyError(

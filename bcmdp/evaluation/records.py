@@ -104,7 +104,9 @@ def validate_record(record: Any) -> None:
     if not isinstance(record, Mapping):
         raise ValueError(f"a result record is a JSON object, got {type(record).__name__}")
     if record.get("schema") != SCHEMA:
-        raise ValueError(f"not a bcmdp result record (its 'schema' is {record.get('schema')!r}, not {SCHEMA!r})")
+        raise ValueError(
+            f"not a bcmdp result record (its 'schema' is {record.get('schema')!r}, not {SCHEMA!r})"
+        )
     version = record.get("schema_version")
     if version != SCHEMA_VERSION:
         raise ValueError(
@@ -150,10 +152,14 @@ def check_time_series(series: Any, tasks: Sequence[str] | None = None) -> None:
     per_task = series.get("task_success")
     if per_task is not None:
         if tasks is not None and set(per_task) - set(tasks):
-            raise ValueError(f"time_series['task_success'] names tasks not in the record: {set(per_task) - set(tasks)}")
+            raise ValueError(
+                f"time_series['task_success'] names tasks not in the record: {set(per_task) - set(tasks)}"
+            )
         for task, values in per_task.items():
             if len(values) != len(steps):
-                raise ValueError(f"time_series['task_success'][{task!r}] has {len(values)} values for {len(steps)} steps")
+                raise ValueError(
+                    f"time_series['task_success'][{task!r}] has {len(values)} values for {len(steps)} steps"
+                )
 
 
 def _jsonable(value: Any) -> Any:
@@ -172,13 +178,13 @@ def _jsonable(value: Any) -> Any:
         return _jsonable(value.tolist())
     if isinstance(value, os.PathLike):
         return os.fspath(value)
-    if hasattr(value, "value") and isinstance(getattr(value, "value"), str | int):  # enums
+    if hasattr(value, "value") and isinstance(value.value, str | int):  # enums
         return value.value
     return repr(value)
 
 
 def save_result(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
-    """Validate ``record`` and write it to ``path`` atomically (temp file in the same folder + ``os.replace``)."""
+    """Validate ``record`` and write it to ``path`` atomically (temp file, then ``os.replace``)."""
     record = _jsonable(record)
     validate_record(record)
     path = Path(path)
@@ -205,7 +211,9 @@ def load_result(path: str | os.PathLike[str]) -> EvaluationResult:
     except FileNotFoundError:
         raise ResultFileError(f"{path}: no such result file; check the path") from None
     except (OSError, UnicodeDecodeError) as err:
-        raise ResultFileError(f"{path}: cannot read it ({err}); pass a JSON file written by `bcmdp evaluate`") from None
+        raise ResultFileError(
+            f"{path}: cannot read it ({err}); pass a JSON file written by `bcmdp evaluate`"
+        ) from None
     try:
         record = json.loads(text)
     except json.JSONDecodeError as err:
@@ -225,7 +233,7 @@ def with_time_series(
     success: Sequence[float],
     task_success: Mapping[str, Sequence[float]] | None = None,
 ) -> EvaluationResult:
-    """A copy of ``record`` with a learning curve: mean success after ``steps_per_task[i]`` env steps per task.
+    """A copy of ``record`` with a learning curve: mean success after ``steps_per_task[i]`` steps per task.
 
     The curve's last point should be the evaluation ``record`` itself reports (the "final" figure).
     """

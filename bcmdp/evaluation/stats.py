@@ -82,7 +82,7 @@ def stratified_bootstrap_ci(
     confidence: float = 0.95,
     seed: int = 0,
 ) -> tuple[float, float]:
-    """Percentile confidence interval (default 95%) of ``statistic`` (default: IQM) by stratified bootstrap."""
+    """Percentile confidence interval (default 95%) of ``statistic`` (default IQM), stratified bootstrap."""
     values = stratified_bootstrap(scores, statistic, reps, seed)
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(values, [alpha, 1.0 - alpha])
@@ -194,7 +194,8 @@ def score_matrix(records: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, list
         rates = {t["task"]: float(t["success_rate"]) for t in rec["tasks"]}
         if set(rates) != set(tasks):
             raise ValueError(
-                f"records of method {rec.get('method')!r} cover different tasks: {sorted(rates)} vs {sorted(tasks)}"
+                f"records of method {rec.get('method')!r} cover different tasks: {sorted(rates)} vs "
+                f"{sorted(tasks)}"
             )
         rows.append([rates[t] for t in tasks])
     return np.asarray(rows), tasks

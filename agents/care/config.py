@@ -1,0 +1,84 @@
+"""CARE hyperparameters: multi-task SAC's plus the context encoder and the mixture of encoders."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agents.sac.config import SACConfig
+
+LOSS_NAMES = ("actor", "critic")
+
+
+@dataclass(frozen=True)
+class CAREConfig(SACConfig):
+    """CARE (Sodhani, Zhang & Pineau 2021, Algorithm 1 and appendix table 8) on top of multi-task SAC.
+
+    Where the paper and the reference implementation differ, the switch defaults to the paper and the
+    ``care-*-ref`` presets select the reference implementation's choice.
+    """
+
+    name: str = "care"
+    task_input: str = "none"
+    """CARE sees the task only through the language context (no one-hot id)."""
+    n_experts: int = 6
+    """Number k of state encoders (paper: 6 for MT10, 10 for MT50; see :meth:`for_suite`)."""
+    encoder_hidden: int = 50
+    """Hidden units of each state encoder (ref: 50)."""
+    encoder_layers: int = 1
+    """Hidden layers of each state encoder (1 hidden layer = two linear layers) (ref: two layers)."""
+    encoder_dim: int = 50
+    """Output size of each state encoder, z_enc^j (ref: 50; must equal context_dim for dot attention)."""
+    context_hidden: int = 50
+    """Hidden units of the context encoder (paper: two layer feedforward network, hidden 50)."""
+    context_layers: int = 1
+    """Hidden layers of the context encoder (paper: two layers = 1 hidden layer)."""
+    context_dim: int = 50
+    """Output size of the context encoder, z_context (paper: 50)."""
+    mixture_mlp: bool = True
+    """Pass the attention-weighted sum through a two-layer MLP (paper, Algorithm 1 line 6:
+    z_enc = MLP(sum_j alpha_j z_enc^j)); False feeds the weighted sum directly."""
+    attention: str = "dot"
+    """``"dot"``: alpha = softmax_j(z_enc^j . stopgrad(z_context)), state dependent (paper);
+    ``"mlp"``: alpha = softmax(MLP(z_context)), a k-way logit head on the context only (ref)."""
+    top_k: int | None = None
+    """``None``: soft attention over all k encoders (paper's CARE). An int: keep only the top_k largest
+    weights and renormalise them to sum to 1 (the paper's hard-attention ablation)."""
+    detach_attention_input: bool = True
+    """Stop the gradient from the attention into the context encoder (paper: z_context is detached
+    before the attention). z_context is then trained only through its concatenation into z."""
+    context_losses: tuple[str, ...] = ("actor", "critic")
+    """Losses whose gradient trains the context encoder (paper, Algorithm 3: J_Q + J_pi; ref:
+    ("critic",), the actor reads a detached encoder). Applies when encoders are shared."""
+    encoder_losses: tuple[str, ...] = ("actor", "critic")
+    """Losses whose gradient trains the k state encoders, the attention and the mixture MLP (paper,
+    Algorithm 4: J_Q + J_pi; ref: ("critic",)). Applies when encoders are shared."""
+    share_encoders: bool = True
+    """One encoder stack (context encoder + mixture) read by actor and critic (paper and ref). False
+    gives the actor its own stack, trained by the actor loss only, and the critic its own."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.attention not in ("dot", "mlp"):
+            raise ValueError(f"attention must be 'dot' or 'mlp', got {self.attention!r}")
+        if self.attention == "dot" and self.encoder_dim != self.context_dim:
+            raise ValueError(
+                f"dot attention needs encoder_dim == context_dim, got {self.encoder_dim} and {self.context_dim}"
+            )
+        if self.top_k is not None and not 1 <= self.top_k <= self.n_experts:
+            raise ValueError(f"top_k must be None or in [1, n_experts={self.n_experts}], got {self.top_k}")
+        for f in ("context_losses", "encoder_losses"):
+            bad = set(getattr(self, f)) - set(LOSS_NAMES)
+            if bad:
+                raise ValueError(f"{f} may hold only {LOSS_NAMES}, got {sorted(bad)}")
+            if not self.share_encoders and set(getattr(self, f)) != set(LOSS_NAMES):
+                raise ValueError(
+                    f"with share_encoders=False each stack is trained by its own loss; leave {f} at "
+                    f"{LOSS_NAMES} (it only routes gradients into a shared stack)"
+                )
+        if self.task_input != "none":
+            raise ValueError("CARE reads the task from its context; task_input must be 'none'")
+
+    @classmethod
+    def for_suite(cls, n_tasks: int, **changes) -> CAREConfig:
+        """The paper's number of experts for a suite: 6 up to 10 tasks (MT10), 10 beyond (MT50)."""
+        return cls(n_experts=6 if n_tasks <= 10 else 10, **changes)

@@ -1,0 +1,305 @@
+"""Multi-task SAC: twin Q functions with target copies, a tanh-Gaussian actor and one learned
+temperature per task ("disentangled" alpha), trained on stratified per-task batches.
+
+The update reads like SAC's pseudocode (critic step, actor and temperature step, Polyak step). The
+networks see the task through an *encoder* ``f(obs) -> features``: for multi-task SAC it is the state
+concatenated with a one-hot task id and has no parameters; CARE (:mod:`agents.care.agent`) plugs in its
+mixture of encoders instead and reuses this update.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+from agents.common.buffer import Batch
+from agents.common.nets import EnsembleMLP, mlp, orthogonal_init
+from agents.common.seeding import resolve_device
+from agents.common.spaces import ObsSpec, obs_spec
+from agents.sac.config import SACConfig
+from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
+
+LOSSES = ("actor", "critic")
+
+
+class OneHotTaskInput(nn.Module):
+    """Multi-task SAC's input: ``state :: one_hot(task_id)`` (or the state alone). No parameters."""
+
+    def __init__(self, spec: ObsSpec, one_hot: bool) -> None:
+        super().__init__()
+        self.n_tasks = spec.n_tasks if one_hot else 0
+        self.out_dim = spec.state_dim + self.n_tasks
+
+    def forward(self, obs: dict[str, torch.Tensor], context_grad: bool = True, mixture_grad: bool = True):
+        state = obs["observation"]
+        if not self.n_tasks:
+            return state
+        one_hot = nn.functional.one_hot(obs["task_id"], self.n_tasks).to(state.dtype)
+        return torch.cat([state, one_hot], dim=-1)
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy head on an MLP trunk; the log-std is clamped to its bounds, so a fresh
+    policy (outputs near 0) is close to a standard Gaussian before the tanh (paper: "policy
+    initialization: standard Gaussian")."""
+
+    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig) -> None:
+        super().__init__()
+        self.trunk = mlp(in_dim, cfg.hidden_dim, 2 * action_dim, cfg.hidden_layers)
+        self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.trunk(features).float().chunk(2, dim=-1)
+        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
+
+
+class TwinCritic(nn.Module):
+    """Two Q functions as one ensemble: each layer is a single ``baddbmm`` over both critics."""
+
+    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig, n_critics: int = 2) -> None:
+        super().__init__()
+        self.q = EnsembleMLP(n_critics, in_dim + action_dim, cfg.hidden_dim, 1, cfg.hidden_layers)
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
+        x = torch.cat([features, action.to(features.dtype)], dim=-1)
+        return self.q(x).squeeze(-1).float()
+
+
+class SACAgent:
+    """Multi-task SAC.
+
+    Args:
+        config: the hyperparameters.
+        observation_space, action_space: a bcmdp env's spaces (single or batched).
+        device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda:0"``, ...
+        seed: seeds network initialisation and the policy-noise generator (no global RNG is used).
+
+    Public API: :meth:`act`, :meth:`update`, :meth:`state_dict`, :meth:`load_state_dict`,
+    :attr:`config`, :attr:`spec`, :attr:`device`, :attr:`num_updates`, :meth:`temperatures`.
+    """
+
+    def __init__(
+        self,
+        config: SACConfig,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: str | torch.device = "auto",
+        seed: int = 0,
+    ) -> None:
+        self.config = config
+        self.spec = obs_spec(observation_space, action_space)
+        self.device = resolve_device(device)
+        if config.num_threads is not None and self.device.type == "cpu":
+            torch.set_num_threads(config.num_threads)
+        init_gen = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+        spec = self.spec
+
+        self.encoder = self._make_encoder()
+        self.actor_encoder = self.encoder if self.shared_encoder else self._make_encoder()
+        feat = self.encoder.out_dim
+        self.actor = Actor(feat, spec.action_dim, config)
+        self.critic = TwinCritic(feat, spec.action_dim, config)
+        nets: dict[str, nn.Module] = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic}
+        if not self.shared_encoder:
+            nets["actor_encoder"] = self.actor_encoder
+        self.nets = nn.ModuleDict(nets)
+        orthogonal_init(self.nets, generator=init_gen)
+        self.nets.to(self.device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.log_alpha = nn.Parameter(
+            torch.full((spec.n_tasks,), math.log(config.init_temperature), device=self.device)
+        )
+        self.target_entropy = (
+            float(-spec.action_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
+        low = torch.tensor(spec.action_low, device=self.device)
+        high = torch.tensor(spec.action_high, device=self.device)
+        self._action_scale, self._action_bias = (high - low) / 2, (high + low) / 2
+
+        fused = {"foreach": True}
+        enc_params = list(self.encoder.parameters())
+        critic_params = list(self.critic.parameters())
+        actor_params = list(self.actor.parameters())
+        if not self.shared_encoder:
+            critic_params += enc_params
+            actor_params += list(self.actor_encoder.parameters())
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            "critic": torch.optim.Adam(critic_params, lr=config.critic_lr, betas=config.critic_betas, **fused),
+            "actor": torch.optim.Adam(actor_params, lr=config.actor_lr, betas=config.actor_betas, **fused),
+            "alpha": torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, betas=config.alpha_betas),
+        }
+        if self.shared_encoder and enc_params:
+            self.optimizers["encoder"] = torch.optim.Adam(
+                enc_params, lr=self._encoder_lr, betas=config.critic_betas, **fused
+            )
+        self._target_pairs = (
+            list(self.critic_target.parameters()) + list(self.encoder_target.parameters()),
+            list(self.critic.parameters()) + list(self.encoder.parameters()),
+        )
+        self.num_updates = 0
+
+    # -- hooks that CARE overrides ----------------------------------------------------------------
+    shared_encoder = True
+    """Actor and critic read the same encoder (for SAC the parameter-free one-hot input)."""
+
+    @property
+    def _encoder_lr(self) -> float:
+        return self.config.critic_lr
+
+    def _make_encoder(self) -> nn.Module:
+        return OneHotTaskInput(self.spec, one_hot=self.config.task_input == "one_hot")
+
+    def _encoder_grads(self, loss: str) -> tuple[bool, bool]:
+        """Whether ``loss`` ("actor" or "critic") trains (the context part, the rest) of the shared
+        encoder."""
+        return True, True
+
+    # -- acting -----------------------------------------------------------------------------------
+    def _autocast(self):
+        if not self.config.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def obs_to_tensors(self, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """A batched numpy observation dict as tensors on the agent's device (float32 / int64)."""
+        out = {
+            "observation": torch.as_tensor(np.asarray(obs["observation"]), dtype=torch.float32),
+            "task_id": torch.as_tensor(np.asarray(obs["task_id"]), dtype=torch.int64),
+        }
+        if "embedding" in obs:
+            out["embedding"] = torch.as_tensor(np.asarray(obs["embedding"]), dtype=torch.float32)
+        return {k: v.to(self.device) for k, v in out.items()}
+
+    def _policy(self, features: torch.Tensor, deterministic: bool = False):
+        mean, log_std = self.actor(features)
+        if deterministic:
+            return torch.tanh(mean), None
+        noise = torch.randn(mean.shape, generator=self.generator, device=mean.device, dtype=mean.dtype)
+        return squashed_gaussian(mean, log_std, noise)
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
+        """Actions for a batched observation dict: ``(N, |A|)`` float32 in the action space's bounds.
+        ``deterministic`` takes the tanh of the mean (evaluation), otherwise samples (exploration)."""
+        t = self.obs_to_tensors(obs)
+        action, _ = self._policy(self.actor_encoder(t), deterministic)
+        return (action * self._action_scale + self._action_bias).cpu().numpy().astype(np.float32)
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Deterministic actions: the agent is a callable policy (bcmdp's ``Policy`` shape)."""
+        return self.act(obs, deterministic=True)
+
+    def temperatures(self) -> np.ndarray:
+        """Per-task temperature alpha, ``(n_tasks,)``."""
+        return self.log_alpha.detach().exp().cpu().numpy()
+
+    # -- learning ---------------------------------------------------------------------------------
+    def _normalise_action(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - self._action_bias) / self._action_scale
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One SAC step on a sampled batch: critic, then (every ``actor_update_freq``) actor and per-task
+        temperature, then (every ``critic_target_update_freq``) the Polyak step of the targets.
+        Returns scalar metrics."""
+        cfg = self.config
+        obs, next_obs, task = batch.obs, batch.next_obs, batch.obs["task_id"]
+        alpha = self.log_alpha.detach().exp()[task]
+        opt = self.optimizers
+        enc_opt = opt.get("encoder")
+
+        # critic: J_Q against the soft Bellman target of the target critics
+        with self._autocast():
+            with torch.no_grad():
+                next_action, next_log_prob = self._policy(self.actor_encoder(next_obs))
+                next_q = self.critic_target(self.encoder_target(next_obs), next_action)
+                target = soft_q_target(
+                    batch.reward, batch.done, next_q, next_log_prob, alpha, cfg.discount, cfg.reward_scale
+                )
+            ctx_grad, mix_grad = self._encoder_grads("critic")
+            q = self.critic(self.encoder(obs, ctx_grad, mix_grad), self._normalise_action(batch.action))
+            loss_q = critic_loss(q, target)
+        opt["critic"].zero_grad(set_to_none=True)
+        if enc_opt is not None:
+            enc_opt.zero_grad(set_to_none=True)
+        loss_q.backward()
+        opt["critic"].step()
+        if enc_opt is not None and (ctx_grad or mix_grad):
+            enc_opt.step()
+        metrics = {"critic_loss": loss_q.detach(), "q_mean": q.detach().mean(), "target_q": target.mean()}
+
+        # actor and temperature: J_pi with the critics frozen, then J(alpha) per task
+        if self.num_updates % cfg.actor_update_freq == 0:
+            ctx_grad, mix_grad = self._encoder_grads("actor")
+            with self._autocast():
+                features = self.actor_encoder(obs, ctx_grad, mix_grad)
+                action, log_prob = self._policy(features)
+                if self.shared_encoder:
+                    critic_features = features.detach()
+                else:
+                    with torch.no_grad():
+                        critic_features = self.encoder(obs)
+                self.critic.requires_grad_(False)
+                q_pi = self.critic(critic_features, action)
+                self.critic.requires_grad_(True)
+                loss_pi = actor_loss(log_prob, q_pi, alpha)
+            opt["actor"].zero_grad(set_to_none=True)
+            if enc_opt is not None:
+                enc_opt.zero_grad(set_to_none=True)
+            loss_pi.backward()
+            opt["actor"].step()
+            if enc_opt is not None and (ctx_grad or mix_grad):
+                enc_opt.step()
+            loss_alpha = temperature_loss(self.log_alpha[task], log_prob, self.target_entropy)
+            opt["alpha"].zero_grad(set_to_none=True)
+            loss_alpha.backward()
+            opt["alpha"].step()
+            metrics.update(
+                actor_loss=loss_pi.detach(),
+                alpha_loss=loss_alpha.detach(),
+                entropy=-log_prob.detach().mean(),
+                alpha_mean=alpha.mean(),
+            )
+
+        if self.num_updates % cfg.critic_target_update_freq == 0:
+            with torch.no_grad():
+                torch._foreach_lerp_(self._target_pairs[0], self._target_pairs[1], cfg.tau)
+        self.num_updates += 1
+        names = list(metrics)
+        return dict(zip(names, torch.stack([metrics[k].float() for k in names]).tolist()))
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything for an exact resume: networks, targets, temperatures, optimiser states, the
+        policy-noise generator and the update counter. Tensors, numbers and strings only, so
+        ``torch.load(..., weights_only=True)`` reads it."""
+        return {
+            "nets": self.nets.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "encoder_target": self.encoder_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "generator": self.generator.get_state(),
+            "num_updates": self.num_updates,
+            "config": self.config.to_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.nets.load_state_dict(state["nets"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.encoder_target.load_state_dict(state["encoder_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        for k, o in self.optimizers.items():
+            o.load_state_dict(state["optimizers"][k])
+        self.generator.set_state(state["generator"].cpu())
+        self.num_updates = int(state["num_updates"])

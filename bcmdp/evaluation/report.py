@@ -1,0 +1,294 @@
+"""``bcmdp report``: tables and plots from result records (one record per method and seed).
+
+Records are grouped into *comparisons*: the same env id, split and protocol (name, episodes per task,
+episode length, goals). Records that differ in any of those are never put in one table, since their
+numbers are not comparable. Within a comparison, records are grouped by ``method``; each record is one
+seed. The Markdown table has the paper's shape (method, success mean +- standard error, significance
+mark) plus the IQM with its 95% stratified-bootstrap interval and, when time series are present, the
+best mean over training, labelled as such.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bcmdp.evaluation import stats
+from bcmdp.evaluation.records import load_result
+
+BOOTSTRAP_REPS = 2000
+_LINESTYLES = ("-", "--", "-.", ":")
+
+
+@dataclass
+class MethodRow:
+    method: str
+    records: list[Mapping[str, Any]]
+    figures: dict[str, Any] = field(default_factory=dict)
+    scores: np.ndarray | None = None
+    tasks: list[str] = field(default_factory=list)
+    iqm: float = math.nan
+    iqm_ci: tuple[float, float] = (math.nan, math.nan)
+    pvalue: float | None = None
+    significant: bool = False
+
+
+@dataclass
+class Comparison:
+    """Every method's records for one (env id, split, protocol)."""
+
+    env_id: str
+    split: str
+    protocol: dict[str, Any]
+    rows: list[MethodRow]
+    reference: str | None = None
+
+    @property
+    def title(self) -> str:
+        p = self.protocol
+        return (
+            f"{self.env_id}, split {self.split!r}: protocol {p['name']!r} ({p['episodes_per_task']} episodes "
+            f"per task, {p['max_episode_steps']} steps, goals {p['goals']})"
+        )
+
+    @property
+    def slug(self) -> str:
+        name = f"{self.env_id.removeprefix('bcmdp/')}_{self.split}_{self.protocol['name']}"
+        return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
+
+
+def _protocol_key(record: Mapping[str, Any]) -> tuple:
+    p = record["protocol"]
+    return (
+        record["env_id"],
+        record["split"],
+        p["name"],
+        p["episodes_per_task"],
+        p["max_episode_steps"],
+        p["goals"],
+    )
+
+
+def compare(
+    records: Sequence[Mapping[str, Any]], reference: str | None = None, seed: int = 0
+) -> list[Comparison]:
+    """Group records into comparisons and compute every figure of the report."""
+    groups: dict[tuple, dict[str, list[Mapping[str, Any]]]] = {}
+    for rec in records:
+        groups.setdefault(_protocol_key(rec), {}).setdefault(rec["method"], []).append(rec)
+    out = []
+    for key, methods in groups.items():
+        first = next(iter(methods.values()))[0]
+        rows = []
+        for method, recs in methods.items():
+            seeds = [r["seed"] for r in recs]
+            if len(set(seeds)) != len(seeds):
+                dup = sorted({s for s in seeds if seeds.count(s) > 1})
+                raise ValueError(
+                    f"method {method!r} has several records for seed(s) {dup} in {key[0]} {key[1]!r}; pass "
+                    "each seed once (or give the runs different --method names)"
+                )
+            row = MethodRow(method, sorted(recs, key=lambda r: r["seed"]))
+            row.figures = stats.final_and_best(row.records)
+            row.scores, row.tasks = stats.score_matrix(row.records)
+            row.iqm = stats.iqm(row.scores)
+            row.iqm_ci = stats.stratified_bootstrap_ci(row.scores, reps=BOOTSTRAP_REPS, seed=seed)
+            rows.append(row)
+        rows.sort(key=lambda r: -r.figures["final"]["mean"])
+        ref = reference if reference in methods else rows[0].method
+        ref_row = next(r for r in rows if r.method == ref)
+        for row in rows:
+            if row is ref_row:
+                continue
+            a, b = ref_row.figures["final"]["values"], row.figures["final"]["values"]
+            if len(a) >= 2 and len(b) >= 2:
+                test = stats.welch_ttest(a, b)
+                row.pvalue, row.significant = test.pvalue, test.significant()
+        out.append(Comparison(key[0], key[1], dict(first["protocol"]), rows, ref))
+    return out
+
+
+def _pm(mean: float, se: float) -> str:
+    return f"{mean:.3f} ± {se:.3f}" if math.isfinite(se) else f"{mean:.3f} ± n/a"
+
+
+def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str]] | None = None) -> str:
+    """The report as Markdown: one section and table per comparison."""
+    lines = ["# Evaluation report", ""]
+    lines.append(
+        "Success is the fraction of episodes solved at any step, averaged over the split's tasks; each "
+        "record is one seed. **final**: mean ± standard error over seeds of each seed's last evaluation. "
+        "**best mean over training**: the highest mean over seeds across evaluation points (the CARE paper's "
+        "figure; optimistic, shown only where time series exist). **IQM**: interquartile mean of all "
+        f"(seed, task) success rates with a 95% stratified bootstrap interval ({BOOTSTRAP_REPS} resamples, "
+        "Agarwal et al. 2021). `*`: Welch's two-sided t-test against the reference method (marked ref) on "
+        "the final per-seed success gives p < 0.05."
+    )
+    for comp in comparisons:
+        lines += ["", f"## {comp.title}", ""]
+        has_best = any(r.figures["best"] is not None for r in comp.rows)
+        header = ["method", "seeds", "success (final, mean ± stderr)", "sig.", "p vs ref"]
+        if has_best:
+            header.append("best mean over training (steps/task)")
+        header.append("IQM [95% CI]")
+        lines.append("| " + " | ".join(header) + " |")
+        lines.append("|" + "|".join(["---"] * len(header)) + "|")
+        for row in comp.rows:
+            final = row.figures["final"]
+            if row.method == comp.reference:
+                mark, pval = "ref", ""
+            else:
+                mark = "*" if row.significant else ""
+                pval = f"{row.pvalue:.3g}" if row.pvalue is not None else "n/a (< 2 seeds)"
+            cells = [row.method, str(final["n_seeds"]), _pm(final["mean"], final["stderr"]), mark, pval]
+            if has_best:
+                best = row.figures["best"]
+                cells.append(
+                    f"{_pm(best['mean'], best['stderr'])} ({best['steps_per_task']})" if best else "n/a"
+                )
+            cells.append(f"{row.iqm:.3f} [{row.iqm_ci[0]:.3f}, {row.iqm_ci[1]:.3f}]")
+            lines.append("| " + " | ".join(cells) + " |")
+        p = comp.protocol
+        overrides = p.get("overrides") or {}
+        lines += [
+            "",
+            f"Protocol `{p['name']}`"
+            + (f" with overrides {overrides}" if overrides else "")
+            + f": {p['episodes_per_task']} episodes per task of {p['max_episode_steps']} steps, goals "
+            f"{p['goals']}, success at any step.",
+        ]
+        first = comp.rows[0].records[0]
+        vers = ", ".join(f"{k} {v}" for k, v in first["versions"].items() if v)
+        lines.append(f"Versions (first record): {vers}; embedding {first['embedding_model'].get('model')}.")
+        for name in (plots or {}).get(comp.slug, ()):
+            lines += ["", f"![{name}]({name})"]
+    return "\n".join(lines) + "\n"
+
+
+# -- plots ---------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    if os.environ.get("MPLBACKEND") is None:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_task_success(comp: Comparison, path: Path) -> Path:
+    """Grouped bars: per-task success (mean over seeds, standard-error whiskers), one colour per method."""
+    plt = _pyplot()
+    tasks = comp.rows[0].tasks
+    n_methods = len(comp.rows)
+    width = 0.8 / n_methods
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(tasks) * max(1, n_methods) ** 0.5 + 2), 4.2))
+    x = np.arange(len(tasks))
+    for k, row in enumerate(comp.rows):
+        cols = [row.tasks.index(t) for t in tasks]
+        scores = row.scores[:, cols]
+        mean = scores.mean(axis=0)
+        se = scores.std(axis=0, ddof=1) / np.sqrt(len(scores)) if len(scores) > 1 else None
+        ax.bar(x + (k - (n_methods - 1) / 2) * width, mean, width, yerr=se, capsize=2, label=row.method)
+    ax.set_xticks(x, tasks, rotation=45, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("task")
+    ax.set_ylabel("success rate (mean over seeds ± stderr)")
+    ax.set_title(f"Per-task success: {comp.env_id} ({comp.split}, {comp.protocol['name']})")
+    ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
+    """Mean success over seeds against env steps per task, with a standard-error band; None without data."""
+    curves = [(row, stats.learning_curves(row.records)) for row in comp.rows]
+    curves = [(row, c) for row, c in curves if c is not None]
+    if not curves:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for k, (row, (steps, success)) in enumerate(curves):
+        mean = success.mean(axis=0)
+        style = _LINESTYLES[k % len(_LINESTYLES)]
+        label = f"{row.method} ({len(success)} seeds)"
+        line = ax.plot(steps, mean, style, marker="o", markersize=3, linewidth=1.8, label=label)[0]
+        if len(success) > 1:
+            se = success.std(axis=0, ddof=1) / np.sqrt(len(success))
+            ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.2)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("environment steps per task")
+    ax.set_ylabel("mean success rate (± stderr over seeds)")
+    ax.set_title(f"Learning curves: {comp.env_id} ({comp.split})")
+    ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_performance_profile(comp: Comparison, path: Path, seed: int = 0) -> Path:
+    """Fraction of (seed, task) success rates above each threshold, with 95% stratified-bootstrap bands."""
+    plt = _pyplot()
+    taus = np.linspace(0.0, 1.0, 101)
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for k, row in enumerate(comp.rows):
+        profile = stats.performance_profile(row.scores, taus)
+        style = _LINESTYLES[k % len(_LINESTYLES)]
+        width = 2.6 - 0.5 * (k % 3)  # overlapping curves stay visible
+        line = ax.plot(taus, profile, style, label=row.method, drawstyle="steps-post", linewidth=width)[0]
+        low, high = stats.performance_profile_ci(row.scores, taus, seed=seed)
+        ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2, step="post")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("success-rate threshold τ")
+    ax.set_ylabel("fraction of (seed, task) runs with success > τ")
+    ax.set_title(f"Performance profile: {comp.env_id} ({comp.split})")
+    ax.legend(title="method (95% CI band)", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    paths: Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    reference: str | None = None,
+    plots: bool = True,
+    seed: int = 0,
+) -> Path:
+    """Read result files, write ``report.md`` (and PNG plots) into ``out_dir``; returns the Markdown path."""
+    if not paths:
+        raise ValueError("no result files given; pass one or more files written by `bcmdp evaluate`")
+    records = [load_result(p) for p in paths]
+    comparisons = compare(records, reference=reference, seed=seed)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    made: dict[str, list[str]] = {}
+    if plots:
+        for comp in comparisons:
+            names = made.setdefault(comp.slug, [])
+            names.append(plot_task_success(comp, out / f"{comp.slug}_tasks.png").name)
+            curve = plot_learning_curves(comp, out / f"{comp.slug}_curves.png")
+            if curve is not None:
+                names.append(curve.name)
+            names.append(plot_performance_profile(comp, out / f"{comp.slug}_profile.png", seed=seed).name)
+    md = out / "report.md"
+    tmp = md.with_name(f".{md.name}.tmp")
+    tmp.write_text(markdown(comparisons, made))
+    os.replace(tmp, md)
+    return md
