@@ -9,6 +9,7 @@ from typing import Any
 import torch
 from gymnasium import spaces
 
+from agents.baselines import TaskEncoderSACAgent, TaskEncoderSACConfig
 from agents.care import CAREAgent, CAREConfig
 from agents.sac import SACAgent, SACConfig
 
@@ -28,13 +29,16 @@ PRESETS: dict[str, SACConfig] = {
     "care-mt50-ref": CAREConfig.for_suite(
         50, attention="mlp", context_losses=("critic",), encoder_losses=("critic",)
     ),
+    # baselines (appendix table 3)
+    "sac-te-mt10": TaskEncoderSACConfig(),
+    "sac-te-mt50": TaskEncoderSACConfig(),
     # fast settings for the toy suite (tests, smoke runs)
     "sac-toy": SACConfig(**_TOY),
     "care-toy": CAREConfig(n_experts=4, **_TOY),
 }
 """Preset name -> frozen config. Derive variants with ``PRESETS[name].replace(field=value)``."""
 
-AGENTS: dict[str, type[SACAgent]] = {"sac": SACAgent, "care": CAREAgent}
+AGENTS: dict[str, type[SACAgent]] = {"sac": SACAgent, "care": CAREAgent, "sac-te": TaskEncoderSACAgent}
 """``config.name`` -> agent class."""
 
 

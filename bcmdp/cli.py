@@ -144,7 +144,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             progress=not args.no_progress,
         )
     except KeyboardInterrupt:
-        print(f"bcmdp evaluate: interrupted; nothing was written to {args.out}", file=sys.stderr)
+        print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
         raise SystemExit(130) from None
     path = save_result(result, args.out)
     p = result["protocol"]

@@ -63,6 +63,7 @@ def test_gymnasium_check_env(env_id: str) -> None:
 @pytest.mark.parametrize("env_id", TOY_IDS)
 def test_sb3_check_env(env_id: str) -> None:
     import stable_baselines3.common.env_checker as sb3_checker
+
     env = gym.make(env_id)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -386,3 +387,62 @@ def test_descriptions_override_reaches_info_and_text() -> None:
     assert obs["text"] == info["description"] == "Go to the red dot."
     obs, info = env.reset(options={"task": "reach-blue"})
     assert info["description"] == bcmdp.get_task("reach-blue").description
+
+
+def test_variation_option_gives_fifty_deterministic_layouts() -> None:
+    from bcmdp.envs.toy import N_VARIATIONS, variation_layout
+
+    env = ToyBCMDP("Toy", task="halfway-green")
+    layouts = []
+    for v in range(N_VARIATIONS):
+        obs, info = env.reset(seed=v % 3, options={"variation": v})
+        assert info["variation"] == v
+        np.testing.assert_array_equal(obs["observation"], variation_layout("halfway-green", v))
+        layouts.append(obs["observation"].tobytes())
+    assert len(set(layouts)) == N_VARIATIONS
+    # independent of the seed, the env's history, the goals mode and the suite
+    fixed = ToyBCMDP("Toy-ZS", task="halfway-green", goals="fixed")
+    fixed.reset(seed=123)
+    np.testing.assert_array_equal(
+        fixed.reset(options={"variation": 7})[0]["observation"], variation_layout("halfway-green", 7)
+    )
+    # no variation: a fresh layout, reported as -1; other tasks' variations differ
+    assert env.reset(seed=0)[1]["variation"] == -1
+    assert not np.array_equal(variation_layout("reach-red", 0), variation_layout("reach-green", 0))
+    # the target is at least MIN_START_DISTANCE away at the start of every variation
+    for v in range(N_VARIATIONS):
+        state = variation_layout("mirror-blue", v)
+        assert np.linalg.norm(state[0:2] - expected_target(state, "mirror-blue")) >= 0.3
+    for bad in (50, -1, 2.5, True):
+        with pytest.raises(ValueError, match="variation"):
+            env.reset(options={"variation": bad})
+
+
+def test_vector_variation_per_task_mapping_and_int() -> None:
+    from bcmdp.envs.toy import variation_layout
+
+    vec = make_vector_env("Toy", autoreset_mode=AutoresetMode.DISABLED)
+    wanted = {task: i * 4 for i, task in enumerate(ALL_TASKS)}
+    obs, info = vec.reset(seed=0, options={"variation": wanted})
+    assert info["variation"].tolist() == [wanted[t] for t in vec.tasks]
+    for i, task in enumerate(vec.tasks):
+        np.testing.assert_array_equal(obs["observation"][i], variation_layout(task, wanted[task]))
+    obs, info = vec.reset(options={"variation": 9})
+    assert (info["variation"] == 9).all()
+    _, _, _, _, step_info = vec.step(np.zeros((12, 2)))
+    assert (step_info["variation"] == 9).all()
+    # a partial mapping: listed tasks get theirs, the others a fresh draw; masked resets keep the rest
+    obs, info = vec.reset(options={"variation": {"mirror-red": 3}})
+    assert info["variation"].tolist() == [3 if t == "mirror-red" else -1 for t in vec.tasks]
+    mask = np.array([t.startswith("reach") for t in vec.tasks])
+    before = obs["observation"].copy()
+    obs, info = vec.reset(options={"reset_mask": mask, "variation": 5})
+    np.testing.assert_array_equal(obs["observation"][~mask], before[~mask])
+    assert (np.asarray(info["variation"])[mask] == 5).all()
+    # the single env with the same variation starts from the same state
+    single = gym.make("bcmdp/Toy-v0", task=vec.tasks[2])
+    np.testing.assert_array_equal(
+        single.reset(options={"variation": 5})[0]["observation"], obs["observation"][2]
+    )
+    with pytest.raises(ValueError, match="variation"):
+        vec.reset(options={"variation": {"reach-red": 77}})

@@ -46,10 +46,23 @@ class CAREAgent(SACAgent):
     def _make_encoder(self) -> CAREEncoder:
         return CAREEncoder(self.spec, self.config)
 
-    def _encoder_grads(self, loss: str) -> tuple[bool, bool]:
-        if not self.shared_encoder:  # each stack is trained by its own loss
-            return True, True
-        return loss in self.config.context_losses, loss in self.config.encoder_losses
+    def _route(self, grad: torch.Tensor | None, loss: str) -> torch.Tensor | None:
+        """Keep the ``z_enc`` columns of ``d loss / d z`` if ``loss`` is in ``encoder_losses`` and the
+        ``z_context`` columns if it is in ``context_losses`` (``z = z_enc :: z_context``)."""
+        if grad is None:
+            return None
+        cfg = self.config
+        keep_enc, keep_ctx = loss in cfg.encoder_losses, loss in cfg.context_losses
+        if keep_enc and keep_ctx:
+            return grad
+        if not (keep_enc or keep_ctx):
+            return None
+        mask = torch.zeros(grad.shape[-1], dtype=grad.dtype, device=grad.device)
+        if keep_enc:
+            mask[: cfg.encoder_dim] = 1
+        else:
+            mask[cfg.encoder_dim :] = 1
+        return grad * mask
 
     # -- interpretability -------------------------------------------------------------------------
     def _table(self, task_embeddings: np.ndarray) -> torch.Tensor:

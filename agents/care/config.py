@@ -62,7 +62,7 @@ class CAREConfig(SACConfig):
             raise ValueError(f"attention must be 'dot' or 'mlp', got {self.attention!r}")
         if self.attention == "dot" and self.encoder_dim != self.context_dim:
             raise ValueError(
-                f"dot attention needs encoder_dim == context_dim, got {self.encoder_dim} and {self.context_dim}"
+                f"dot attention needs encoder_dim == context_dim, got {self.encoder_dim}, {self.context_dim}"
             )
         if self.top_k is not None and not 1 <= self.top_k <= self.n_experts:
             raise ValueError(f"top_k must be None or in [1, n_experts={self.n_experts}], got {self.top_k}")

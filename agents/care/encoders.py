@@ -49,7 +49,9 @@ class CAREEncoder(nn.Module):
         self.attention_mlp = (
             mlp(cfg.context_dim, cfg.context_hidden, cfg.n_experts, 1) if cfg.attention == "mlp" else None
         )
-        self.mixture = mlp(cfg.encoder_dim, cfg.encoder_dim, cfg.encoder_dim, 1) if cfg.mixture_mlp else nn.Identity()
+        self.mixture = (
+            mlp(cfg.encoder_dim, cfg.encoder_dim, cfg.encoder_dim, 1) if cfg.mixture_mlp else nn.Identity()
+        )
         self.out_dim = cfg.encoder_dim + cfg.context_dim
 
     def context_parameters(self) -> list[nn.Parameter]:
@@ -58,7 +60,8 @@ class CAREEncoder(nn.Module):
     def attention(self, z_experts: torch.Tensor, z_context: torch.Tensor) -> torch.Tensor:
         """``(k, B, E), (B, C) -> (B, k)`` attention weights (rows sum to 1)."""
         if self.attention_mlp is None:
-            logits = torch.einsum("kbe,be->bk", z_experts, z_context.to(z_experts.dtype))
+            # elementwise product and sum: an einsum here becomes B tiny matmuls
+            logits = (z_experts * z_context.to(z_experts.dtype).unsqueeze(0)).sum(-1).transpose(0, 1)
         else:
             logits = self.attention_mlp(z_context)
         return attention_weights(logits, self.cfg.top_k)
@@ -73,7 +76,8 @@ class CAREEncoder(nn.Module):
         attention_input = z_context.detach() if self.cfg.detach_attention_input else z_context
         z_experts = self.experts(obs["observation"])
         weights = self.attention(z_experts, attention_input)
-        z_enc = self.mixture(torch.einsum("bk,kbe->be", weights.to(z_experts.dtype), z_experts))
+        mixed = (weights.to(z_experts.dtype).transpose(0, 1).unsqueeze(-1) * z_experts).sum(0)
+        z_enc = self.mixture(mixed)
         if not mixture_grad:
             z_enc = z_enc.detach()
         z = torch.cat([z_enc, z_context.to(z_enc.dtype)], dim=-1)

@@ -92,7 +92,9 @@ class ReplayBuffer:
         """Use ``table[task_id]`` as every transition's embedding (shape ``(n_tasks, D)``)."""
         table = np.asarray(table, np.float32)
         if table.shape != self.embedding_table.shape:
-            raise ValueError(f"embedding table must have shape {self.embedding_table.shape}, got {table.shape}")
+            raise ValueError(
+                f"embedding table must have shape {self.embedding_table.shape}, got {table.shape}"
+            )
         self.embedding_table[...] = table
         self.embedding_known[:] = True
         self._table_t = None

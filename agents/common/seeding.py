@@ -15,7 +15,9 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return torch.device(device)
 
 
-def seed_generators(seed: int, device: torch.device | str = "cpu") -> tuple[np.random.Generator, torch.Generator]:
+def seed_generators(
+    seed: int, device: torch.device | str = "cpu"
+) -> tuple[np.random.Generator, torch.Generator]:
     """A numpy Generator (buffer sampling, random exploration) and a torch Generator (network init
     and policy noise) derived from one seed through ``np.random.SeedSequence``, so the two streams are
     independent. Nothing global is touched."""

@@ -134,7 +134,9 @@ class SACAgent:
             critic_params += enc_params
             actor_params += list(self.actor_encoder.parameters())
         self.optimizers: dict[str, torch.optim.Optimizer] = {
-            "critic": torch.optim.Adam(critic_params, lr=config.critic_lr, betas=config.critic_betas, **fused),
+            "critic": torch.optim.Adam(
+                critic_params, lr=config.critic_lr, betas=config.critic_betas, **fused
+            ),
             "actor": torch.optim.Adam(actor_params, lr=config.actor_lr, betas=config.actor_betas, **fused),
             "alpha": torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, betas=config.alpha_betas),
         }
@@ -159,10 +161,9 @@ class SACAgent:
     def _make_encoder(self) -> nn.Module:
         return OneHotTaskInput(self.spec, one_hot=self.config.task_input == "one_hot")
 
-    def _encoder_grads(self, loss: str) -> tuple[bool, bool]:
-        """Whether ``loss`` ("actor" or "critic") trains (the context part, the rest) of the shared
-        encoder."""
-        return True, True
+    def _route(self, grad: torch.Tensor | None, loss: str) -> torch.Tensor | None:
+        """The part of ``d loss / d z`` that may train the shared encoder (``None``: none of it)."""
+        return grad
 
     # -- acting -----------------------------------------------------------------------------------
     def _autocast(self):
@@ -210,12 +211,18 @@ class SACAgent:
     def update(self, batch: Batch) -> dict[str, float]:
         """One SAC step on a sampled batch: critic, then (every ``actor_update_freq``) actor and per-task
         temperature, then (every ``critic_target_update_freq``) the Polyak step of the targets.
-        Returns scalar metrics."""
+        Returns scalar metrics.
+
+        A shared encoder with parameters (CARE's default) is run once on ``obs``; each loss's gradient
+        with respect to its output ``z`` is routed (:meth:`_route`) and the sum is back-propagated
+        through the encoder once, so the encoder takes one Adam step on ``J_Q + J_pi`` (the paper's
+        ``J_C``) per update."""
         cfg = self.config
         obs, next_obs, task = batch.obs, batch.next_obs, batch.obs["task_id"]
         alpha = self.log_alpha.detach().exp()[task]
         opt = self.optimizers
         enc_opt = opt.get("encoder")
+        joint = enc_opt is not None
 
         # critic: J_Q against the soft Bellman target of the target critics
         with self._autocast():
@@ -225,40 +232,37 @@ class SACAgent:
                 target = soft_q_target(
                     batch.reward, batch.done, next_q, next_log_prob, alpha, cfg.discount, cfg.reward_scale
                 )
-            ctx_grad, mix_grad = self._encoder_grads("critic")
-            q = self.critic(self.encoder(obs, ctx_grad, mix_grad), self._normalise_action(batch.action))
+            z = self.encoder(obs)
+            z_critic = z.detach().requires_grad_() if joint else z
+            q = self.critic(z_critic, self._normalise_action(batch.action))
             loss_q = critic_loss(q, target)
         opt["critic"].zero_grad(set_to_none=True)
-        if enc_opt is not None:
-            enc_opt.zero_grad(set_to_none=True)
         loss_q.backward()
         opt["critic"].step()
-        if enc_opt is not None and (ctx_grad or mix_grad):
-            enc_opt.step()
+        grad_z = self._route(z_critic.grad, "critic") if joint else None
         metrics = {"critic_loss": loss_q.detach(), "q_mean": q.detach().mean(), "target_q": target.mean()}
 
         # actor and temperature: J_pi with the critics frozen, then J(alpha) per task
         if self.num_updates % cfg.actor_update_freq == 0:
-            ctx_grad, mix_grad = self._encoder_grads("actor")
             with self._autocast():
-                features = self.actor_encoder(obs, ctx_grad, mix_grad)
-                action, log_prob = self._policy(features)
-                if self.shared_encoder:
-                    critic_features = features.detach()
+                if joint:
+                    z_actor = z.detach().requires_grad_()
+                elif self.shared_encoder:
+                    z_actor = z.detach()
                 else:
-                    with torch.no_grad():
-                        critic_features = self.encoder(obs)
+                    z_actor = self.actor_encoder(obs)
+                action, log_prob = self._policy(z_actor)
                 self.critic.requires_grad_(False)
-                q_pi = self.critic(critic_features, action)
+                q_pi = self.critic(z.detach(), action)
                 self.critic.requires_grad_(True)
                 loss_pi = actor_loss(log_prob, q_pi, alpha)
             opt["actor"].zero_grad(set_to_none=True)
-            if enc_opt is not None:
-                enc_opt.zero_grad(set_to_none=True)
             loss_pi.backward()
             opt["actor"].step()
-            if enc_opt is not None and (ctx_grad or mix_grad):
-                enc_opt.step()
+            if joint:
+                g = self._route(z_actor.grad, "actor")
+                if g is not None:
+                    grad_z = g if grad_z is None else grad_z + g
             loss_alpha = temperature_loss(self.log_alpha[task], log_prob, self.target_entropy)
             opt["alpha"].zero_grad(set_to_none=True)
             loss_alpha.backward()
@@ -269,6 +273,12 @@ class SACAgent:
                 entropy=-log_prob.detach().mean(),
                 alpha_mean=alpha.mean(),
             )
+
+        # the shared encoder: one backward of the routed gradients, one step
+        if joint and grad_z is not None:
+            enc_opt.zero_grad(set_to_none=True)
+            z.backward(grad_z.to(z.dtype))
+            enc_opt.step()
 
         if self.num_updates % cfg.critic_target_update_freq == 0:
             with torch.no_grad():

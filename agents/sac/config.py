@@ -37,7 +37,7 @@ class SACConfig:
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the critic target (paper: 1.0)."""
     tau: float = 0.005
-    """Polyak rate of the target critics (and of the target encoder, for agents that have one) (ref: 0.005)."""
+    """Polyak rate of the target critics (and of a target encoder, where there is one) (ref: 0.005)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the policy (paper: 3e-4)."""
     actor_betas: tuple[float, float] = (0.9, 0.999)
@@ -111,6 +111,10 @@ class SACConfig:
             tree = ast.parse(inspect.getsource(klass))
             body = tree.body[0].body  # type: ignore[attr-defined]
             for a, b in zip(body, body[1:]):
-                if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                if (
+                    isinstance(a, ast.AnnAssign)
+                    and isinstance(b, ast.Expr)
+                    and isinstance(b.value, ast.Constant)
+                ):
                     docs[a.target.id] = " ".join(str(b.value.value).split())  # type: ignore[union-attr]
         return docs

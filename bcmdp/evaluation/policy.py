@@ -187,9 +187,7 @@ class SB3Policy:
 
 def as_policy(obj: Any, name: str | None = None) -> Any:
     """``obj`` as something with ``__call__`` and ``reset``: SB3 models and plain functions are wrapped."""
-    if hasattr(obj, "predict") and hasattr(obj, "policy") and not callable(obj):
-        return SB3Policy(obj)
-    if hasattr(obj, "predict") and type(obj).__module__.split(".")[0] in ("stable_baselines3", "sb3_contrib"):
+    if hasattr(obj, "predict") and not callable(obj):  # a Stable-Baselines3 model (or one like it)
         return SB3Policy(obj)
     if not callable(obj):
         raise PolicyLoadError(
@@ -239,9 +237,18 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
     path = Path(spec)
     if path.suffix == ".zip" or (path.is_file() and zipfile.is_zipfile(path)):
         return SB3Policy(load_sb3_model(path))
-    agents_loader = _agents_loader()
-    if path.exists() and agents_loader is not None:
-        return as_policy(agents_loader(str(path)), spec)
+    agents_loader = _agents_loader() if path.exists() else None
+    if agents_loader is not None:
+        try:
+            loaded = agents_loader(str(path))
+        except Exception as err:  # any failure of the agents loader is a load failure of this name
+            first = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise PolicyLoadError(
+                f"{spec} is not a Stable-Baselines3 .zip and agents.policy.load_policy could not load it "
+                f"({first}); pass a saved model, 'module:attribute', or register a loader with "
+                "bcmdp.evaluation.register_policy_loader(predicate, loader)"
+            ) from err
+        return as_policy(loaded, spec)
     if ":" in spec and not path.exists():
         return _instantiate(_import_attribute(spec), context, spec)
     if path.exists():

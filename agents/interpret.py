@@ -1,0 +1,171 @@
+"""Interpretability figures of a trained CARE agent (the CARE paper's Figure 5 and its attention maps).
+
+- ``attention.png``: each task's attention weights over the k encoders (rows sum to 1). With the
+  paper's dot-product attention the weights depend on the state too, so each row is the mean over
+  states from that task's replay ring (tasks with no data, e.g. held-out ones, use states pooled over
+  all tasks).
+- ``similarity.png``: cosine similarity between tasks of (left) the pretrained language embeddings,
+  the context encoder's input, and (right) the learned context representations ``z_context``.
+- ``interpret.json``: the matrices behind both figures.
+
+At the end of ``agents.train`` these land in the run folder; from a checkpoint::
+
+    python -m agents.interpret RUN_DIR [--out FOLDER]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MAX_STATES = 256
+"""States per task averaged over for the attention map."""
+
+
+def cosine_similarity(x: np.ndarray) -> np.ndarray:
+    """Pairwise cosine similarity of the rows of ``x``."""
+    x = np.asarray(x, dtype=np.float64)
+    norm = np.linalg.norm(x, axis=1, keepdims=True)
+    unit = x / np.maximum(norm, 1e-12)
+    return unit @ unit.T
+
+
+def buffer_states(state: Any, size: Any, max_states: int = MAX_STATES) -> dict[int, np.ndarray]:
+    """``{task_id: (M, S) states}`` from a replay buffer's ``(n_tasks, capacity, S)`` rings (evenly spaced
+    over each filled ring, so no random generator is touched)."""
+    state, size = np.asarray(state), np.asarray(size)
+    out = {}
+    for task_id, n in enumerate(size):
+        n = int(n)
+        if n:
+            idx = np.linspace(0, n - 1, min(n, max_states)).astype(np.int64)
+            out[task_id] = state[task_id, idx].astype(np.float32)
+    return out
+
+
+def suite_embeddings(suite: Any, embedding_model: str | None = None) -> np.ndarray:
+    """The language embedding of every task of ``suite`` (held-out ones included), ``(n_tasks, D)``."""
+    from bcmdp.embeddings import embed_tasks
+
+    return np.asarray(embed_tasks(list(suite.tasks), model=embedding_model), dtype=np.float32)
+
+
+def interpret(agent: Any, suite: Any, states: dict[int, np.ndarray] | None = None, embedding_model=None) -> dict:
+    """The matrices of the figures: ``tasks``, ``pretrained_similarity`` and, for CARE,
+    ``context_similarity`` and ``attention`` (``n_tasks x k``)."""
+    table = suite_embeddings(suite, embedding_model)
+    out: dict[str, Any] = {
+        "tasks": list(suite.tasks),
+        "pretrained_similarity": cosine_similarity(table).tolist(),
+    }
+    if hasattr(agent, "context_representations"):
+        z = agent.context_representations(table)
+        out["context_similarity"] = cosine_similarity(z).tolist()
+    if hasattr(agent, "attention_weights"):
+        states = states or {}
+        pooled = np.concatenate(list(states.values())) if states else None
+        if pooled is not None and len(pooled) > MAX_STATES:
+            pooled = pooled[np.linspace(0, len(pooled) - 1, MAX_STATES).astype(np.int64)]
+        rows = []
+        for task_id in range(len(suite.tasks)):
+            s = states.get(task_id, pooled)
+            s = None if s is None else s[None]
+            rows.append(agent.attention_weights(table[task_id : task_id + 1], s)[0])
+        out["attention"] = np.stack(rows).tolist()
+        out["attention_states"] = "replay states of each task (pooled for tasks without data)" if states else "zero state"
+    return out
+
+
+def _heatmap(ax: Any, matrix: np.ndarray, rows: Sequence[str], cols: Sequence[str], title: str, **kw: Any) -> Any:
+    im = ax.imshow(matrix, aspect="auto", **kw)
+    ax.set_xticks(range(len(cols)), cols, rotation=60, ha="right", fontsize=7)
+    ax.set_yticks(range(len(rows)), rows, fontsize=7)
+    ax.set_title(title, fontsize=9)
+    if len(rows) * len(cols) <= 150:
+        for i in range(matrix.shape[0]):
+            for j in range(matrix.shape[1]):
+                ax.text(j, i, f"{matrix[i, j]:.2f}", ha="center", va="center", fontsize=5, color="w")
+    return im
+
+
+def write_figures(
+    agent: Any,
+    suite: Any,
+    out_dir: str | Path,
+    states: dict[int, np.ndarray] | None = None,
+    embedding_model: str | None = None,
+) -> list[Path]:
+    """Write ``attention.png`` (CARE only), ``similarity.png`` and ``interpret.json`` to ``out_dir``."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = interpret(agent, suite, states, embedding_model)
+    tasks = data["tasks"]
+    written = []
+    (out_dir / "interpret.json").write_text(json.dumps(data, indent=1))
+    written.append(out_dir / "interpret.json")
+
+    panels = [("pretrained task embeddings", data["pretrained_similarity"])]
+    if "context_similarity" in data:
+        panels.append(("learned context representations z_context", data["context_similarity"]))
+    size = max(4.0, 0.35 * len(tasks) + 2)
+    fig, axes = plt.subplots(1, len(panels), figsize=(size * len(panels), size), squeeze=False)
+    for ax, (title, m) in zip(axes[0], panels):
+        im = _heatmap(ax, np.asarray(m), tasks, tasks, f"cosine similarity: {title}", vmin=-1, vmax=1, cmap="RdBu_r")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+    fig.savefig(out_dir / "similarity.png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    written.append(out_dir / "similarity.png")
+
+    if "attention" in data:
+        att = np.asarray(data["attention"])
+        fig, ax = plt.subplots(figsize=(0.5 * att.shape[1] + 3, 0.3 * len(tasks) + 1.5))
+        im = _heatmap(
+            ax, att, tasks, [f"enc {j}" for j in range(att.shape[1])], "attention over the k encoders", vmin=0, vmax=1
+        )
+        fig.colorbar(im, ax=ax)
+        fig.savefig(out_dir / "attention.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        written.append(out_dir / "attention.png")
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m agents.interpret", description="Attention and similarity figures from a checkpoint."
+    )
+    parser.add_argument("run", help="a run folder or a checkpoint file written by agents.train")
+    parser.add_argument("--out", help="where to write the figures (default: the run folder)")
+    args = parser.parse_args(argv)
+
+    import bcmdp
+    from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
+    from agents.policy import load_agent
+
+    try:
+        agent, state = load_agent(args.run)
+    except (CheckpointError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    train = json.loads(state["config"]["train"])
+    suite_name = bcmdp.registration.all_ids()[train["env_id"]]
+    suite = bcmdp.get_suite(suite_name, task=train["task"]) if suite_name == "MT1" else bcmdp.get_suite(suite_name)
+    buf = to_numpy(state["buffer"])
+    out = Path(args.out) if args.out else checkpoint_path(args.run).parent
+    for path in write_figures(agent, suite, out, states=buffer_states(buf["state"], buf["size"])):
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""`bcmdp evaluate` and `bcmdp report`: the round trip, the progress bar, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from bcmdp.cli import main
+from bcmdp.evaluation import load_result
+
+ENV = ["--env", "bcmdp/Toy-ZS-v0", "--split", "test"]
+
+
+def run(*argv: str) -> int:
+    return main(list(argv))
+
+
+def test_evaluate_then_report_round_trip(tmp_path, capsys) -> None:
+    files = []
+    for seed in range(3):
+        for policy in ("random", "oracle"):
+            out = tmp_path / f"{policy}_{seed}.json"
+            assert run("evaluate", "--policy", policy, *ENV, "--seed", str(seed), "--out", str(out)) == 0
+            files.append(out)
+    captured = capsys.readouterr()
+    assert "evaluating" in captured.err and "150/150" in captured.err  # tqdm bar: 3 tasks x 50 episodes
+    assert "mean success 1.000 over 3 tasks" in captured.out
+    record = load_result(tmp_path / "oracle_1.json")
+    assert record["seed"] == 1 and record["method"] == "oracle" and record["protocol"]["name"] == "metaworld"
+
+    report_dir = tmp_path / "report"
+    assert run("report", *map(str, files), "--out", str(report_dir)) == 0
+    md = (report_dir / "report.md").read_text()
+    rows = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
+    assert "1.000 ± 0.000" in rows["oracle"] and "ref" in rows["oracle"]
+    random_cells = [c.strip() for c in rows["random"].split("|")]
+    assert random_cells[2] == "3" and random_cells[4] == "*"  # 3 seeds, significantly below the oracle
+    assert "IQM [95% CI]" in md and "protocol 'metaworld'" in md
+    pngs = sorted(p.name for p in report_dir.glob("*.png"))
+    assert pngs == ["Toy-ZS-v0_test_metaworld_profile.png", "Toy-ZS-v0_test_metaworld_tasks.png"]
+    for name in pngs:
+        data = (report_dir / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+        assert f"]({name})" in md
+
+
+def test_report_with_time_series_draws_learning_curves(tmp_path) -> None:
+    from bcmdp.envs.toy import oracle_action
+    from bcmdp.evaluation import evaluate, save_result, training_record
+
+    for seed in range(2):
+        evals = [
+            (
+                steps,
+                evaluate(
+                    lambda o, s=s: s * oracle_action(o),
+                    "Toy-ZS-v0",
+                    split="test",
+                    seed=seed,
+                    method="learner",
+                ),
+            )
+            for steps, s in ((1000, 0.0), (2000, 1.0), (3000, 0.0))
+        ]
+        save_result(training_record(evals), tmp_path / f"learner_{seed}.json")
+    assert (
+        run("report", *(str(tmp_path / f"learner_{s}.json") for s in range(2)), "--out", str(tmp_path)) == 0
+    )
+    md = (tmp_path / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| learner"))
+    assert "| 0.000 ± 0.000 |" in row and "| 1.000 ± 0.000 (2000) |" in row  # final vs best, both shown
+    assert "best mean over training" in md
+    assert (tmp_path / "Toy-ZS-v0_test_metaworld_curves.png").stat().st_size > 10_000
+
+
+def test_report_keeps_different_protocols_apart(tmp_path) -> None:
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    assert (
+        run("evaluate", "--policy", "oracle", *ENV, "--episodes", "4", "--no-progress", "--out", str(a)) == 0
+    )
+    assert (
+        run("evaluate", "--policy", "oracle", *ENV, "--protocol", "care", "--no-progress", "--out", str(b))
+        == 0
+    )
+    assert run("report", str(a), str(b), "--out", str(tmp_path / "r"), "--no-plots") == 0
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert md.count("\n## ") == 2 and "protocol 'care'" in md and "overrides {'episodes_per_task': 4}" in md
+    assert not list((tmp_path / "r").glob("*.png"))
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["evaluate", "--policy", "oracle", "--env", "Toy-ZZ-v0"], "did you mean 'bcmdp/Toy-ZS-v0'"),
+        (["evaluate", "--policy", "oracle", "--env", "Toy-ZS-v0", "--split", "tset"], "did you mean 'test'"),
+        (["evaluate", "--policy", "nosuchmod:act", "--env", "Toy-v0"], "cannot import 'nosuchmod'"),
+        (
+            ["evaluate", "--policy", "oracle", "--env", "Toy-v0", "--protocol", "mw"],
+            "unknown evaluation protocol",
+        ),
+        (
+            ["evaluate", "--policy", "oracle", "--env", "Toy-v0", "--env-kwargs", "{x"],
+            "--env-kwargs is not JSON",
+        ),
+    ],
+    ids=["env-id", "split", "policy", "protocol", "env-kwargs"],
+)
+def test_bad_evaluate_input_is_a_one_line_error(tmp_path, capsys, argv, message) -> None:
+    out = tmp_path / "r.json"
+    assert run(*argv, "--no-progress", "--out", str(out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and err.startswith("bcmdp evaluate: error:") and "\n" not in err
+    assert not out.exists()
+
+
+def test_report_rejects_foreign_files_in_one_line(tmp_path, capsys) -> None:
+    foreign = tmp_path / "metrics.json"
+    foreign.write_text(json.dumps({"accuracy": 0.9}))
+    assert run("report", str(foreign), "--out", str(tmp_path / "r")) == 2
+    err = capsys.readouterr().err.strip()
+    assert "metrics.json: not a bcmdp result record" in err and "bcmdp evaluate" in err and "\n" not in err
+
+
+def test_interrupted_evaluate_writes_nothing(tmp_path) -> None:
+    policy = tmp_path / "stopper.py"
+    policy.write_text(
+        textwrap.dedent(
+            """
+            import numpy as np
+            calls = [0]
+            def act(obs):
+                calls[0] += 1
+                if calls[0] == 120:
+                    raise KeyboardInterrupt
+                return np.zeros((len(obs["observation"]), 2))
+            """
+        )
+    )
+    out = tmp_path / "r.json"
+    out.write_text("an older result")
+    cmd = [
+        sys.executable,
+        "-m",
+        "bcmdp.cli",
+        "evaluate",
+        "--policy",
+        f"{policy}:act",
+        *ENV,
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 130, proc.stderr
+    assert f"interrupted; {out} was not written" in proc.stderr
+    assert out.read_text() == "an older result"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "stopper.py"]
