@@ -50,7 +50,8 @@ def checkpoint_path(path: str | os.PathLike[str]) -> Path:
         path = path / CHECKPOINT_NAME
     if not path.is_file():
         hint = (
-            " (the run folder has no checkpoint yet: a run writes one at its checkpoint interval and when it exits)"
+            " (the run folder has no checkpoint yet: a run writes one at its checkpoint interval "
+            "and when it exits)"
             if path.name == CHECKPOINT_NAME
             else ""
         )

@@ -56,7 +56,9 @@ def suite_embeddings(suite: Any, embedding_model: str | None = None) -> np.ndarr
     return np.asarray(embed_tasks(list(suite.tasks), model=embedding_model), dtype=np.float32)
 
 
-def interpret(agent: Any, suite: Any, states: dict[int, np.ndarray] | None = None, embedding_model=None) -> dict:
+def interpret(
+    agent: Any, suite: Any, states: dict[int, np.ndarray] | None = None, embedding_model=None
+) -> dict:
     """The matrices of the figures: ``tasks``, ``pretrained_similarity`` and, for CARE,
     ``context_similarity`` and ``attention`` (``n_tasks x k``)."""
     table = suite_embeddings(suite, embedding_model)
@@ -78,11 +80,15 @@ def interpret(agent: Any, suite: Any, states: dict[int, np.ndarray] | None = Non
             s = None if s is None else s[None]
             rows.append(agent.attention_weights(table[task_id : task_id + 1], s)[0])
         out["attention"] = np.stack(rows).tolist()
-        out["attention_states"] = "replay states of each task (pooled for tasks without data)" if states else "zero state"
+        out["attention_states"] = (
+            "replay states of each task (pooled for tasks without data)" if states else "zero state"
+        )
     return out
 
 
-def _heatmap(ax: Any, matrix: np.ndarray, rows: Sequence[str], cols: Sequence[str], title: str, **kw: Any) -> Any:
+def _heatmap(
+    ax: Any, matrix: np.ndarray, rows: Sequence[str], cols: Sequence[str], title: str, **kw: Any
+) -> Any:
     im = ax.imshow(matrix, aspect="auto", **kw)
     ax.set_xticks(range(len(cols)), cols, rotation=60, ha="right", fontsize=7)
     ax.set_yticks(range(len(rows)), rows, fontsize=7)
@@ -121,7 +127,9 @@ def write_figures(
     size = max(4.0, 0.35 * len(tasks) + 2)
     fig, axes = plt.subplots(1, len(panels), figsize=(size * len(panels), size), squeeze=False)
     for ax, (title, m) in zip(axes[0], panels):
-        im = _heatmap(ax, np.asarray(m), tasks, tasks, f"cosine similarity: {title}", vmin=-1, vmax=1, cmap="RdBu_r")
+        im = _heatmap(
+            ax, np.asarray(m), tasks, tasks, f"cosine similarity: {title}", vmin=-1, vmax=1, cmap="RdBu_r"
+        )
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
     fig.savefig(out_dir / "similarity.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -131,7 +139,13 @@ def write_figures(
         att = np.asarray(data["attention"])
         fig, ax = plt.subplots(figsize=(0.5 * att.shape[1] + 3, 0.3 * len(tasks) + 1.5))
         im = _heatmap(
-            ax, att, tasks, [f"enc {j}" for j in range(att.shape[1])], "attention over the k encoders", vmin=0, vmax=1
+            ax,
+            att,
+            tasks,
+            [f"enc {j}" for j in range(att.shape[1])],
+            "attention over the k encoders",
+            vmin=0,
+            vmax=1,
         )
         fig.colorbar(im, ax=ax)
         fig.savefig(out_dir / "attention.png", dpi=120, bbox_inches="tight")
@@ -148,9 +162,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", help="where to write the figures (default: the run folder)")
     args = parser.parse_args(argv)
 
-    import bcmdp
     from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
     from agents.policy import load_agent
+    from agents.train import suite_of
 
     try:
         agent, state = load_agent(args.run)
@@ -158,8 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     train = json.loads(state["config"]["train"])
-    suite_name = bcmdp.registration.all_ids()[train["env_id"]]
-    suite = bcmdp.get_suite(suite_name, task=train["task"]) if suite_name == "MT1" else bcmdp.get_suite(suite_name)
+    suite = suite_of(train["env_id"], train.get("task"))
     buf = to_numpy(state["buffer"])
     out = Path(args.out) if args.out else checkpoint_path(args.run).parent
     for path in write_figures(agent, suite, out, states=buffer_states(buf["state"], buf["size"])):

@@ -51,7 +51,9 @@ def hparam_rows(sections: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:
             if f.name == "extra":
                 continue
             value = getattr(config, f.name)
-            rows.append((section, f.name, repr(value) if isinstance(value, str) else str(value), docs.get(f.name, "")))
+            rows.append(
+                (section, f.name, repr(value) if isinstance(value, str) else str(value), docs.get(f.name, ""))
+            )
     return rows
 
 

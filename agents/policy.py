@@ -84,7 +84,9 @@ def spaces_from_payload(p: dict[str, Any]) -> tuple[spaces.Dict, spaces.Box]:
     return spaces.Dict(obs), spaces.Box(low, high, dtype=np.float32)
 
 
-def load_agent(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> tuple[Any, dict[str, Any]]:
+def load_agent(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[Any, dict[str, Any]]:
     """``(agent, checkpoint)`` from a run folder or a checkpoint file written by ``agents.train``."""
     from agents.registry import AGENTS
     from agents.train import agent_config_from_dict

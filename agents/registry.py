@@ -13,8 +13,18 @@ from agents.baselines import TaskEncoderSACAgent, TaskEncoderSACConfig
 from agents.care import CAREAgent, CAREConfig
 from agents.sac import SACAgent, SACConfig
 
-# Small networks for fast tests on the toy suite (not a paper setting).
-_TOY = {"hidden_dim": 128, "hidden_layers": 2, "batch_per_task": 64, "init_steps": 100}
+# Small, fast-learning settings for tests on the toy suite (not a paper setting): its 50-step episodes
+# and dense reward learn faster with a shorter horizon, larger steps and a lower initial temperature.
+_TOY = {
+    "hidden_dim": 128,
+    "hidden_layers": 2,
+    "batch_per_task": 64,
+    "init_steps": 100,
+    "discount": 0.9,
+    "actor_lr": 1e-3,
+    "critic_lr": 1e-3,
+    "init_temperature": 0.1,
+}
 
 PRESETS: dict[str, SACConfig] = {
     # the paper's settings (appendix tables 1, 2 and 8)

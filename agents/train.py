@@ -95,7 +95,8 @@ class TrainConfig:
     vector_strategy: str = "sync"
     """Training vector env for Meta-World ids: ``sync`` (needed for ``--resume``) or ``async``."""
     eval_vector_strategy: str | None = None
-    """Evaluation vector env (default: ``bcmdp.evaluation``'s choice, async for Meta-World on several cores)."""
+    """Evaluation vector env (default: ``bcmdp.evaluation``'s choice: async for Meta-World on several
+    cores)."""
     interpret: bool = True
     """Write the attention and similarity figures at the end (CARE agents)."""
     tensorboard: bool = True
@@ -181,26 +182,38 @@ def agent_config_from_dict(d: dict[str, Any]) -> SACConfig:
 # -- environments -------------------------------------------------------------------------------------
 
 
-def _suite(cfg: TrainConfig):
-    suite_name = bcmdp.registration.all_ids().get(cfg.env_id)
-    if suite_name is None:
-        from bcmdp._errors import unknown
+def _closest(kind: str, name: str, valid: Sequence[str]) -> ValueError:
+    import difflib
 
-        raise unknown("environment id", cfg.env_id, bcmdp.registration.all_ids())
+    close = difflib.get_close_matches(name, list(valid), n=3)
+    hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
+    return ValueError(f"unknown {kind} {name!r}{hint} (valid: {', '.join(valid)})")
+
+
+def suite_of(env_id: str, task: str | None = None):
+    """The :class:`bcmdp.suites.Suite` behind a registered bcmdp id (read from Gymnasium's registry)."""
+    ids = sorted(k for k in gym.registry if k.startswith("bcmdp/"))
+    if env_id not in gym.registry and f"bcmdp/{env_id}" in gym.registry:
+        env_id = f"bcmdp/{env_id}"
+    if env_id not in ids:
+        raise _closest("environment id", env_id, ids)
+    suite_name = gym.spec(env_id).kwargs["suite"]
     if suite_name == "MT1":
-        if cfg.task is None:
+        if task is None:
             raise ValueError("bcmdp/MT1-v0 serves one task: pass --task NAME (e.g. --task reach)")
-        return bcmdp.get_suite("MT1", task=cfg.task)
+        return bcmdp.get_suite("MT1", task=task)
     return bcmdp.get_suite(suite_name)
+
+
+def _suite(cfg: TrainConfig):
+    return suite_of(cfg.env_id, cfg.task)
 
 
 def episode_steps(cfg: TrainConfig, suite: Any) -> int:
     if cfg.max_episode_steps is not None:
         return int(cfg.max_episode_steps)
     if suite.family == "toy":
-        from bcmdp.registration import TOY_EPISODE_STEPS
-
-        return TOY_EPISODE_STEPS
+        return int(gym.spec(cfg.env_id).max_episode_steps)  # the toy's registered 50 steps
     return 150
 
 
@@ -327,9 +340,7 @@ class Trainer:
         self.suite = _suite(cfg)
         self.split = cfg.split or self.suite.default_split
         if self.split not in self.suite.splits:
-            from bcmdp._errors import unknown
-
-            raise unknown(f"split of {cfg.env_id}", self.split, self.suite.splits)
+            raise _closest(f"split of {cfg.env_id}", self.split, list(self.suite.splits))
         self.held_out = "test" if self.suite.is_zero_shot and self.split == "train" else None
         if state is not None:
             self.agent_config = agent_config_from_dict(json.loads(state["config"]["agent"]))
@@ -352,7 +363,9 @@ class Trainer:
         self.tasks = tuple(self.envs.tasks)
         self.n_envs = self.envs.num_envs
         self.reset_options = (
-            {"variation": fixed_variations(self.suite, self.tasks, cfg.seed)} if cfg.goals == "fixed" else None
+            {"variation": fixed_variations(self.suite, self.tasks, cfg.seed)}
+            if cfg.goals == "fixed"
+            else None
         )
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         self.agent = AGENTS[self.agent_config.name](
@@ -418,7 +431,8 @@ class Trainer:
     def _restore(self, state: dict[str, Any]) -> None:
         if list(state.get("tasks", [])) != list(self.tasks):
             raise CheckpointError(
-                f"the checkpoint was trained on tasks {state.get('tasks')}, this env serves {list(self.tasks)}"
+                f"the checkpoint was trained on tasks {state.get('tasks')}, "
+                f"this env serves {list(self.tasks)}"
             )
         self.agent.load_state_dict(state["agent"])
         self.buffer.load_state_dict(to_numpy(state["buffer"]))
@@ -428,7 +442,9 @@ class Trainer:
         c = state["counters"]
         self.step, self.episode = int(c["step"]), int(c["episode"])
         self.next_eval, self.next_checkpoint = int(c["next_eval"]), int(c["next_checkpoint"])
-        self.evaluations = {k: [(int(s), r) for s, r in v] for k, v in json.loads(state["evaluations"]).items()}
+        self.evaluations = {
+            k: [(int(s), r) for s, r in v] for k, v in json.loads(state["evaluations"]).items()
+        }
         if self.evaluations.get(self.split):
             self.latest_success = self.evaluations[self.split][-1][1]["overall"]["success_rate"]
         self.resumed_from = self.step
@@ -485,9 +501,9 @@ class Trainer:
     # -- the loop ------------------------------------------------------------------------------------
     def _act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self.step < self.agent_config.init_steps:
-            return self.rng.uniform(self.act_low, self.act_high, size=(self.n_envs, *self.act_low.shape)).astype(
-                np.float32
-            )
+            return self.rng.uniform(
+                self.act_low, self.act_high, size=(self.n_envs, *self.act_low.shape)
+            ).astype(np.float32)
         return self.agent.act(obs, deterministic=False)
 
     def _episode(self, bar: Any) -> dict[str, float]:
@@ -540,7 +556,10 @@ class Trainer:
         """Train to ``steps_per_task`` (or until interrupted); returns a summary dict."""
         cfg = self.cfg
         (self.run_dir / "config.json").write_text(
-            json.dumps({"train": cfg.to_dict(), "preset": self.preset, "agent": self.agent_config.to_dict()}, indent=1)
+            json.dumps(
+                {"train": cfg.to_dict(), "preset": self.preset, "agent": self.agent_config.to_dict()},
+                indent=1,
+            )
         )
         table = self.hparams()
         (self.run_dir / "hparams.md").write_text(table + "\n")
@@ -557,7 +576,9 @@ class Trainer:
         if cfg.progress and not self.quiet:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=self.total_steps, initial=self.step, unit="step", desc="steps/task", dynamic_ncols=True)
+            bar = tqdm(
+                total=self.total_steps, initial=self.step, unit="step", desc="steps/task", dynamic_ncols=True
+            )
         self.interrupt.install()
         stopped = False
         t_start, step_start = time.perf_counter(), self.step
@@ -611,13 +632,19 @@ class Trainer:
         if self.held_out and self.evaluations.get(self.held_out):
             summary["held_out_success"] = self.evaluations[self.held_out][-1][1]["overall"]["success_rate"]
         if stopped:
-            self.say(f"stopped at step {self.step:,} per task; continue with: python -m agents.train --resume {self.run_dir}")
+            self.say(
+                f"stopped at step {self.step:,} per task; continue with: "
+                f"python -m agents.train --resume {self.run_dir}"
+            )
         elif cfg.interpret:
             from agents.interpret import buffer_states, write_figures
 
             try:
                 figures = write_figures(
-                    self.agent, self.suite, self.run_dir, states=buffer_states(self.buffer.state, self.buffer.size)
+                    self.agent,
+                    self.suite,
+                    self.run_dir,
+                    states=buffer_states(self.buffer.state, self.buffer.size),
                 )
                 summary["figures"] = [str(p) for p in figures]
             except ImportError as err:  # matplotlib is optional
@@ -657,7 +684,9 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         flag = "--" + f.name.replace("_", "-")
         if hints[f.name] is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=docs.get(f.name))
+            parser.add_argument(
+                flag, action=argparse.BooleanOptionalAction, default=f.default, help=docs.get(f.name)
+            )
         else:
             parser.add_argument(flag, type=_arg_type(hints[f.name]), default=f.default, help=docs.get(f.name))
     parser.add_argument(
@@ -674,7 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "agent_overrides"}
+    kw = {
+        f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "agent_overrides"
+    }
     if kw.get("split") in ("", "none", "None"):
         kw["split"] = None
     return TrainConfig(**kw, agent_overrides=tuple(args.agent_overrides))

@@ -20,8 +20,10 @@ def print_run(run_dir: str | Path) -> dict:
     records = json.loads((Path(run_dir) / "evaluations.json").read_text())
     for split, rec in records.items():
         series = rec["time_series"]
-        print(f"\n== {rec['env_id']} split={split} ({rec['protocol']['name']} protocol, "
-              f"{rec['protocol']['episodes_per_task']} episodes per task, seed {rec['seed']})")
+        print(
+            f"\n== {rec['env_id']} split={split} ({rec['protocol']['name']} protocol, "
+            f"{rec['protocol']['episodes_per_task']} episodes per task, seed {rec['seed']})"
+        )
         print("steps/task  mean success")
         for step, success in zip(series["steps_per_task"], series["success"]):
             print(f"{step:>10,}  {success:.3f}")

@@ -6,6 +6,8 @@ layer for all k experts), attention weights ``(B, k)``, output ``z = z_enc :: z_
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import nn
 
@@ -53,6 +55,8 @@ class CAREEncoder(nn.Module):
             mlp(cfg.encoder_dim, cfg.encoder_dim, cfg.encoder_dim, 1) if cfg.mixture_mlp else nn.Identity()
         )
         self.out_dim = cfg.encoder_dim + cfg.context_dim
+        self.autocast = True
+        """Let an enclosing bf16 autocast region apply here too (False keeps these small layers in fp32)."""
 
     def context_parameters(self) -> list[nn.Parameter]:
         return list(self.context.parameters())
@@ -86,5 +90,11 @@ class CAREEncoder(nn.Module):
     def forward(
         self, obs: dict[str, torch.Tensor], context_grad: bool = True, mixture_grad: bool = True
     ) -> torch.Tensor:
-        with torch.set_grad_enabled(torch.is_grad_enabled() and (context_grad or mixture_grad)):
+        grad = torch.is_grad_enabled() and (context_grad or mixture_grad)
+        no_autocast = (
+            contextlib.nullcontext()
+            if self.autocast
+            else torch.autocast(obs["observation"].device.type, enabled=False)
+        )
+        with torch.set_grad_enabled(grad), no_autocast:
             return self.parts(obs, context_grad, mixture_grad)["z"]

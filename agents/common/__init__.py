@@ -2,7 +2,7 @@
 
 from agents.common.buffer import Batch, ReplayBuffer
 from agents.common.nets import EnsembleLinear, EnsembleMLP, mlp, orthogonal_init
-from agents.common.seeding import resolve_device, seed_generators
+from agents.common.seeding import fast_bf16, resolve_device, seed_generators
 from agents.common.spaces import ObsSpec, obs_spec
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "mlp",
     "obs_spec",
     "orthogonal_init",
+    "fast_bf16",
     "resolve_device",
     "seed_generators",
 ]

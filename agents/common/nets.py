@@ -44,7 +44,7 @@ class EnsembleLinear(nn.Module):
             # one shared batch: a single (B, in) x (in, n * out) GEMM instead of n small ones
             w = self.weight.permute(1, 0, 2).reshape(self.in_features, self.n * self.out_features)
             y = torch.addmm(self.bias.reshape(1, -1), x, w)
-            return y.view(x.shape[0], self.n, self.out_features).transpose(0, 1)
+            return y.view(x.shape[0], self.n, self.out_features).transpose(0, 1).contiguous()
         return torch.baddbmm(self.bias, x, self.weight)
 
     def extra_repr(self) -> str:

@@ -7,6 +7,7 @@ and resume); this is the paper's loop in a dozen lines: 1 env step of every task
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -64,26 +65,40 @@ def train(
     return agent
 
 
-def evaluate_success(
-    agent: SACAgent, env_id: str, episodes: int = 10, seed: int = 0, env_kwargs: dict[str, Any] | None = None
-) -> float:
-    """Mean over sub-envs (tasks) of the fraction of ``episodes`` deterministic episodes that succeed at
-    any step."""
+def evaluate(
+    policy: Callable[[dict[str, np.ndarray]], np.ndarray],
+    env_id: str,
+    episodes: int = 10,
+    seed: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """Run ``episodes`` episodes per sub-env (task) with ``policy`` (batched obs -> actions); returns the
+    mean over tasks of the success rate (success at any step) and of the undiscounted episode return."""
     envs = gym.make_vec(env_id, **(env_kwargs or {}))
     n = envs.num_envs
     obs, _ = envs.reset(seed=seed)
-    episode_success = np.zeros(n)
+    episode_success, episode_return = np.zeros(n), np.zeros(n)
     finished = np.zeros(n, np.int64)
-    successes = np.zeros(n)
+    successes, returns = np.zeros(n), np.zeros(n)
     valid = np.ones(n, bool)
     while finished.min() < episodes:
-        obs, _, terminated, truncated, info = envs.step(agent.act(obs, deterministic=True))
+        obs, reward, terminated, truncated, info = envs.step(policy(obs))
         success = np.where(info.get("_success", valid), info.get("success", 0.0), 0.0)
         episode_success = np.maximum(episode_success, success * valid)
-        ended = (terminated | truncated) & (finished < episodes)
-        successes += np.where(ended, episode_success > 0, 0)
-        finished += ended
-        episode_success[terminated | truncated] = 0
-        valid = ~(terminated | truncated)
+        episode_return += reward * valid
+        ended = terminated | truncated
+        count = ended & (finished < episodes)
+        successes += np.where(count, episode_success > 0, 0)
+        returns += np.where(count, episode_return, 0.0)
+        finished += count
+        episode_success[ended], episode_return[ended] = 0.0, 0.0
+        valid = ~ended
     envs.close()
-    return float(np.mean(successes / episodes))
+    return {"success": float(np.mean(successes / episodes)), "return": float(np.mean(returns / episodes))}
+
+
+def evaluate_success(
+    agent: SACAgent, env_id: str, episodes: int = 10, seed: int = 0, env_kwargs: dict[str, Any] | None = None
+) -> float:
+    """Mean over tasks of the success rate of the agent's deterministic policy."""
+    return evaluate(agent, env_id, episodes, seed, env_kwargs)["success"]

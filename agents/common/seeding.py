@@ -15,6 +15,16 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return torch.device(device)
 
 
+def fast_bf16(device: torch.device) -> bool:
+    """Whether ``device`` has fast bfloat16 matmuls: a CPU with AMX tiles, or a CUDA GPU with bf16."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type == "cpu":
+        probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+        return bool(probe()) if probe is not None else False
+    return False
+
+
 def seed_generators(
     seed: int, device: torch.device | str = "cpu"
 ) -> tuple[np.random.Generator, torch.Generator]:

@@ -21,7 +21,7 @@ from torch import nn
 
 from agents.common.buffer import Batch
 from agents.common.nets import EnsembleMLP, mlp, orthogonal_init
-from agents.common.seeding import resolve_device
+from agents.common.seeding import fast_bf16, resolve_device
 from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
@@ -97,6 +97,8 @@ class SACAgent:
         self.config = config
         self.spec = obs_spec(observation_space, action_space)
         self.device = resolve_device(device)
+        self.bf16 = fast_bf16(self.device) if config.bf16 is None else bool(config.bf16)
+        """Whether updates run under bf16 autocast (``config.bf16``, resolved for this device)."""
         if config.num_threads is not None and self.device.type == "cpu":
             torch.set_num_threads(config.num_threads)
         init_gen = torch.Generator().manual_seed(seed)
@@ -167,7 +169,7 @@ class SACAgent:
 
     # -- acting -----------------------------------------------------------------------------------
     def _autocast(self):
-        if not self.config.bf16:
+        if not self.bf16:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 

@@ -62,10 +62,11 @@ class SACConfig:
     """Update the actor and temperature every this many critic updates (ref: 1)."""
     critic_target_update_freq: int = 1
     """Polyak-update the targets every this many critic updates (ref: 1)."""
-    bf16: bool = False
+    bf16: bool | None = None
     """Run forward and backward matmuls under bfloat16 autocast (weights, optimiser state and losses stay
-    float32). Several times faster on CPUs with AMX and on recent GPUs; see docs/agents.md for its
-    measured learning effect."""
+    float32). ``None`` (auto): on where the device has fast bf16 matmuls (a CPU with AMX, a CUDA GPU
+    with bf16 support), off elsewhere. About 2.5x faster updates on the AMX dev CPUs; its learning
+    effect on the toy suite is measured in docs/agents.md."""
     num_threads: int | None = None
     """If set, ``torch.set_num_threads`` at agent construction (process-wide). ``None`` leaves torch's
     default. On the 2-vCPU dev machines 1 thread was as fast as 2 (see benchmarks/bench_updates.py)."""

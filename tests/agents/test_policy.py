@@ -1,0 +1,116 @@
+"""A trained agent is a bcmdp Policy: loaded from a run folder or checkpoint, evaluated by bcmdp."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import bcmdp  # noqa: F401
+from agents import interpret
+from agents.policy import AgentPolicy, load_policy
+from agents.train import TrainConfig, Trainer
+from bcmdp import cli
+from bcmdp.evaluation import Policy, evaluate
+
+TINY = (
+    "hidden_dim=32",
+    "hidden_layers=1",
+    "batch_per_task=8",
+    "init_steps=40",
+    "n_experts=3",
+    "buffer_capacity=12000",
+)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A short Toy-ZS run (trained on the train split); returns (run folder, trainer)."""
+    run = tmp_path_factory.mktemp("policy") / "run"
+    cfg = TrainConfig(
+        env_id="bcmdp/Toy-ZS-v0",
+        agent="care-toy",
+        steps_per_task=100,
+        eval_every=0,
+        eval_episodes=1,
+        run_dir=str(run),
+        interpret=False,
+        tensorboard=False,
+        progress=False,
+        agent_overrides=TINY,
+    )
+    trainer = Trainer(cfg, quiet=True)
+    trainer.run()
+    trainer.close()
+    return run, trainer
+
+
+def _obs(split: str):
+    envs = gym.make_vec("bcmdp/Toy-ZS-v0", split=split)
+    obs, _ = envs.reset(seed=11)
+    envs.close()
+    return obs
+
+
+@pytest.mark.parametrize("which", ["run dir", "checkpoint file"])
+def test_loaded_policy_acts_like_the_trained_agent(trained, which):
+    run, trainer = trained
+    policy = load_policy(run if which == "run dir" else run / "checkpoint.pt")
+    assert isinstance(policy, Policy) and callable(policy.reset)
+    for split in ("train", "test"):  # held-out tasks: ids the agent never trained on
+        obs = _obs(split)
+        actions = policy(obs)
+        assert actions.shape == (len(obs["task_id"]), 2) and actions.dtype == np.float32
+        np.testing.assert_array_equal(actions, trainer.agent.act(obs, deterministic=True))
+    # deterministic, and not a constant: the actions depend on the state
+    np.testing.assert_array_equal(policy(obs), policy(obs))
+    assert not np.allclose(actions[0], actions[1])
+
+
+def test_bcmdp_evaluate_takes_a_run_folder(trained, tmp_path):
+    run, trainer = trained
+    record = evaluate(str(run), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2, protocol="care")
+    direct = evaluate(
+        AgentPolicy(trainer.agent), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2, protocol="care"
+    )
+    assert [t["task"] for t in record["tasks"]] == [t["task"] for t in direct["tasks"]]
+    assert [t["returns"] for t in record["tasks"]] == [t["returns"] for t in direct["tasks"]]
+
+    out = tmp_path / "result.json"
+    argv = ["evaluate", "--policy", str(run), "--env", "bcmdp/Toy-ZS-v0", "--split", "test"]
+    argv += ["--episodes", "1", "--out", str(out), "--no-progress"]
+    assert cli.main(argv) == 0
+    saved = json.loads(out.read_text())
+    assert saved["split"] == "test" and saved["overall"]["n_tasks"] == len(record["tasks"])
+
+
+def test_agent_policy_refuses_observations_it_cannot_read(trained):
+    _, trainer = trained
+    policy = AgentPolicy(trainer.agent, name="care")
+    obs = _obs("train")
+    with pytest.raises(KeyError, match="language embedding"):
+        policy({k: v for k, v in obs.items() if k != "embedding"})
+    with pytest.raises(ValueError, match="same suite"):
+        policy({**obs, "task_id": obs["task_id"] + 100})
+
+
+def test_interpret_cli_writes_the_figures_from_a_checkpoint(trained, tmp_path, capsys):
+    run, trainer = trained
+    assert interpret.main([str(run), "--out", str(tmp_path)]) == 0
+    for name in ("attention.png", "similarity.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+    data = json.loads((tmp_path / "interpret.json").read_text())
+    sim = np.asarray(data["pretrained_similarity"])
+    np.testing.assert_allclose(np.diag(sim), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(sim, sim.T)
+    att = np.asarray(data["attention"])
+    assert att.shape == (12, 3)
+    np.testing.assert_allclose(att.sum(1), 1.0, rtol=1e-5)
+    # the attention of a task follows its context: tasks differ in their weights
+    assert np.ptp(att, axis=0).max() > 1e-4
+    z = trainer.agent.context_representations(interpret.suite_embeddings(trainer.suite))
+    np.testing.assert_allclose(
+        np.asarray(data["context_similarity"]), interpret.cosine_similarity(z), atol=1e-6
+    )

@@ -1,0 +1,205 @@
+"""The trainer: CLI, run folder, logs, hyperparameter table, safe checkpoints, clear errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import bcmdp
+from agents import checkpoint as ckpt
+from agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from agents.logging import CSVLog, field_docs, hparam_table
+from agents.registry import PRESETS
+from agents.train import TrainConfig, apply_overrides, build_parser, main, resolve_preset
+
+TINY = [
+    "--set", "hidden_dim=32",
+    "--set", "hidden_layers=1",
+    "--set", "batch_per_task=8",
+    "--set", "init_steps=40",
+    "--set", "n_experts=3",
+    "--set", "buffer_capacity=12000",
+]  # fmt: skip
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_cli_trains_a_zero_shot_toy_run_and_writes_the_run_folder(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["--env-id", "bcmdp/Toy-ZS-v0", "--agent", "care-toy", "--steps-per-task", "100"]
+    argv += ["--eval-every", "50", "--eval-episodes", "2", "--run-dir", str(run), "--no-progress", *TINY]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "ReplayBuffer:" in out and "MiB" in out  # buffer memory printed at start
+    assert "| care-toy | `n_experts` | 3 |" in out  # the hyperparameter table, with the override
+    assert "Number k of state encoders" in out  # ... and the field's docstring
+
+    for name in ("config.json", "hparams.md", "train.csv", "eval.csv", "checkpoint.pt", "evaluations.json"):
+        assert (run / name).is_file(), name
+    for name in ("attention.png", "similarity.png"):
+        assert (run / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    assert any((run / "tb").iterdir())  # TensorBoard events
+
+    train = _rows(run / "train.csv")
+    assert [int(r["step"]) for r in train] == [50, 100]
+    assert float(train[-1]["updates_per_s"]) > 0 and "critic_loss" in train[-1]
+    evals = _rows(run / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [0, 50, 100]
+    # zero-shot id: trained on "train", evaluated on the train tasks and the held-out ones
+    held_out = bcmdp.get_suite("Toy-ZS").split("test")
+    assert all(f"test/success/{t}" in evals[0] for t in held_out)
+    assert "train/success" in evals[0]
+    records = json.loads((run / "evaluations.json").read_text())
+    assert records["test"]["time_series"]["steps_per_task"] == [0, 50, 100]
+    assert [t["task"] for t in records["test"]["tasks"]] == list(held_out)
+
+    data = torch.load(run / "checkpoint.pt", weights_only=True)  # safe to load
+    assert data["format"] == ckpt.FORMAT and data["counters"]["step"] == 100
+    assert isinstance(data["buffer"]["state"], torch.Tensor)
+    assert json.loads(data["config"]["train"])["env_id"] == "bcmdp/Toy-ZS-v0"
+
+    att = np.asarray(json.loads((run / "interpret.json").read_text())["attention"])
+    assert att.shape == (12, 3)
+    np.testing.assert_allclose(att.sum(1), 1.0, rtol=1e-5)
+
+
+def test_corrupt_truncated_and_foreign_checkpoints_give_clear_errors(tmp_path):
+    good = save_checkpoint(tmp_path / "good.pt", {"config": {}, "agent": {"w": np.ones(3, np.float32)}})
+    assert load_checkpoint(good)["agent"]["w"].tolist() == [1.0, 1.0, 1.0]
+
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "garbage.pt")
+    raw = good.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_checkpoint(tmp_path / "cut.pt")
+    torch.save({"state_dict": torch.zeros(2)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a bcmdp agents checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    torch.save({"format": ckpt.FORMAT, "format_version": 99, "config": {}, "agent": {}}, tmp_path / "new.pt")
+    with pytest.raises(CheckpointError, match="format version 99"):
+        load_checkpoint(tmp_path / "new.pt")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "empty-run")
+    (tmp_path / "empty-run").mkdir()
+    with pytest.raises(FileNotFoundError, match="run folder has no checkpoint yet"):
+        load_checkpoint(tmp_path / "empty-run")
+
+
+def test_a_failed_checkpoint_write_leaves_the_previous_one(tmp_path, monkeypatch):
+    path = save_checkpoint(tmp_path / "checkpoint.pt", {"config": {}, "agent": {"v": 1}})
+
+    def broken_save(obj, fh):
+        fh.write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt.torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"config": {}, "agent": {"v": 2}})
+    monkeypatch.undo()
+    assert load_checkpoint(path)["agent"]["v"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary file left
+
+
+class _Pickled:
+    """Any class instance: torch.load(weights_only=True) must refuse to rebuild it."""
+
+
+def test_pickled_objects_are_refused_by_the_loader(tmp_path):
+    torch.save(
+        {"format": ckpt.FORMAT, "format_version": 1, "config": {}, "agent": _Pickled()}, tmp_path / "x.pt"
+    )
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "x.pt")
+
+
+def test_agent_overrides_are_typed_and_unknown_fields_name_the_closest():
+    cfg = apply_overrides(
+        PRESETS["care-mt10"], ["bf16=true", "n_experts=4", "tau=0.01", "context_losses=critic", "top_k=2"]
+    )
+    assert (cfg.bf16, cfg.n_experts, cfg.tau, cfg.context_losses, cfg.top_k) == (
+        True,
+        4,
+        0.01,
+        ("critic",),
+        2,
+    )
+    assert isinstance(cfg.tau, float)
+    with pytest.raises(ValueError, match="Did you mean n_experts"):
+        apply_overrides(PRESETS["care-mt10"], ["n_expert=4"])
+    with pytest.raises(ValueError, match="FIELD=VALUE"):
+        apply_overrides(PRESETS["care-mt10"], ["bf16"])
+
+
+def test_care_and_sac_pick_the_paper_preset_for_the_suite():
+    assert resolve_preset("care", bcmdp.get_suite("MT10")) == "care-mt10"
+    assert resolve_preset("care", bcmdp.get_suite("MT50")) == "care-mt50"
+    assert resolve_preset("sac", bcmdp.get_suite("MT10-ZS")) == "sac-mt10"
+    assert resolve_preset("care", bcmdp.get_suite("Toy")) == "care-toy"
+    assert PRESETS[resolve_preset("care", bcmdp.get_suite("MT10"))].n_experts == 6
+    with pytest.raises(KeyError, match="care-mt10"):
+        resolve_preset("care-mt1O", bcmdp.get_suite("MT10"))
+
+
+def test_defaults_are_the_papers_and_help_shows_every_field():
+    cfg = TrainConfig()
+    assert (cfg.env_id, cfg.agent, cfg.steps_per_task, cfg.eval_every, cfg.eval_episodes) == (
+        "bcmdp/MT10-v0",
+        "care",
+        2_000_000,
+        10_000,
+        5,
+    )
+    text = build_parser().format_help()
+    docs = field_docs(TrainConfig)
+    assert set(docs) >= {"env_id", "steps_per_task", "eval_every", "checkpoint_every"}
+    for name in ("--env-id", "--steps-per-task", "--eval-every", "--resume", "--set", "--no-interpret"):
+        assert name in text
+    assert "paper: 10,000" in " ".join(text.split())
+    table = hparam_table({"train": cfg})
+    assert table.count("\n") == len(docs) + 1 - ("agent_overrides" not in docs)
+
+
+def test_unknown_env_id_and_bad_resume_exit_with_a_message(tmp_path, capsys):
+    assert main(["--env-id", "bcmdp/MT11-v0", "--no-progress"]) == 2
+    assert "MT10" in capsys.readouterr().err
+    assert main(["--resume", str(tmp_path)]) == 2
+    assert "no checkpoint yet" in capsys.readouterr().err
+
+
+def test_csv_log_grows_columns_and_truncates_after_a_step(tmp_path):
+    log = CSVLog(tmp_path / "x.csv")
+    log.write({"step": 1, "a": 0.5})
+    log.write({"step": 2, "a": 0.25, "b": 3})
+    log.write({"step": 3, "a": float("nan")})
+    rows = _rows(tmp_path / "x.csv")
+    assert [r["b"] for r in rows] == ["", "3", ""] and rows[2]["a"] == ""
+    again = CSVLog(tmp_path / "x.csv")  # reopened by a resumed run
+    assert again.truncate_after("step", 2) == 1
+    assert [r["step"] for r in _rows(tmp_path / "x.csv")] == ["1", "2"]
+
+
+def _script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"_script_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_care_reaches_90_percent_success_on_the_toy_suite(tmp_path):
+    """scripts/learn_toy.py part a: CARE on bcmdp/Toy-v0, 1500 steps per task (a few minutes on 2 cores)."""
+    result = _script("learn_toy").part_a(steps_per_task=1500, seed=0, eval_every=500, root=str(tmp_path))
+    assert result["final"] >= 0.9, result
