@@ -130,6 +130,7 @@ def write_figures(
         im = _heatmap(
             ax, np.asarray(m), tasks, tasks, f"cosine similarity: {title}", vmin=-1, vmax=1, cmap="RdBu_r"
         )
+    fig.subplots_adjust(wspace=0.45)  # room for the second panel's task labels
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
     fig.savefig(out_dir / "similarity.png", dpi=120, bbox_inches="tight")
     plt.close(fig)

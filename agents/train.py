@@ -81,7 +81,7 @@ class TrainConfig:
     uses with that seed (the paper's setting); ``resample``: a fresh variation every episode."""
     eval_every: int = 10_000
     """Evaluate every this many env steps per task (paper: 10,000), at the first episode boundary at or
-    after each multiple, and once at step 0 and at the end."""
+    after each multiple (step 0 included), and always at the end; 0: only at the end."""
     eval_episodes: int = 5
     """Evaluation episodes per task (paper: 5)."""
     eval_protocol: str = "care"
@@ -336,6 +336,8 @@ class Trainer:
                 interpret=cfg.interpret,
                 tensorboard=cfg.tensorboard,
             )
+        if cfg.steps_per_task <= 0:
+            raise ValueError(f"steps_per_task must be positive, got {cfg.steps_per_task}")
         self.cfg = cfg
         self.suite = _suite(cfg)
         self.split = cfg.split or self.suite.default_split
@@ -584,11 +586,14 @@ class Trainer:
         t_start, step_start = time.perf_counter(), self.step
         try:
             while True:
-                if self.step >= self.next_eval and cfg.eval_every > 0:
+                done = self.step >= self.total_steps
+                evals = self.evaluations.get(self.split) or [(-1, None)]
+                periodic = cfg.eval_every > 0 and self.step >= self.next_eval
+                if periodic or (done and evals[-1][0] != self.step):  # always one at the end
                     self.evaluate()
-                    while self.next_eval <= self.step:
+                    while cfg.eval_every > 0 and self.next_eval <= self.step:
                         self.next_eval += cfg.eval_every
-                if self.step >= self.total_steps:
+                if done:
                     break
                 if self.interrupt.requested or (
                     self.stop_after_steps is not None and self.step >= self.stop_after_steps
@@ -610,8 +615,6 @@ class Trainer:
                     if self.latest_success is not None:
                         post["eval_succ"] = f"{self.latest_success:.2f}"
                     bar.set_postfix(post, refresh=False)
-            if not stopped and cfg.eval_every <= 0:
-                self.evaluate()
             path = self.save()
         finally:
             self.interrupt.uninstall()
@@ -721,7 +724,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = config_from_args(args)
     resume = args.resume is not None
     if resume:
-        steps = cfg.steps_per_task if "--steps-per-task" in (argv if argv is not None else sys.argv) else None
+        given = sys.argv[1:] if argv is None else list(argv)
+        steps = cfg.steps_per_task if any(a.startswith("--steps-per-task") for a in given) else None
         saved = TrainConfig()
         cfg = dataclasses.replace(
             saved,

@@ -63,8 +63,3 @@ def fill(make_obs):
 
     return _fill
 
-
-def pytest_runtest_setup(item: pytest.Item) -> None:
-    """``slow`` tests here run only when asked for (``-m slow``), as pyproject's marker says."""
-    if "slow" in item.keywords and "slow" not in (item.config.option.markexpr or ""):
-        pytest.skip("slow: run with -m slow")

@@ -56,7 +56,11 @@ def test_action_bounds_are_respected(make_obs) -> None:
         }
     )
     agent = make_agent(
-        "sac-toy", obs_space, spaces.Box(np.array([0.0, -3.0]), np.array([2.0, 1.0])), device="cpu", **SMALL
+        "sac-toy",
+        obs_space,
+        spaces.Box(np.array([0.0, -3.0], np.float32), np.array([2.0, 1.0], np.float32)),
+        device="cpu",
+        **SMALL,
     )
     a = agent.act(make_obs(np.random.default_rng(0), np.zeros(200, int)), deterministic=False)
     assert a.shape == (200, 2) and (a[:, 0] >= 0).all() and (a[:, 0] <= 2).all() and (a[:, 1] >= -3).all()

@@ -203,3 +203,16 @@ def test_care_reaches_90_percent_success_on_the_toy_suite(tmp_path):
     """scripts/learn_toy.py part a: CARE on bcmdp/Toy-v0, 1500 steps per task (a few minutes on 2 cores)."""
     result = _script("learn_toy").part_a(steps_per_task=1500, seed=0, eval_every=500, root=str(tmp_path))
     assert result["final"] >= 0.9, result
+
+
+def test_cli_resume_extends_a_finished_run(tmp_path):
+    run = tmp_path / "run"
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "care-toy", "--steps-per-task", "50", "--eval-every", "0"]
+    assert main([*argv, "--run-dir", str(run), "--no-progress", "--no-interpret", *TINY]) == 0
+    assert [r["step"] for r in _rows(run / "train.csv")] == ["50"]
+    assert main(["--resume", str(run), "--steps-per-task=100", "--no-progress", "--no-interpret"]) == 0
+    assert [r["step"] for r in _rows(run / "train.csv")] == ["50", "100"]
+    data = load_checkpoint(run)
+    assert data["counters"]["step"] == 100
+    # the agent config came from the checkpoint, not from the preset's defaults
+    assert json.loads(data["config"]["agent"])["hidden_dim"] == 32
