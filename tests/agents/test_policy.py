@@ -22,6 +22,7 @@ TINY = (
     "init_steps=40",
     "n_experts=3",
     "buffer_capacity=12000",
+    "num_threads=1",
 )
 
 

@@ -22,6 +22,7 @@ TINY = (
     "init_steps=60",
     "n_experts=2",
     "buffer_capacity=12000",
+    "num_threads=1",  # 2 torch threads on a busy 2-core machine ran these tiny updates 10x slower
 )
 
 

@@ -23,6 +23,7 @@ TINY = [
     "--set", "init_steps=40",
     "--set", "n_experts=3",
     "--set", "buffer_capacity=12000",
+    "--set", "num_threads=1",
 ]  # fmt: skip
 
 
