@@ -13,17 +13,23 @@ from agents.baselines import TaskEncoderSACAgent, TaskEncoderSACConfig
 from agents.care import CAREAgent, CAREConfig
 from agents.sac import SACAgent, SACConfig
 
-# Small, fast-learning settings for tests on the toy suite (not a paper setting): its 50-step episodes
-# and dense reward learn faster with a shorter horizon, larger steps and a lower initial temperature.
+# Small, fast-learning settings for tests on the toy suite (not a paper setting). Measured on
+# bcmdp/Toy-v0 (docs/agents.md, "Learning on the toy suite"): the toy's reward is -distance after the
+# move, so the greedy step is already optimal and a short horizon (discount 0.5) loses nothing while
+# making the critic's target nearly a regression of the next reward; 12 tasks multiplexed through one
+# network need more width (256) and larger steps (lr 3e-3, tau 0.02) than one task; a low initial
+# temperature (0.01) stops the entropy bonus from dominating a reward whose action effect is only
+# 0.1 per step.
 _TOY = {
-    "hidden_dim": 128,
+    "hidden_dim": 256,
     "hidden_layers": 2,
     "batch_per_task": 64,
     "init_steps": 100,
-    "discount": 0.9,
-    "actor_lr": 1e-3,
-    "critic_lr": 1e-3,
-    "init_temperature": 0.1,
+    "discount": 0.5,
+    "tau": 0.02,
+    "actor_lr": 3e-3,
+    "critic_lr": 3e-3,
+    "init_temperature": 0.01,
 }
 
 PRESETS: dict[str, SACConfig] = {
@@ -44,7 +50,7 @@ PRESETS: dict[str, SACConfig] = {
     "sac-te-mt50": TaskEncoderSACConfig(),
     # fast settings for the toy suite (tests, smoke runs)
     "sac-toy": SACConfig(**_TOY),
-    "care-toy": CAREConfig(n_experts=4, **_TOY),
+    "care-toy": CAREConfig(n_experts=4, mixture_mlp=False, **_TOY),
 }
 """Preset name -> frozen config. Derive variants with ``PRESETS[name].replace(field=value)``."""
 
