@@ -13,13 +13,12 @@ from agents.baselines import TaskEncoderSACAgent, TaskEncoderSACConfig
 from agents.care import CAREAgent, CAREConfig
 from agents.sac import SACAgent, SACConfig
 
-# Small, fast-learning settings for tests on the toy suite (not a paper setting). Measured on
-# bcmdp/Toy-v0 (docs/agents.md, "Learning on the toy suite"): the toy's reward is -distance after the
-# move, so the greedy step is already optimal and a short horizon (discount 0.5) loses nothing while
-# making the critic's target nearly a regression of the next reward; 12 tasks multiplexed through one
-# network need more width (256) and larger steps (lr 3e-3, tau 0.02) than one task; a low initial
-# temperature (0.01) stops the entropy bonus from dominating a reward whose action effect is only
-# 0.1 per step.
+# Small, fast-learning settings for tests on the toy suite (not a paper setting; measured in
+# docs/agents.md, the "Presets" paragraph). The toy's reward is -distance after the move, so the greedy
+# step is already optimal and a short horizon (discount 0.5) loses nothing while making the critic's
+# target nearly a regression of the next reward; 12 tasks multiplexed through one network need more
+# width (256) and larger steps (lr 3e-3, tau 0.02) than one task; a low initial temperature (0.01)
+# keeps the entropy bonus from swamping a reward whose action effect is only 0.1 per step.
 _TOY = {
     "hidden_dim": 256,
     "hidden_layers": 2,
