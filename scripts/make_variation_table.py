@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pickle
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from bcmdp.io import atomic_write
 
 SEED = 0
 OUT = Path(__file__).resolve().parents[1] / "bcmdp" / "data" / "variations" / "metaworld-v3.npz"
@@ -62,13 +62,8 @@ def main() -> None:
         "n_variations": 50,
     }
     arrays["meta"] = np.array(json.dumps(meta))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".npz.tmp")
-    os.close(fd)
-    with open(tmp, "wb") as f:
+    with atomic_write(args.out) as f:
         np.savez_compressed(f, **arrays)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, args.out)
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e3:.0f} kB) in {time.perf_counter() - start:.1f} s")
 
 

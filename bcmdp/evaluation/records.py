@@ -14,10 +14,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from bcmdp.io import atomic_write
 
 SCHEMA = "bcmdp.evaluation.result"
 SCHEMA_VERSION = 1
@@ -188,18 +189,9 @@ def save_result(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Path
     record = _jsonable(record)
     validate_record(record)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(record, indent=1, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "w") as f:
+        f.write(text)
     return path
 
 

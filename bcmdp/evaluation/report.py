@@ -21,6 +21,7 @@ import numpy as np
 
 from bcmdp.evaluation import stats
 from bcmdp.evaluation.records import load_result
+from bcmdp.io import atomic_write
 
 BOOTSTRAP_REPS = 2000
 _LINESTYLES = ("-", "--", "-.", ":")
@@ -288,7 +289,6 @@ def write_report(
                 names.append(curve.name)
             names.append(plot_performance_profile(comp, out / f"{comp.slug}_profile.png", seed=seed).name)
     md = out / "report.md"
-    tmp = md.with_name(f".{md.name}.tmp")
-    tmp.write_text(markdown(comparisons, made))
-    os.replace(tmp, md)
+    with atomic_write(md, "w") as f:
+        f.write(markdown(comparisons, made))
     return md

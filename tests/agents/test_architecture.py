@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-PUBLIC = {"bcmdp", "bcmdp.suites", "bcmdp.tasks", "bcmdp.embeddings", "bcmdp.evaluation"}
+PUBLIC = {"bcmdp", "bcmdp.suites", "bcmdp.tasks", "bcmdp.embeddings", "bcmdp.evaluation", "bcmdp.io"}
 
 
 def imported_modules(path: Path) -> set[str]:
