@@ -36,7 +36,6 @@ is a scripted policy that solves every task from the state and the task id.
 
 from __future__ import annotations
 
-import copy
 import functools
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -207,26 +206,6 @@ def _check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> d
     return options
 
 
-def _pickle_state(obj: object) -> dict[str, Any]:
-    """``obj.__dict__`` with the :class:`~bcmdp.suites.Suite` replaced by its name (a Suite holds a
-    mappingproxy, which does not pickle); :func:`_unpickle_state` looks it up again."""
-    state = dict(obj.__dict__)
-    if not isinstance(state["suite"], str):
-        state["suite"] = state["suite"].name
-        contexts = copy.copy(state["contexts"])
-        contexts.suite = state["suite"]
-        state["contexts"] = contexts
-    return state
-
-
-def _unpickle_state(obj: object, state: dict[str, Any]) -> None:
-    if isinstance(state["suite"], str):
-        suite = resolve_suite(state["suite"], None)
-        state["suite"] = suite
-        state["contexts"].suite = suite
-    obj.__dict__.update(state)
-
-
 class ToyBCMDP(gym.Env):
     """The single toy environment: one task per episode, drawn by a seeded task sampler.
 
@@ -280,12 +259,6 @@ class ToyBCMDP(gym.Env):
         self._task = self.tasks[0]
         self._task_id = self.suite.task_id(self._task)
         self._variation = NO_VARIATION
-
-    def __getstate__(self) -> dict[str, Any]:
-        return _pickle_state(self)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        _unpickle_state(self, state)
 
     # -- exact resume without pickle: the random state as plain, JSON-serialisable data ---------------
     def get_rng_state(self) -> dict[str, Any]:
@@ -456,12 +429,6 @@ class ToyVectorEnv(VectorEnv):
             [self.contexts.descriptions[i] for i in self.task_ids], dtype=object
         )
         self._all = np.ones(n, dtype=bool)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return _pickle_state(self)
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        _unpickle_state(self, state)
 
     # --- exact resume without pickle -----------------------------------------------------------------
 
