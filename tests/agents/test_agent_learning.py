@@ -17,8 +17,8 @@ def random_policy(seed: int):
 
 
 def test_care_learns_on_the_toy_suite() -> None:
-    """1,200 vector steps (about 14,000 transitions, 1,100 updates) of care-toy, about 40 s.
-    Measured: return -33 against random -49."""
+    """1,200 vector steps (about 14,000 transitions, 1,100 updates) of care-toy, about 30 s.
+    Measured (retuned preset, seed 0): return -30.1 against random -48.9."""
     agent = train("care-toy", TOY, steps=1200, seed=0)
     trained = evaluate(agent, TOY, episodes=4, seed=100)
     rand = evaluate(random_policy(0), TOY, episodes=4, seed=100)
