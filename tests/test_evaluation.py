@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import bcmdp
-from bcmdp.envs.toy import N_VARIATIONS, oracle_action, variation_layout
+from bcmdp.envs.common import N_VARIATIONS
+from bcmdp.envs.toy import oracle_action, variation_layout
 from bcmdp.evaluation import (
     PROTOCOLS,
     ActionClippedWarning,

@@ -11,7 +11,8 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.types import Task
 
 import bcmdp  # noqa: F401
-from bcmdp.envs.metaworld import N_VARIATIONS, scripted_action, state_space, variation_table
+from bcmdp.envs.common import N_VARIATIONS
+from bcmdp.envs.metaworld import scripted_action, state_space, variation_table
 from bcmdp.suites import SUITES
 from bcmdp.tasks import get_task
 

@@ -390,7 +390,8 @@ def test_descriptions_override_reaches_info_and_text() -> None:
 
 
 def test_variation_option_gives_fifty_deterministic_layouts() -> None:
-    from bcmdp.envs.toy import N_VARIATIONS, variation_layout
+    from bcmdp.envs.common import N_VARIATIONS
+    from bcmdp.envs.toy import variation_layout
 
     env = ToyBCMDP("Toy", task="halfway-green")
     layouts = []

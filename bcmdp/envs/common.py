@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from typing import Any
+
 import numpy as np
 
 from bcmdp._errors import unknown
@@ -9,6 +12,9 @@ from bcmdp.suites import Suite, get_suite
 from bcmdp.tasks import get_task
 
 TASK_SAMPLING = ("round-robin", "uniform")
+
+N_VARIATIONS = 50
+"""Numbered goal variations per task (Meta-World's 50; the toy has as many fixed layouts)."""
 
 
 def resolve_suite(suite: str, task: str | None) -> Suite:
@@ -72,3 +78,29 @@ def sub_env_tasks(tasks: tuple[str, ...], num_envs: int) -> list[str]:
         )
     copies = num_envs // n
     return [t for t in tasks for _ in range(copies)]
+
+
+def check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> dict[str, Any]:
+    """A copy of ``reset(options=...)``; an unknown key names the closest valid one."""
+    options = dict(options or {})
+    for key in options:
+        if key not in valid:
+            raise unknown("reset option", key, valid)
+    return options
+
+
+def requested_variation(options: Mapping[str, Any], task: str) -> int | None:
+    """The goal variation ``options["variation"]`` asks for ``task``: an int, the ``task`` entry of a
+    ``{task: int}`` mapping (one vector reset serving every sub-env), or None."""
+    variation = options.get("variation")
+    if isinstance(variation, Mapping):
+        variation = {get_task(str(k)).name: v for k, v in variation.items()}.get(task)
+    if variation is None:
+        return None
+    if (
+        isinstance(variation, bool)
+        or not isinstance(variation, int | np.integer)
+        or not 0 <= variation < N_VARIATIONS
+    ):
+        raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
+    return int(variation)

@@ -30,15 +30,22 @@ from metaworld.types import Task
 
 from bcmdp._errors import unknown
 from bcmdp.context import TaskContexts
-from bcmdp.envs.common import TaskSampler, env_tasks, resolve_suite, sub_env_tasks, task_in_suite
+from bcmdp.envs.common import (
+    N_VARIATIONS,
+    TaskSampler,
+    check_options,
+    env_tasks,
+    requested_variation,
+    resolve_suite,
+    sub_env_tasks,
+    task_in_suite,
+)
 from bcmdp.suites import Suite
 from bcmdp.tasks import get_task
 
 VARIATION_TABLE = Path(__file__).resolve().parents[1] / "data" / "variations" / "metaworld-v3.npz"
-N_VARIATIONS = 50
 GOALS = ("resample", "fixed")
 REWARD_VERSIONS = ("v2", "v1")
-OBS_DIM = 39
 GOAL_SLICE = slice(36, 39)
 _FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 _SIM_EPISODE_ATTRS = ("_prev_obs", "curr_path_length", "_last_stable_obs", "_did_see_sim_exception")
@@ -182,25 +189,19 @@ class MetaWorldBCMDP(gym.Env):
     # -- gymnasium API ----------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
         if seed is not None or self._fixed_seed is None:
             self.sampler.reseed()
             self._fixed_seed = int(self.np_random.integers(2**63))
-        task = options.pop("task", None)
+        options = check_options(options, ("task", "variation"))
+        task = options.get("task")
         task = self.sampler.sample(self.np_random) if task is None else task_in_suite(self.suite, task)
-        variation = options.pop("variation", None)
-        if isinstance(variation, Mapping):  # {task: variation}, so one reset call can serve a vector env
-            variation = {get_task(k).name: v for k, v in variation.items()}.get(task)
+        variation = requested_variation(options, task)
         if variation is None:
             variation = (
                 int(self.np_random.integers(N_VARIATIONS))
                 if self.goals == "resample"
                 else self._fixed_variation(task)
             )
-        elif not (isinstance(variation, int | np.integer) and 0 <= variation < N_VARIATIONS):
-            raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
-        if options:
-            raise unknown("reset option", next(iter(options)), ("task", "variation"))
 
         sim = self._sim(task)
         self._set_variation(sim, task, variation)

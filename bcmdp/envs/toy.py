@@ -49,7 +49,15 @@ from gymnasium.vector.utils import batch_space
 
 from bcmdp._errors import unknown
 from bcmdp.context import TaskContexts
-from bcmdp.envs.common import TaskSampler, env_tasks, resolve_suite, sub_env_tasks, task_in_suite
+from bcmdp.envs.common import (
+    TaskSampler,
+    check_options,
+    env_tasks,
+    requested_variation,
+    resolve_suite,
+    sub_env_tasks,
+    task_in_suite,
+)
 from bcmdp.suites import get_suite
 
 SKILLS = ("reach", "halfway", "mirror")
@@ -69,8 +77,6 @@ MIN_START_DISTANCE = 0.3
 STEP_SIZE = 0.1
 SUCCESS_RADIUS = 0.1
 GOALS = ("resample", "fixed")
-N_VARIATIONS = 50
-"""Numbered goal variations per task, as in Meta-World (see :func:`variation_layout`)."""
 NO_VARIATION = -1
 """``info["variation"]`` of an episode whose layout was drawn fresh rather than picked by number."""
 _VARIATION_SALT = 12345
@@ -146,24 +152,6 @@ def _variation_layout(skill: int, colour: int, variation: int) -> np.ndarray:
     return state
 
 
-def _requested_variation(options: Mapping[str, Any], task: str) -> int | None:
-    """The variation ``options`` asks for ``task``: an int, a ``{task: int}`` entry, or None."""
-    variation = options.get("variation")
-    if isinstance(variation, Mapping):
-        names = {}
-        for key, value in variation.items():
-            skill, colour = parse_task(str(key))
-            names[f"{SKILLS[skill]}-{COLOURS[colour]}"] = value
-        variation = names.get(task)
-    if variation is None:
-        return None
-    if isinstance(variation, bool) or not isinstance(variation, int | np.integer):
-        raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
-    if not 0 <= variation < N_VARIATIONS:
-        raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
-    return int(variation)
-
-
 def render_state(state: np.ndarray, size: int = _RENDER_SIZE) -> np.ndarray:
     """An RGB image (``size`` x ``size`` x 3, uint8) of a state: markers as coloured discs, the goal as a
     black ring, the agent as a dark grey disc. The task's target is not drawn."""
@@ -196,14 +184,6 @@ def _check_render_mode(render_mode: str | None, modes: Sequence[str]) -> None:
 def _check_goals(goals: str) -> None:
     if goals not in GOALS:
         raise unknown("goals", goals, GOALS)
-
-
-def _check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> dict[str, Any]:
-    options = dict(options or {})
-    for key in options:
-        if key not in valid:
-            raise unknown("reset option", key, valid)
-    return options
 
 
 class ToyBCMDP(gym.Env):
@@ -289,7 +269,7 @@ class ToyBCMDP(gym.Env):
         """Start an episode; ``options={"task": name}`` picks its task (the sampler is not advanced) and
         ``options={"variation": i}`` (or ``{"variation": {task: i}}``) its goal variation."""
         super().reset(seed=seed)
-        options = _check_options(options, ("task", "variation"))
+        options = check_options(options, ("task", "variation"))
         if seed is not None:
             self.sampler.reseed()
             self._fixed.clear()
@@ -300,7 +280,7 @@ class ToyBCMDP(gym.Env):
         self._task = task
         self._task_id = self.suite.task_id(task)
         skill, colour = self._codes[task]
-        variation = _requested_variation(options, task)
+        variation = requested_variation(options, task)
         self._variation = NO_VARIATION if variation is None else variation
         if variation is not None:
             state = _variation_layout(skill, colour, variation).copy()
@@ -470,7 +450,7 @@ class ToyVectorEnv(VectorEnv):
 
         ``options["variation"]``: an int for every reset sub-env, or ``{task: int}`` per task."""
         n = self.num_envs
-        options = _check_options(options, ("reset_mask", "variation"))
+        options = check_options(options, ("reset_mask", "variation"))
         if seed is None:
             seeds: list[int | None] = [None] * n
         elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
@@ -488,7 +468,7 @@ class ToyVectorEnv(VectorEnv):
             mask = np.asarray(mask)
             if mask.shape != (n,) or mask.dtype != np.bool_:
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
-        variations = [_requested_variation(options, self.tasks[i]) for i in range(n)]
+        variations = [requested_variation(options, self.tasks[i]) for i in range(n)]
         for i in np.flatnonzero(mask):
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])

@@ -25,10 +25,10 @@ import gymnasium as gym
 import numpy as np
 
 from bcmdp._errors import unknown
+from bcmdp.envs.common import N_VARIATIONS
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import SCHEMA, SCHEMA_VERSION, EvaluationResult, _jsonable, validate_record
 
-N_VARIATIONS = 50
 """Goal variations per task (Meta-World's 50; the toy has 50 numbered layouts too)."""
 GOALS = ("resample", "fixed")
 OUT_OF_RANGE = ("clip", "raise")
