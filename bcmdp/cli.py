@@ -7,21 +7,9 @@ import sys
 import time
 from collections.abc import Sequence
 
-from bcmdp._errors import unknown
-from bcmdp.registration import all_ids
+from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import SUITES, get_suite
 from bcmdp.tasks import all_tasks
-
-
-def _suite_for_id(env_id: str):
-    ids = all_ids()
-    if env_id not in ids:
-        short = {i.removeprefix("bcmdp/"): i for i in ids}
-        if env_id in short:
-            env_id = short[env_id]
-        else:
-            raise unknown("environment id", env_id, ids)
-    return env_id, ids[env_id]
 
 
 def cmd_list(args: argparse.Namespace) -> None:
@@ -42,13 +30,8 @@ def cmd_list(args: argparse.Namespace) -> None:
 def cmd_describe(args: argparse.Namespace) -> None:
     from bcmdp.embeddings import DEFAULT_MODEL, embedding_dim
 
-    env_id, suite_name = _suite_for_id(args.env_id)
-    if suite_name == "MT1":
-        if not args.task:
-            raise SystemExit("bcmdp/MT1-v0 serves one task: pass --task NAME (see `bcmdp list --tasks`)")
-        suite = get_suite("MT1", task=args.task)
-    else:
-        suite = SUITES[suite_name]
+    env_id = resolve_id(args.env_id)
+    suite = suite_of(env_id, task=args.task)
     model = args.model or DEFAULT_MODEL
     print(
         f"{env_id}: {suite.n_tasks} tasks ({suite.family}); embedding model {model} "

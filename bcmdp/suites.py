@@ -314,8 +314,8 @@ def get_suite(name: str, task: str | None = None) -> Suite:
     if name == "MT1":
         if task is None:
             raise ValueError(
-                "suite 'MT1' serves a single task: pass task=NAME, e.g. get_suite('MT1', task='reach') "
-                "(any task name from bcmdp.tasks.all_tasks())"
+                "suite 'MT1' (bcmdp/MT1-v0) serves a single task: pass task=NAME, e.g. task='reach' "
+                "(any task name from bcmdp.tasks.all_tasks(), or `bcmdp list --tasks`)"
             )
         return mt1_suite(task)
     if name not in SUITES:

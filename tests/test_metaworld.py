@@ -238,3 +238,72 @@ def test_rng_state_round_trip_continues_exactly():
     other.unwrapped.set_rng_state(state)
     got = [other.reset()[1] for _ in range(4)]
     assert [(i["task"], i["variation"]) for i in got] == [(i["task"], i["variation"]) for i in expected]
+
+
+def test_vector_env_fixed_goals_are_the_care_protocols_and_shared_by_copies():
+    from bcmdp.evaluation import variation_schedule
+
+    envs = gym.make_vec("bcmdp/MT10-v0", num_envs=20, goals="fixed")
+    _, info = envs.reset(seed=7)
+    expected = variation_schedule(envs.task_ids, 1, 7, goals="fixed")[:, 0]
+    np.testing.assert_array_equal(info["variation"], expected)
+    np.testing.assert_array_equal(info["variation"][0::2], info["variation"][1::2])
+    _, again = envs.reset()
+    np.testing.assert_array_equal(again["variation"], expected)  # fixed until the next seed
+    envs.close()
+
+
+def test_per_task_vector_env_type_and_async_exact_rng_state():
+    import json
+
+    from bcmdp.envs.common import AsyncPerTaskVectorEnv, SyncPerTaskVectorEnv
+
+    sync = gym.make_vec("bcmdp/MT10-ZS-v0", split="test")
+    asyn = gym.make_vec("bcmdp/MT10-ZS-v0", split="test", vector_strategy="async")
+    assert isinstance(sync, SyncPerTaskVectorEnv) and isinstance(asyn, AsyncPerTaskVectorEnv)
+    assert sync.tasks == asyn.tasks == ("drawer-open", "window-open")
+    sync.reset(seed=3)
+    asyn.reset(seed=11)
+    state = json.loads(json.dumps(sync.get_rng_state()))
+    asyn.set_rng_state(state)  # set in the worker processes
+    assert asyn.get_rng_state() == state
+    assert [sync.reset()[1]["variation"].tolist() for _ in range(3)] == [
+        asyn.reset()[1]["variation"].tolist() for _ in range(3)
+    ]
+    with pytest.raises(ValueError, match="expected 2 sub-env states"):
+        asyn.set_rng_state(state[:1])
+    sync.close()
+    asyn.close()
+
+
+@pytest.mark.parametrize("strategy", ["sync", "async"])
+def test_vector_env_refuses_non_finite_and_misshaped_actions_before_stepping(strategy):
+    envs = gym.make_vec("bcmdp/MT10-ZS-v0", split="test", vector_strategy=strategy)
+    obs, _ = envs.reset(seed=0)
+    bad = np.zeros((2, 4), np.float32)
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="sub-env 1 is not finite"):
+        envs.step(bad)
+    with pytest.raises(ValueError, match="transposed"):
+        envs.step(np.zeros((4, 2), np.float32))
+    with pytest.raises(ValueError, match=r"shape \(2, 4\)"):
+        envs.step(np.zeros(8, np.float32))
+    # nothing moved: the next good step continues from the reset state
+    reference = gym.make_vec("bcmdp/MT10-ZS-v0", split="test")
+    reference.reset(seed=0)
+    good = np.full((2, 4), 0.5, np.float32)
+    np.testing.assert_array_equal(envs.step(good)[0]["observation"], reference.step(good)[0]["observation"])
+    envs.close()
+    reference.close()
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_single_env_refuses_non_finite_actions(value):
+    env = gym.make("bcmdp/MT1-v0", task="drawer-close")
+    env.reset(seed=0)
+    action = np.zeros(4, np.float32)
+    action[0] = value
+    with pytest.raises(ValueError, match="not finite"):
+        env.step(action)
+    obs, reward, *_, info = env.step(np.zeros(4, np.float32))
+    assert info["success"] == 0.0 and reward < 10  # no silent reset into a "solved" state

@@ -447,3 +447,18 @@ def test_vector_variation_per_task_mapping_and_int() -> None:
     )
     with pytest.raises(ValueError, match="variation"):
         vec.reset(options={"variation": {"reach-red": 77}})
+
+
+def test_fixed_goals_follow_the_goal_seed_like_metaworld() -> None:
+    from bcmdp.envs.common import fixed_variation
+    from bcmdp.evaluation import variation_schedule
+
+    envs = gym.make_vec("bcmdp/Toy-v0", num_envs=24, goals="fixed")
+    _, info = envs.reset(seed=5)
+    expected = variation_schedule(envs.task_ids, 1, 5, goals="fixed")[:, 0]
+    np.testing.assert_array_equal(info["variation"], expected)
+    np.testing.assert_array_equal(info["variation"][0::2], info["variation"][1::2])
+    single = ToyBCMDP("Toy", task="mirror-red", goals="fixed")
+    tid = single.suite.task_id("mirror-red")
+    assert single.reset(seed=5)[1]["variation"] == fixed_variation(5, tid)
+    assert single.reset(options={"goal_seed": 9})[1]["variation"] == fixed_variation(9, tid)

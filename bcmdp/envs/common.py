@@ -1,4 +1,5 @@
-"""Pieces every environment family shares: which tasks an env serves, task sampling, sub-env layout."""
+"""Pieces every environment family shares: which tasks an env serves, task sampling, goal modes, the
+sub-env layout and the per-task vector env that Meta-World's ids return."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium.vector import AsyncVectorEnv, SyncVectorEnv
 
 from bcmdp._errors import unknown
-from bcmdp.suites import Suite, get_suite
+from bcmdp.suites import Suite
 from bcmdp.tasks import get_task
 
 TASK_SAMPLING = ("round-robin", "uniform")
@@ -16,10 +18,59 @@ TASK_SAMPLING = ("round-robin", "uniform")
 N_VARIATIONS = 50
 """Numbered goal variations per task (Meta-World's 50; the toy has as many fixed layouts)."""
 
+GOALS = ("resample", "fixed")
+"""Goal modes: ``resample`` draws a goal variation for every episode; ``fixed`` gives every episode of a
+task the one variation :func:`fixed_variation` picks for it from the goal seed."""
 
-def resolve_suite(suite: str, task: str | None) -> Suite:
-    """The suite object for an id's ``suite`` kwarg (MT1 needs ``task=``)."""
-    return get_suite(suite, task=task) if suite == "MT1" else get_suite(suite)
+VECTOR_STRATEGIES = ("sync", "async")
+"""How a per-task vector env runs its sub-envs: in this process, or one process per sub-env."""
+
+RESET_OPTIONS = ("task", "variation", "goal_seed")
+"""What ``reset(options=...)`` of a single env accepts (a vector env also takes ``reset_mask``)."""
+
+_FIXED_GOAL_SALT = 0x5EED
+
+
+def fixed_variation(goal_seed: int, task_id: int) -> int:
+    """The goal variation of task ``task_id`` under ``goals="fixed"`` and goal seed ``goal_seed``.
+
+    The goal seed is the seed of the last seeded reset (for a vector env, the seed given to the vector
+    env, so every copy of a task shares its goal). It is also the variation the ``care`` evaluation
+    protocol runs with ``seed=goal_seed``, so a run trained on fixed goals is evaluated on its own goals.
+    """
+    rng = np.random.default_rng([int(goal_seed), int(task_id), _FIXED_GOAL_SALT])
+    return int(rng.integers(N_VARIATIONS))
+
+
+def goal_seed_after_reset(
+    current: int | None,
+    seed: int | None,
+    options: Mapping[str, Any],
+    goals: str,
+    rng: np.random.Generator,
+) -> int | None:
+    """The goal seed an env holds after ``reset(seed=seed, options=options)``: ``options["goal_seed"]``,
+    else the reset's seed, else the current one; an env with fixed goals that was never seeded draws
+    one from its generator (an env with resampled goals consumes no randomness for it)."""
+    if options.get("goal_seed") is not None:
+        return int(options["goal_seed"])
+    if seed is not None:
+        return int(seed)
+    if current is None and goals == "fixed":
+        return int(rng.integers(2**63))
+    return current
+
+
+def check_goals(goals: str) -> str:
+    if goals not in GOALS:
+        raise unknown("goals mode", goals, GOALS)
+    return goals
+
+
+def check_vector_strategy(strategy: str) -> str:
+    if strategy not in VECTOR_STRATEGIES:
+        raise unknown("vector_strategy", strategy, VECTOR_STRATEGIES)
+    return strategy
 
 
 def env_tasks(suite: Suite, split: str | None, task: str | None) -> tuple[str, ...]:
@@ -104,3 +155,95 @@ def requested_variation(options: Mapping[str, Any], task: str) -> int | None:
     ):
         raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
     return int(variation)
+
+
+class _PerTaskVectorEnv:
+    """What bcmdp adds to Gymnasium's sync and async vector envs when each sub-env serves one task.
+
+    ``tasks`` and ``task_ids`` name the task of each sub-env; :meth:`get_rng_state` and
+    :meth:`set_rng_state` read and restore every sub-env's random state as plain data (for exact resume
+    without pickle, in this process or across processes); :meth:`reset` gives every sub-env the vector
+    env's seed as its goal seed (``goals="fixed"``: one goal per task per seed, shared by copies), and
+    :meth:`step` refuses actions of the wrong shape or with NaN/inf before any sub-env moves.
+    """
+
+    tasks: tuple[str, ...]
+    task_ids: np.ndarray
+
+    def _setup_tasks(self, tasks: Sequence[str], task_ids: Sequence[int]) -> None:
+        self.tasks = tuple(tasks)
+        self.task_ids = np.asarray(task_ids, dtype=np.int64)
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None):
+        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            options = {"goal_seed": int(seed), **(options or {})}
+        return super().reset(seed=seed, options=options)  # type: ignore[misc]
+
+    def step(self, actions: Any):
+        actions = check_vector_actions(actions, (self.num_envs, *self.single_action_space.shape))  # type: ignore[attr-defined]
+        return super().step(actions)  # type: ignore[misc]
+
+    def get_rng_state(self) -> list[dict[str, Any]]:
+        """Every sub-env's random state, in sub-env order (JSON-serialisable)."""
+        return list(self.get_attr("rng_state"))  # type: ignore[attr-defined]
+
+    def set_rng_state(self, states: Sequence[Mapping[str, Any]]) -> None:
+        """Restore what :meth:`get_rng_state` returned; then ``reset()`` without a seed continues exactly."""
+        if len(states) != len(self.tasks):
+            raise ValueError(f"expected {len(self.tasks)} sub-env states, got {len(states)}")
+        self.set_attr("rng_state", list(states))  # type: ignore[attr-defined]
+
+
+class SyncPerTaskVectorEnv(_PerTaskVectorEnv, SyncVectorEnv):
+    """A :class:`gymnasium.vector.SyncVectorEnv` with one task per sub-env (:class:`_PerTaskVectorEnv`)."""
+
+    def __init__(self, env_fns, tasks: Sequence[str], task_ids: Sequence[int], **kwargs: Any) -> None:
+        super().__init__(env_fns, **kwargs)
+        self._setup_tasks(tasks, task_ids)
+
+
+class AsyncPerTaskVectorEnv(_PerTaskVectorEnv, AsyncVectorEnv):
+    """A :class:`gymnasium.vector.AsyncVectorEnv` (a process per sub-env) with one task per sub-env."""
+
+    def __init__(self, env_fns, tasks: Sequence[str], task_ids: Sequence[int], **kwargs: Any) -> None:
+        super().__init__(env_fns, **kwargs)
+        self._setup_tasks(tasks, task_ids)
+
+
+def per_task_vector_env(
+    strategy: str, env_fns: Sequence[Any], tasks: Sequence[str], task_ids: Sequence[int], **kwargs: Any
+) -> SyncPerTaskVectorEnv | AsyncPerTaskVectorEnv:
+    """The per-task vector env of ``strategy`` (``"sync"`` or ``"async"``) over ``env_fns``."""
+    cls = SyncPerTaskVectorEnv if check_vector_strategy(strategy) == "sync" else AsyncPerTaskVectorEnv
+    return cls(list(env_fns), tasks, task_ids, **kwargs)
+
+
+def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """One sub-env's action as float32 of ``shape``; a wrong shape or NaN/inf is a clear error."""
+    arr = np.asarray(action, dtype=np.float32)
+    if arr.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(
+            f"action {arr.tolist()} is not finite (NaN or inf): the simulator would silently reset its "
+            "state; check the policy's output"
+        )
+    return arr
+
+
+def check_vector_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """A vector env's actions as float32 ``(num_envs, *action_shape)``: no reshaping of flat or transposed
+    arrays (which would scramble actions across sub-envs), no NaN/inf; errors name the sub-env."""
+    arr = np.asarray(actions, dtype=np.float32)
+    if arr.shape != shape:
+        hint = " (transposed?)" if arr.shape == shape[::-1] else ""
+        raise ValueError(
+            f"actions must have shape {shape} (one row per sub-env), got {arr.shape}{hint}"
+        )
+    bad = ~np.isfinite(arr).reshape(shape[0], -1).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"the action of sub-env {i} is not finite: {arr[i].tolist()}; no sub-env was stepped"
+        )
+    return arr

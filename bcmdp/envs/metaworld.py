@@ -32,19 +32,24 @@ from bcmdp._errors import unknown
 from bcmdp.context import TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
+    RESET_OPTIONS,
     TaskSampler,
+    check_action,
+    check_goals,
     check_options,
+    check_vector_strategy,
     env_tasks,
+    fixed_variation,
+    goal_seed_after_reset,
+    per_task_vector_env,
     requested_variation,
-    resolve_suite,
     sub_env_tasks,
     task_in_suite,
 )
-from bcmdp.suites import Suite
+from bcmdp.suites import Suite, get_suite
 from bcmdp.tasks import get_task
 
 VARIATION_TABLE = Path(__file__).resolve().parents[1] / "data" / "variations" / "metaworld-v3.npz"
-GOALS = ("resample", "fixed")
 REWARD_VERSIONS = ("v2", "v1")
 GOAL_SLICE = slice(36, 39)
 _FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -109,7 +114,8 @@ class MetaWorldBCMDP(gym.Env):
     Observations are ``Dict(observation=Box(39), **context)`` (see :mod:`bcmdp.context`). Each reset
     chooses the task (``options={"task": name}``, else the seeded task sampler) and its goal variation
     (``options={"variation": i}`` or ``{"variation": {task: i, ...}}``, else ``goals="resample"``:
-    uniform over the 50, or ``"fixed"``: one per task, drawn from the last ``reset(seed=...)``).
+    uniform over the 50, or ``"fixed"``: :func:`bcmdp.envs.common.fixed_variation` of the goal seed, which
+    is the seed of the last ``reset(seed=...)`` unless ``options={"goal_seed": s}`` sets it).
     Episode length is Gymnasium's TimeLimit (``max_episode_steps``, 500 by default); ``terminated`` is
     always False, as in Meta-World.
     """
@@ -134,17 +140,15 @@ class MetaWorldBCMDP(gym.Env):
         height: int = 480,
         _contexts: TaskContexts | None = None,
     ) -> None:
-        self.suite: Suite = resolve_suite(suite, task)
+        self.suite: Suite = get_suite(suite, task=task)
         self.tasks = env_tasks(self.suite, split, task)
-        if goals not in GOALS:
-            raise unknown("goals mode", goals, GOALS)
+        self.goals = check_goals(goals)
         if reward_version not in REWARD_VERSIONS:
             raise unknown("reward_version", reward_version, REWARD_VERSIONS)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise unknown("render_mode", render_mode, self.metadata["render_modes"])
         if render_mode is not None:
             _choose_offscreen_backend()
-        self.goals = goals
         self.reward_version = reward_version
         self.render_mode = render_mode
         self._render_kwargs = {"camera_name": camera_name, "width": width, "height": height}
@@ -155,7 +159,7 @@ class MetaWorldBCMDP(gym.Env):
         self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._sims: dict[str, SawyerXYZEnv] = {}
-        self._fixed_seed: int | None = None
+        self._goal_seed: int | None = None
         self.task: str | None = None
         self.task_id: int | None = None
         self.variation: int | None = None
@@ -182,17 +186,13 @@ class MetaWorldBCMDP(gym.Env):
         data = {"env_cls": type(sim), "rand_vec": rand_vec, "partially_observable": False}
         sim.set_task(Task(env_name=env_name, data=pickle.dumps(data)))
 
-    def _fixed_variation(self, task: str) -> int:
-        task_id = self.suite.task_id(task)
-        return int(np.random.default_rng([self._fixed_seed, task_id]).integers(N_VARIATIONS))
-
     # -- gymnasium API ----------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        if seed is not None or self._fixed_seed is None:
+        options = check_options(options, RESET_OPTIONS)
+        if seed is not None:
             self.sampler.reseed()
-            self._fixed_seed = int(self.np_random.integers(2**63))
-        options = check_options(options, ("task", "variation"))
+        self._goal_seed = goal_seed_after_reset(self._goal_seed, seed, options, self.goals, self.np_random)
         task = options.get("task")
         task = self.sampler.sample(self.np_random) if task is None else task_in_suite(self.suite, task)
         variation = requested_variation(options, task)
@@ -200,7 +200,7 @@ class MetaWorldBCMDP(gym.Env):
             variation = (
                 int(self.np_random.integers(N_VARIATIONS))
                 if self.goals == "resample"
-                else self._fixed_variation(task)
+                else fixed_variation(self._goal_seed, self.suite.task_id(task))
             )
 
         sim = self._sim(task)
@@ -213,9 +213,7 @@ class MetaWorldBCMDP(gym.Env):
     def step(self, action):
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (4,):
-            raise ValueError(f"action must have shape (4,), got {action.shape}")
+        action = check_action(action, self.action_space.shape)
         state, reward, _, _, sim_info = self._sims[self.task].step(action)
         info = {**sim_info, **self._task_info()}
         return self.contexts.observation(state, self.task_id), float(reward), False, False, info
@@ -246,13 +244,23 @@ class MetaWorldBCMDP(gym.Env):
         return {
             "np_random": self.np_random.bit_generator.state,
             "sampler_next": self.sampler._next,
-            "fixed_seed": self._fixed_seed,
+            "goal_seed": self._goal_seed,
         }
 
     def set_rng_state(self, state: Mapping[str, Any]) -> None:
         self.np_random.bit_generator.state = dict(state["np_random"])
         self.sampler._next = state["sampler_next"]
-        self._fixed_seed = state["fixed_seed"]
+        self._goal_seed = state["goal_seed"]
+
+    @property
+    def rng_state(self) -> dict[str, Any]:
+        """:meth:`get_rng_state` / :meth:`set_rng_state` as an attribute, so a vector env can set each
+        sub-env's state with ``set_attr("rng_state", states)``, in this process or another."""
+        return self.get_rng_state()
+
+    @rng_state.setter
+    def rng_state(self, state: Mapping[str, Any]) -> None:
+        self.set_rng_state(state)
 
     # -- pickling: Meta-World's own pickle does not restore the physics mid-episode --------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -301,12 +309,14 @@ def make_vector_env(
     """One sub-env per task of the split (``num_envs`` a multiple of the task count: copies per task).
 
     Sub-env ``i`` serves one task; ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i`` (Gymnasium's
-    rule), so every sub-env has its own seed stream. ``vector_strategy`` is ``"sync"`` or ``"async"``
-    (one process per sub-env).
+    rule), so every sub-env has its own seed stream, and gives every sub-env the goal seed ``s`` (fixed
+    goals are one per task per seed). ``vector_strategy`` is ``"sync"`` or ``"async"`` (one process per
+    sub-env); either way the result is a per-task vector env
+    (:class:`bcmdp.envs.common.SyncPerTaskVectorEnv` or ``AsyncPerTaskVectorEnv``) with ``tasks``,
+    ``task_ids`` and ``get_rng_state`` / ``set_rng_state``.
     """
-    if vector_strategy not in ("sync", "async"):
-        raise unknown("vector_strategy", vector_strategy, ("sync", "async"))
-    suite_obj = resolve_suite(suite, task)
+    check_vector_strategy(vector_strategy)
+    suite_obj = get_suite(suite, task=task)
     tasks = sub_env_tasks(env_tasks(suite_obj, split, task), num_envs)
     # Validate every keyword (and compute or fetch embeddings) once, here, not in each sub-env.
     contexts = TaskContexts(
@@ -328,11 +338,8 @@ def make_vector_env(
         )
         for t in tasks
     ]
-    vector_cls = gym.vector.SyncVectorEnv if vector_strategy == "sync" else gym.vector.AsyncVectorEnv
-    envs = vector_cls(fns, autoreset_mode=autoreset_mode)
-    envs.tasks = tuple(tasks)
-    envs.task_ids = np.array([suite_obj.task_id(t) for t in tasks])
-    return envs
+    task_ids = [suite_obj.task_id(t) for t in tasks]
+    return per_task_vector_env(vector_strategy, fns, tasks, task_ids, autoreset_mode=autoreset_mode)
 
 
 def _make_sub_env(max_episode_steps: int | None, **kwargs: Any) -> gym.Env:

@@ -26,8 +26,10 @@ Like a Meta-World task, every toy task has ``N_VARIATIONS = 50`` numbered goal v
 12345])``, the same on every machine and in both toy suites. ``reset(options={"variation": i})`` starts
 the episode from variation ``i``; ``options={"variation": {task: i, ...}}`` lets one vector reset give each
 sub-env its task's entry (tasks missing from the mapping draw as usual). An explicit variation wins over
-``goals="fixed"`` and consumes no randomness. Without one, the layout is a fresh random draw (a
-continuum, not one of the 50) and ``info["variation"]`` is ``-1``.
+``goals`` and consumes no randomness. Without one, ``goals="fixed"`` picks the variation
+:func:`bcmdp.envs.common.fixed_variation` gives the task for the goal seed (as on Meta-World), and
+``goals="resample"`` draws a fresh random layout (a continuum, not one of the 50; ``info["variation"]``
+is then ``-1``).
 
 :class:`ToyBCMDP` is the single environment (one task per episode); :func:`make_vector_env` builds the
 per-task vector environment, natively batched in numpy (:class:`ToyVectorEnv`). :func:`oracle_action`
@@ -50,11 +52,15 @@ from gymnasium.vector.utils import batch_space
 from bcmdp._errors import unknown
 from bcmdp.context import TaskContexts
 from bcmdp.envs.common import (
+    RESET_OPTIONS,
     TaskSampler,
+    check_goals,
     check_options,
+    check_vector_strategy,
     env_tasks,
+    fixed_variation,
+    goal_seed_after_reset,
     requested_variation,
-    resolve_suite,
     sub_env_tasks,
     task_in_suite,
 )
@@ -76,11 +82,9 @@ MIN_START_DISTANCE = 0.3
 """The agent starts at least this far from the task's target (no episode is solved at reset)."""
 STEP_SIZE = 0.1
 SUCCESS_RADIUS = 0.1
-GOALS = ("resample", "fixed")
 NO_VARIATION = -1
 """``info["variation"]`` of an episode whose layout was drawn fresh rather than picked by number."""
 _VARIATION_SALT = 12345
-VECTOR_STRATEGIES = ("sync", "async")
 
 _MARKER_WEIGHT = np.array([1.0, 0.5, -1.0])
 """target = _MARKER_WEIGHT[skill] * marker + _GOAL_WEIGHT[skill] * goal."""
@@ -181,11 +185,6 @@ def _check_render_mode(render_mode: str | None, modes: Sequence[str]) -> None:
         raise unknown("render_mode", render_mode, modes)
 
 
-def _check_goals(goals: str) -> None:
-    if goals not in GOALS:
-        raise unknown("goals", goals, GOALS)
-
-
 class ToyBCMDP(gym.Env):
     """The single toy environment: one task per episode, drawn by a seeded task sampler.
 
@@ -196,8 +195,9 @@ class ToyBCMDP(gym.Env):
         task_sampling: ``"round-robin"`` (from a seeded random start) or ``"uniform"``.
         context, embedding_model, descriptions, embedding_cache_dir: the context half of the observation,
             see :class:`bcmdp.context.TaskContexts`.
-        goals: ``"resample"`` draws a new layout every episode; ``"fixed"`` draws one layout per task per
-            seed and reuses it for every episode of that task until the next ``reset(seed=...)``.
+        goals: ``"resample"`` draws a new layout every episode; ``"fixed"`` gives every episode of a task
+            the variation :func:`bcmdp.envs.common.fixed_variation` picks from the goal seed (the seed of
+            the last ``reset(seed=...)``, or ``options={"goal_seed": s}``).
         render_mode: ``None`` or ``"rgb_array"``.
     """
 
@@ -217,8 +217,8 @@ class ToyBCMDP(gym.Env):
         render_mode: str | None = None,
     ) -> None:
         _check_render_mode(render_mode, self.metadata["render_modes"])
-        _check_goals(goals)
-        self.suite = resolve_suite(suite, task)
+        check_goals(goals)
+        self.suite = get_suite(suite, task=task)
         self.tasks = env_tasks(self.suite, split, task)
         self.sampler = TaskSampler(self.tasks, task_sampling)
         self.contexts = TaskContexts(
@@ -233,7 +233,7 @@ class ToyBCMDP(gym.Env):
         self.observation_space = self.contexts.observation_space(_state_space())
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._codes = {t: parse_task(t) for t in self.suite.tasks}
-        self._fixed: dict[str, np.ndarray] = {}
+        self._goal_seed: int | None = None
         self._state: np.ndarray | None = None
         self._target = np.zeros(2)
         self._task = self.tasks[0]
@@ -242,21 +242,30 @@ class ToyBCMDP(gym.Env):
 
     # -- exact resume without pickle: the random state as plain, JSON-serialisable data ---------------
     def get_rng_state(self) -> dict[str, Any]:
-        """The env's random state (generator, task sampler position, fixed layouts) as plain data.
+        """The env's random state (generator, task sampler position, goal seed) as plain data.
 
         With :meth:`set_rng_state` at an episode boundary, a restored env continues exactly.
         """
         return {
             "np_random": self.np_random.bit_generator.state,
             "sampler_next": self.sampler._next,
-            "fixed": {t: s.tolist() for t, s in self._fixed.items()},
+            "goal_seed": self._goal_seed,
         }
 
     def set_rng_state(self, state: Mapping[str, Any]) -> None:
         """Restore what :meth:`get_rng_state` returned."""
         self.np_random.bit_generator.state = dict(state["np_random"])
         self.sampler._next = state["sampler_next"]
-        self._fixed = {t: np.asarray(s, dtype=np.float64) for t, s in state["fixed"].items()}
+        self._goal_seed = state["goal_seed"]
+
+    @property
+    def rng_state(self) -> dict[str, Any]:
+        """:meth:`get_rng_state` / :meth:`set_rng_state` as an attribute (vector envs set it per sub-env)."""
+        return self.get_rng_state()
+
+    @rng_state.setter
+    def rng_state(self, state: Mapping[str, Any]) -> None:
+        self.set_rng_state(state)
 
     @property
     def task(self) -> str:
@@ -269,10 +278,10 @@ class ToyBCMDP(gym.Env):
         """Start an episode; ``options={"task": name}`` picks its task (the sampler is not advanced) and
         ``options={"variation": i}`` (or ``{"variation": {task: i}}``) its goal variation."""
         super().reset(seed=seed)
-        options = check_options(options, ("task", "variation"))
+        options = check_options(options, RESET_OPTIONS)
         if seed is not None:
             self.sampler.reseed()
-            self._fixed.clear()
+        self._goal_seed = goal_seed_after_reset(self._goal_seed, seed, options, self.goals, self.np_random)
         if options.get("task") is not None:
             task = task_in_suite(self.suite, options["task"])
         else:
@@ -281,15 +290,13 @@ class ToyBCMDP(gym.Env):
         self._task_id = self.suite.task_id(task)
         skill, colour = self._codes[task]
         variation = requested_variation(options, task)
+        if variation is None and self.goals == "fixed":
+            variation = fixed_variation(self._goal_seed, self._task_id)
         self._variation = NO_VARIATION if variation is None else variation
         if variation is not None:
             state = _variation_layout(skill, colour, variation).copy()
-        elif self.goals == "fixed" and task in self._fixed:
-            state = self._fixed[task].copy()
         else:
             state = sample_layout(self.np_random, skill, colour)
-            if self.goals == "fixed":
-                self._fixed[task] = state.copy()
         self._state = state
         self._target = _target(state, skill, colour)
         return self._observation(), self._info()
@@ -354,7 +361,7 @@ class ToyVectorEnv(VectorEnv):
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
     ) -> None:
         _check_render_mode(render_mode, ToyBCMDP.metadata["render_modes"])
-        _check_goals(goals)
+        check_goals(goals)
         if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer):
             raise TypeError(f"max_episode_steps must be an int, got {max_episode_steps!r}")
         if max_episode_steps <= 0:
@@ -365,7 +372,7 @@ class ToyVectorEnv(VectorEnv):
                 raise unknown("autoreset_mode", autoreset_mode, valid)
             autoreset_mode = AutoresetMode(autoreset_mode)
         self.autoreset_mode = autoreset_mode
-        self.suite = resolve_suite(suite, task)
+        self.suite = get_suite(suite, task=task)
         self.split_tasks = env_tasks(self.suite, split, task)
         self.tasks = tuple(sub_env_tasks(self.split_tasks, num_envs))
         self.num_envs = len(self.tasks)
@@ -391,7 +398,7 @@ class ToyVectorEnv(VectorEnv):
         self._skill, self._colour = codes[:, 0].copy(), codes[:, 1].copy()
         self._samplers = [TaskSampler((t,), task_sampling) for t in self.tasks]
         self._rngs: list[np.random.Generator | None] = [None] * n
-        self._fixed: list[np.ndarray | None] = [None] * n
+        self._goal_seed: int | None = None
         self._states = np.zeros((n, STATE_DIM), dtype=np.float64)
         self._targets = np.zeros((n, 2), dtype=np.float64)
         self._elapsed = np.zeros(n, dtype=np.int64)
@@ -413,7 +420,7 @@ class ToyVectorEnv(VectorEnv):
     # --- exact resume without pickle -----------------------------------------------------------------
 
     def get_rng_state(self) -> list[dict[str, Any]]:
-        """One JSON-serialisable dict per sub-env (generator, sampler position, fixed layout).
+        """One JSON-serialisable dict per sub-env (generator, sampler position, goal seed).
 
         With :meth:`set_rng_state` at an episode boundary (then ``reset()`` without a seed), a restored
         env continues exactly as the original would have.
@@ -422,9 +429,9 @@ class ToyVectorEnv(VectorEnv):
             {
                 "np_random": None if rng is None else rng.bit_generator.state,
                 "sampler_next": sampler._next,
-                "fixed": None if fixed is None else fixed.tolist(),
+                "goal_seed": self._goal_seed,
             }
-            for rng, sampler, fixed in zip(self._rngs, self._samplers, self._fixed)
+            for rng, sampler in zip(self._rngs, self._samplers)
         ]
 
     def set_rng_state(self, state: Sequence[Mapping[str, Any]]) -> None:
@@ -439,7 +446,7 @@ class ToyVectorEnv(VectorEnv):
                 rng.bit_generator.state = dict(s["np_random"])
                 self._rngs[i] = rng
             self._samplers[i]._next = s["sampler_next"]
-            self._fixed[i] = None if s["fixed"] is None else np.asarray(s["fixed"], dtype=np.float64)
+            self._goal_seed = s["goal_seed"]
 
     # --- Gymnasium API -------------------------------------------------------------------------------
 
@@ -450,7 +457,7 @@ class ToyVectorEnv(VectorEnv):
 
         ``options["variation"]``: an int for every reset sub-env, or ``{task: int}`` per task."""
         n = self.num_envs
-        options = check_options(options, ("reset_mask", "variation"))
+        options = check_options(options, ("reset_mask", "variation", "goal_seed"))
         if seed is None:
             seeds: list[int | None] = [None] * n
         elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
@@ -473,7 +480,10 @@ class ToyVectorEnv(VectorEnv):
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
                 self._samplers[i].reseed()
-                self._fixed[i] = None
+        base_seed = seed if isinstance(seed, int | np.integer) and not isinstance(seed, bool) else None
+        first = self._rngs[int(np.flatnonzero(mask)[0])]
+        self._goal_seed = goal_seed_after_reset(self._goal_seed, base_seed, options, self.goals, first)
+        for i in np.flatnonzero(mask):
             self._reset_sub_env(i, variations[i])
         self._autoreset[mask] = False
         self._needs_reset = False
@@ -560,15 +570,13 @@ class ToyVectorEnv(VectorEnv):
         rng = self._rngs[i]
         self._samplers[i].sample(rng)  # draws exactly what ToyBCMDP(task=...)'s sampler draws
         skill, colour = int(self._skill[i]), int(self._colour[i])
+        if variation is None and self.goals == "fixed":
+            variation = fixed_variation(self._goal_seed, int(self.task_ids[i]))
         self._variation[i] = NO_VARIATION if variation is None else variation
         if variation is not None:
             state = _variation_layout(skill, colour, variation).copy()
-        elif self.goals == "fixed" and self._fixed[i] is not None:
-            state = self._fixed[i].copy()
         else:
             state = sample_layout(rng, skill, colour)
-            if self.goals == "fixed":
-                self._fixed[i] = state.copy()
         self._states[i] = state
         self._targets[i] = _target(state, skill, colour)
         self._elapsed[i] = 0
@@ -608,8 +616,7 @@ def make_vector_env(
     validated, but the toy env is always the natively batched :class:`ToyVectorEnv` (one process; it is
     faster than either). Other keyword arguments are those of :class:`ToyVectorEnv`.
     """
-    if vector_strategy not in VECTOR_STRATEGIES:
-        raise unknown("vector_strategy", vector_strategy, VECTOR_STRATEGIES)
+    check_vector_strategy(vector_strategy)
     return ToyVectorEnv(
         suite=suite,
         split=split,

@@ -37,6 +37,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from gymnasium import spaces
 
+from bcmdp.registration import suite_of
+
 Observation = Mapping[str, Any]
 """A batched observation: ``{"observation": (N, D), "task_id": (N,), "embedding": (N, E), ...}``."""
 
@@ -129,13 +131,10 @@ class OraclePolicy:
     """The env family's scripted policy: the toy oracle, or Meta-World's hand-written policies."""
 
     def __init__(self, env_id: str, tasks: Sequence[str]) -> None:
-        import bcmdp
-
         self.tasks = tuple(tasks)
-        self.suite = bcmdp.registration.all_ids().get(env_id)
-        if self.suite is None:
-            raise PolicyLoadError(f"the oracle policy does not know the env id {env_id!r}")
-        self.toy = bcmdp.get_suite(self.suite).family == "toy" if self.suite != "MT1" else False
+        suite = suite_of(env_id, task=self.tasks[0] if len(set(self.tasks)) == 1 else None)
+        self.suite = suite.name
+        self.toy = suite.family == "toy"
 
     def __call__(self, obs: Observation) -> np.ndarray:
         if self.toy:

@@ -25,12 +25,11 @@ import gymnasium as gym
 import numpy as np
 
 from bcmdp._errors import unknown
-from bcmdp.envs.common import N_VARIATIONS
+from bcmdp.envs.common import N_VARIATIONS, check_goals, fixed_variation
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import SCHEMA, SCHEMA_VERSION, EvaluationResult, _jsonable, validate_record
+from bcmdp.registration import TOY_EPISODE_STEPS, resolve_id, suite_of
 
-"""Goal variations per task (Meta-World's 50; the toy has 50 numbered layouts too)."""
-GOALS = ("resample", "fixed")
 OUT_OF_RANGE = ("clip", "raise")
 _SCHEDULE_SALT = 0x5EED
 
@@ -88,39 +87,26 @@ def get_protocol(name: str | Protocol) -> Protocol:
     return PROTOCOLS[name]
 
 
-def resolve_env_id(env_id: str) -> tuple[str, str]:
-    """``(full id, suite name)``; ``"Toy-v0"`` is accepted for ``"bcmdp/Toy-v0"``."""
-    from bcmdp.registration import all_ids
-
-    ids = all_ids()
-    if env_id in ids:
-        return env_id, ids[env_id]
-    if f"bcmdp/{env_id}" in ids:
-        return f"bcmdp/{env_id}", ids[f"bcmdp/{env_id}"]
-    raise unknown("environment id", env_id, ids)
-
-
 def variation_schedule(
-    task_ids: Any, episodes: int, seed: int, goals: str = "resample", n_variations: int = N_VARIATIONS
+    task_ids: Any, episodes: int, seed: int, goals: str = "resample"
 ) -> np.ndarray:
     """The goal variation of every evaluation episode: an ``(n_tasks, episodes)`` int array.
 
     Row ``i`` depends only on ``(seed, task_ids[i])``, so a task's schedule is the same whichever split it
     is evaluated in. ``resample``: the first ``episodes`` entries of a chain of seeded permutations of
-    ``range(n_variations)`` (without replacement within each block of ``n_variations``); ``fixed``: one
-    seeded variation repeated.
+    ``range(N_VARIATIONS)`` (without replacement within each block of ``N_VARIATIONS``); ``fixed``: the
+    variation :func:`bcmdp.envs.common.fixed_variation` gives the task for ``seed``, repeated.
     """
-    if goals not in GOALS:
-        raise unknown("goals", goals, GOALS)
+    check_goals(goals)
     task_ids = np.asarray(task_ids, dtype=np.int64).reshape(-1)
     out = np.empty((len(task_ids), episodes), dtype=np.int64)
-    blocks = -(-episodes // n_variations)
+    blocks = -(-episodes // N_VARIATIONS)
     for row, task_id in enumerate(task_ids):
-        rng = np.random.default_rng([int(seed), int(task_id), _SCHEDULE_SALT])
         if goals == "fixed":
-            out[row] = int(rng.integers(n_variations))
-        else:
-            out[row] = np.concatenate([rng.permutation(n_variations) for _ in range(blocks)])[:episodes]
+            out[row] = fixed_variation(seed, task_id)
+            continue
+        rng = np.random.default_rng([int(seed), int(task_id), _SCHEDULE_SALT])
+        out[row] = np.concatenate([rng.permutation(N_VARIATIONS) for _ in range(blocks)])[:episodes]
     return out
 
 
@@ -188,7 +174,7 @@ def evaluate(
         method: the label reports use for this policy (default: the policy's name).
         progress: ``True`` for a tqdm bar on stderr, or a callable ``(episodes done, total)``.
     """
-    env_id, suite_name = resolve_env_id(env_id)
+    env_id = resolve_id(env_id)
     preset = get_protocol(protocol)
     if out_of_range not in OUT_OF_RANGE:
         raise unknown("out_of_range", out_of_range, OUT_OF_RANGE)
@@ -196,14 +182,7 @@ def evaluate(
     for key in ("split", "max_episode_steps", "goals", "num_envs", "vector_strategy", "autoreset_mode"):
         if key in env_kwargs:
             raise ValueError(f"pass {key!r} to evaluate() itself, not in env_kwargs")
-    import bcmdp
-
-    if suite_name == "MT1":
-        if "task" not in env_kwargs:
-            raise ValueError("bcmdp/MT1-v0 serves one task: pass env_kwargs={'task': NAME}")
-        suite = bcmdp.get_suite("MT1", task=env_kwargs["task"])
-    else:
-        suite = bcmdp.get_suite(suite_name)
+    suite = suite_of(env_id, task=env_kwargs.get("task"))
     split = suite.default_split if split is None else split
     if split not in suite.splits:
         raise unknown(f"split of {env_id}", split, suite.splits)
@@ -221,14 +200,11 @@ def evaluate(
     if max_episode_steps is not None:
         steps = int(max_episode_steps)
     elif toy:
-        from bcmdp.registration import TOY_EPISODE_STEPS
-
         steps = TOY_EPISODE_STEPS
     else:
         steps = preset.max_episode_steps
     goals = preset.goals if goals is None else goals
-    if goals not in GOALS:
-        raise unknown("goals", goals, GOALS)
+    check_goals(goals)
     if episodes < 1 or steps < 1 or envs_per_task < 1:
         raise ValueError(
             f"episodes_per_task ({episodes}), max_episode_steps ({steps}) and envs_per_task "
