@@ -24,6 +24,11 @@ from typing import Any
 
 import numpy as np
 
+from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
+from agents.envs import train_suite
+from agents.policy import load_agent
+from bcmdp.embeddings import embed_tasks
+
 MAX_STATES = 256
 """States per task averaged over for the attention map."""
 
@@ -51,8 +56,6 @@ def buffer_states(state: Any, size: Any, max_states: int = MAX_STATES) -> dict[i
 
 def suite_embeddings(suite: Any, embedding_model: str | None = None) -> np.ndarray:
     """The language embedding of every task of ``suite`` (held-out ones included), ``(n_tasks, D)``."""
-    from bcmdp.embeddings import embed_tasks
-
     return np.asarray(embed_tasks(list(suite.tasks), model=embedding_model), dtype=np.float32)
 
 
@@ -66,10 +69,11 @@ def interpret(
         "tasks": list(suite.tasks),
         "pretrained_similarity": cosine_similarity(table).tolist(),
     }
-    if hasattr(agent, "context_representations"):
-        z = agent.context_representations(table)
+    encoder = agent.encoder
+    if hasattr(encoder, "context_representations"):
+        z = encoder.context_representations(table)
         out["context_similarity"] = cosine_similarity(z).tolist()
-    if hasattr(agent, "attention_weights"):
+    if hasattr(encoder, "attention_weights"):
         states = states or {}
         pooled = np.concatenate(list(states.values())) if states else None
         if pooled is not None and len(pooled) > MAX_STATES:
@@ -78,7 +82,7 @@ def interpret(
         for task_id in range(len(suite.tasks)):
             s = states.get(task_id, pooled)
             s = None if s is None else s[None]
-            rows.append(agent.attention_weights(table[task_id : task_id + 1], s)[0])
+            rows.append(encoder.attention_weights(table[task_id : task_id + 1], s)[0])
         out["attention"] = np.stack(rows).tolist()
         out["attention_states"] = (
             "replay states of each task (pooled for tasks without data)" if states else "zero state"
@@ -163,17 +167,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", help="where to write the figures (default: the run folder)")
     args = parser.parse_args(argv)
 
-    from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
-    from agents.policy import load_agent
-    from agents.train import suite_of
-
     try:
         agent, state = load_agent(args.run)
     except (CheckpointError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     train = json.loads(state["config"]["train"])
-    suite = suite_of(train["env_id"], train.get("task"))
+    suite = train_suite(train["env_id"], train.get("task"))
     buf = to_numpy(state["buffer"])
     out = Path(args.out) if args.out else checkpoint_path(args.run).parent
     for path in write_figures(agent, suite, out, states=buffer_states(buf["state"], buf["size"])):

@@ -1,12 +1,12 @@
 """A trained agent as a bcmdp ``Policy``, and loading one from a run folder or checkpoint.
 
-``bcmdp evaluate --policy runs/my-run`` (or ``.../checkpoint.pt``) reaches :func:`load_policy` through
-``bcmdp.evaluation``'s hook for the ``agents`` package::
+``bcmdp evaluate --policy runs/my-run`` (or ``.../checkpoint.pt``) reaches :data:`RUN_LOADER` through
+the ``bcmdp.policy_loaders`` entry point this package declares in its ``pyproject.toml``; in Python::
 
-    from agents.policy import load_policy
+    from agents.policy import load_run_policy
     from bcmdp.evaluation import evaluate
 
-    record = evaluate(load_policy("runs/my-run"), "bcmdp/MT10-ZS-v0", split="test", protocol="care")
+    record = evaluate(load_run_policy("runs/my-run"), "bcmdp/MT10-ZS-v0", split="test", protocol="care")
 
 The agent is rebuilt from the sizes stored in the checkpoint (no environment is built) and acts
 deterministically (the tanh of the policy mean), as in the paper's evaluation.
@@ -16,13 +16,17 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from agents.checkpoint import CheckpointError, load_checkpoint
+from agents.checkpoint import CHECKPOINT_NAME, FORMAT, CheckpointError, load_checkpoint
+from agents.common.spaces import obs_spec
+from agents.registry import config_from_dict, make_agent
 
 
 class AgentPolicy:
@@ -59,8 +63,6 @@ class AgentPolicy:
 
 def spaces_payload(observation_space: spaces.Dict, action_space: spaces.Box) -> dict[str, Any]:
     """The sizes an agent is built from, as plain data for a checkpoint."""
-    from agents.common.spaces import obs_spec
-
     spec = obs_spec(observation_space, action_space)
     return {
         "state_dim": spec.state_dim,
@@ -88,22 +90,48 @@ def load_agent(
     path: str | os.PathLike[str], device: str | torch.device = "cpu"
 ) -> tuple[Any, dict[str, Any]]:
     """``(agent, checkpoint)`` from a run folder or a checkpoint file written by ``agents.train``."""
-    from agents.registry import AGENTS
-    from agents.train import agent_config_from_dict
-
     state = load_checkpoint(path)
     if "spaces" not in state:
         raise CheckpointError(f"{path}: the checkpoint does not record the agent's spaces; it is incomplete")
-    config = agent_config_from_dict(json.loads(state["config"]["agent"]))
+    config = config_from_dict(json.loads(state["config"]["agent"]))
     obs_space, act_space = spaces_from_payload(state["spaces"])
-    agent = AGENTS[config.name](config, obs_space, act_space, device=device, seed=0)
+    agent = make_agent(config, obs_space, act_space, device=device, seed=0)
     agent.load_state_dict(state["agent"])
     return agent, state
 
 
-def load_policy(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> AgentPolicy:
-    """A deterministic :class:`AgentPolicy` from a run folder or a checkpoint file (the hook
-    ``bcmdp.evaluation`` calls for ``bcmdp evaluate --policy PATH``)."""
+def load_run_policy(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> AgentPolicy:
+    """A deterministic :class:`AgentPolicy` from a run folder or a checkpoint file."""
     agent, state = load_agent(path, device=device)
     preset = json.loads(state["config"].get("preset", '"agent"'))
     return AgentPolicy(agent, name=f"{preset} ({state.get('env_id', '?')}, step {state['counters']['step']})")
+
+
+def is_agents_checkpoint(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a file written by :func:`agents.checkpoint.save_checkpoint`, decided by its
+    content without unpickling anything: a torch zip archive whose pickled record names the format tag."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            records = [n for n in archive.namelist() if n.endswith("/data.pkl")]
+            return len(records) == 1 and FORMAT.encode() in archive.read(records[0])
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+class RunLoader:
+    """The ``bcmdp.policy_loaders`` entry point of this package: run folders of ``agents.train`` and
+    their checkpoint files (decided by content, whatever the file is called)."""
+
+    name = "agents"
+
+    def claims(self, spec: str) -> bool:
+        path = Path(spec)
+        if path.is_dir():
+            return (path / CHECKPOINT_NAME).is_file()
+        return path.is_file() and is_agents_checkpoint(path)
+
+    def load(self, spec: str, context: Any) -> AgentPolicy:
+        return load_run_policy(spec)
+
+
+RUN_LOADER = RunLoader()

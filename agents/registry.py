@@ -1,5 +1,5 @@
-"""Named presets and ``make_agent``: the one place that maps a name to a config and a config to an
-agent class."""
+"""Names: every method, every preset, and ``make_agent``. The one place that maps a name to a config
+and a config to the parts of an agent."""
 
 from __future__ import annotations
 
@@ -9,9 +9,14 @@ from typing import Any
 import torch
 from gymnasium import spaces
 
-from agents.baselines import TaskEncoderSACAgent, TaskEncoderSACConfig
-from agents.care import CAREAgent, CAREConfig
+from agents import care, sac
+from agents.baselines import task_encoder
+from agents.care import CAREConfig
 from agents.sac import SACAgent, SACConfig
+from agents.sac.parts import Method
+
+METHODS: dict[str, Method] = {m.name: m for m in (sac.METHOD, care.METHOD, task_encoder.METHOD)}
+"""Method name (a config's ``name`` field) -> its config class and parts builder."""
 
 # Small, fast-learning settings for tests on the toy suite (not a paper setting; measured in
 # docs/agents.md, the "Presets" paragraph). The toy's reward is -distance after the move, so the greedy
@@ -45,16 +50,16 @@ PRESETS: dict[str, SACConfig] = {
         50, attention="mlp", context_losses=("critic",), encoder_losses=("critic",)
     ),
     # baselines (appendix table 3)
-    "sac-te-mt10": TaskEncoderSACConfig(),
-    "sac-te-mt50": TaskEncoderSACConfig(),
+    "sac-te-mt10": task_encoder.TaskEncoderSACConfig(),
+    "sac-te-mt50": task_encoder.TaskEncoderSACConfig(),
     # fast settings for the toy suite (tests, smoke runs)
     "sac-toy": SACConfig(**_TOY),
     "care-toy": CAREConfig(n_experts=4, mixture_mlp=False, **_TOY),
 }
 """Preset name -> frozen config. Derive variants with ``PRESETS[name].replace(field=value)``."""
 
-AGENTS: dict[str, type[SACAgent]] = {"sac": SACAgent, "care": CAREAgent, "sac-te": TaskEncoderSACAgent}
-"""``config.name`` -> agent class."""
+PAPER_DEFAULTS = ("care", "sac")
+"""Short names that pick the paper's preset for the suite (see :func:`preset_for`)."""
 
 
 def get_config(name: str, **changes: Any) -> SACConfig:
@@ -66,6 +71,27 @@ def get_config(name: str, **changes: Any) -> SACConfig:
     return PRESETS[name].replace(**changes) if changes else PRESETS[name]
 
 
+def preset_for(name: str, suite: Any) -> str:
+    """A preset name; ``care`` / ``sac`` pick the paper's preset that fits ``suite`` (``-toy`` on the toy
+    family, ``-mt10`` up to 10 tasks, ``-mt50`` beyond)."""
+    if name in PRESETS:
+        return name
+    if name in PAPER_DEFAULTS:
+        if suite.family == "toy":
+            return f"{name}-toy"
+        return f"{name}-mt10" if suite.n_tasks <= 10 else f"{name}-mt50"
+    get_config(name)  # raises with the closest names
+    return name
+
+
+def config_from_dict(d: dict[str, Any]) -> SACConfig:
+    """An agent config saved as a plain dict (a checkpoint's), as its method's dataclass."""
+    name = d.get("name")
+    if name not in METHODS:
+        raise KeyError(f"the saved agent config names method {name!r}; this bcmdp knows {', '.join(METHODS)}")
+    return METHODS[name].config.from_dict(d)
+
+
 def make_agent(
     name_or_config: str | SACConfig,
     observation_space: spaces.Space,
@@ -74,10 +100,13 @@ def make_agent(
     seed: int = 0,
     **changes: Any,
 ) -> SACAgent:
-    """Build an agent from a preset name (``"care-mt10"``) or a config, and a bcmdp env's spaces."""
+    """An agent from a preset name (``"care-mt10"``) or a config, and a bcmdp env's spaces."""
     config = get_config(name_or_config, **changes) if isinstance(name_or_config, str) else name_or_config
     if changes and not isinstance(name_or_config, str):
         config = config.replace(**changes)
-    if config.name not in AGENTS:
-        raise KeyError(f"no agent class for config name {config.name!r}; known: {', '.join(AGENTS)}")
-    return AGENTS[config.name](config, observation_space, action_space, device=device, seed=seed)
+    if config.name not in METHODS:
+        raise KeyError(f"no method {config.name!r}; known: {', '.join(METHODS)}")
+    method = METHODS[config.name]
+    if not isinstance(config, method.config):
+        raise TypeError(f"method {method.name!r} takes {method.config.__name__}, not {type(config).__name__}")
+    return SACAgent(config, observation_space, action_space, method.build, device=device, seed=seed)

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections.abc import Sequence
 
+import gymnasium as gym
+import numpy as np
+
+from bcmdp.embeddings import DEFAULT_MODEL, EmbeddingError, embed_tasks, embedding_dim
+from bcmdp.evaluation import evaluate, save_result
+from bcmdp.evaluation.report import write_report
 from bcmdp.registration import all_ids, resolve_id, suite_of
-from bcmdp.suites import SUITES, get_suite
+from bcmdp.suites import get_suite
 from bcmdp.tasks import all_tasks
 
 
@@ -18,7 +25,7 @@ def cmd_list(args: argparse.Namespace) -> None:
         if suite_name == "MT1":
             print(f"  {env_id:20s} one task (task= required), split all")
             continue
-        suite = SUITES[suite_name]
+        suite = suite_of(env_id)
         splits = ", ".join(f"{k} ({len(v)})" for k, v in suite.splits.items())
         print(f"  {env_id:20s} {suite.n_tasks:2d} tasks; splits: {splits}")
     if args.tasks:
@@ -28,8 +35,6 @@ def cmd_list(args: argparse.Namespace) -> None:
 
 
 def cmd_describe(args: argparse.Namespace) -> None:
-    from bcmdp.embeddings import DEFAULT_MODEL, embedding_dim
-
     env_id = resolve_id(args.env_id)
     suite = suite_of(env_id, task=args.task)
     model = args.model or DEFAULT_MODEL
@@ -55,8 +60,6 @@ def cmd_describe(args: argparse.Namespace) -> None:
 
 
 def cmd_embed(args: argparse.Namespace) -> None:
-    from bcmdp.embeddings import embed_tasks
-
     names = list(get_suite(args.suite).tasks) if args.suite else list(all_tasks())
     start = time.perf_counter()
     table = embed_tasks(names, model=args.model, cache_dir=args.cache_dir)
@@ -67,9 +70,6 @@ def cmd_embed(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    import gymnasium as gym
-    import numpy as np
-
     from bcmdp.envs.metaworld import scripted_action
 
     envs = gym.make_vec(args.env_id, max_episode_steps=args.steps)
@@ -91,10 +91,6 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
-    import json
-
-    from bcmdp.evaluation import evaluate, save_result
-
     env_kwargs = {}
     if args.env_kwargs:
         try:
@@ -149,8 +145,6 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> None:
-    from bcmdp.evaluation.report import write_report
-
     md = write_report(args.results, args.out, reference=args.reference, plots=not args.no_plots)
     print(md.read_text(), end="")
     print(f"wrote {md}" + ("" if args.no_plots else f" and its plots in {md.parent}"))
@@ -242,8 +236,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from bcmdp.embeddings import EmbeddingError
-
     args = build_parser().parse_args(argv)
     try:
         args.func(args)

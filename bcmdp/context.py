@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from bcmdp._errors import unknown
+from bcmdp.embeddings import embed_tasks
 from bcmdp.suites import Suite
 from bcmdp.tasks import get_task
 
@@ -88,8 +89,6 @@ class TaskContexts:
         self.descriptions = tuple(overrides.get(t, get_task(t).description) for t in suite.tasks)
         self.embeddings: np.ndarray | None = None
         if "embedding" in self.keys:
-            from bcmdp.embeddings import embed_tasks
-
             table = embed_tasks(
                 list(suite.tasks),
                 model=embedding_model,

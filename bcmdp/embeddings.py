@@ -31,6 +31,7 @@ import numpy as np
 
 from bcmdp._errors import unknown
 from bcmdp.io import atomic_write
+from bcmdp.tasks import get_task
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -495,8 +496,6 @@ def embed_tasks(
     Returns a float32 ``(len(task_names), dim)`` array in the order of ``task_names``. Every key of
     ``descriptions`` must be one of ``task_names``.
     """
-    from bcmdp.tasks import get_task
-
     if isinstance(task_names, str):
         raise TypeError("task_names must be a sequence of task names, not a single string")
     task_names = list(task_names)

@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from agents.train import TrainConfig, Trainer
+from agents.trainer import TrainConfig, Trainer
 
 
 def main(argv=None) -> int:

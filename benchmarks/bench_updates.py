@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import tempfile
 import time
 
 import gymnasium as gym
@@ -26,6 +27,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from agents import make_agent
 from agents.common import ReplayBuffer
+from agents.policy import AgentPolicy
+from agents.trainer import TrainConfig, Trainer
+from bcmdp.evaluation import evaluate
 
 STATE, TASKS, EMB, ACT, PER_TASK = 39, 10, 384, 4, 128
 
@@ -176,23 +180,39 @@ def _stderr(x: np.ndarray) -> float:
 
 
 def learning(seeds: list[int], steps: int) -> None:
-    """Toy-suite return and success of CARE after the same number of vector steps, fp32 vs bf16, with
-    the same seeds (and uniform random actions for reference)."""
-    from agents.common.quicktrain import evaluate, train
+    """Toy-suite return and success of CARE after the same number of vector steps through the trainer,
+    fp32 vs bf16, with the same seeds (and uniform random actions for reference)."""
+    def score(policy, seed: int) -> tuple[float, float]:
+        rec = evaluate(policy, "bcmdp/Toy-v0", episodes_per_task=10, seed=seed, goals="resample")
+        return float(rec["overall"]["mean_return"]), rec.success
 
     print(f"\n== learning effect of bf16: care-toy on bcmdp/Toy-v0, {steps} vector steps, seeds {seeds}")
-    rng = np.random.default_rng(0)
-    rand = evaluate(
-        lambda o: rng.uniform(-1, 1, (len(o["task_id"]), 2)), "bcmdp/Toy-v0", episodes=10, seed=1000
-    )
-    print(f"random actions: return {rand['return']:.1f}, success {rand['success']:.3f}")
+    ret, succ = score("random", 1000)
+    print(f"random actions: return {ret:.1f}, success {succ:.3f}")
+    root = tempfile.mkdtemp(prefix="bench-updates-")
     for bf16 in (False, True):
         res = []
         t = time.perf_counter()
         for s in seeds:
-            agent = train("care-toy", "bcmdp/Toy-v0", steps, seed=s, bf16=bf16)
-            res.append(evaluate(agent, "bcmdp/Toy-v0", episodes=10, seed=1000 + s))
-        ret, succ = np.array([r["return"] for r in res]), np.array([r["success"] for r in res])
+            cfg = TrainConfig(
+                env_id="bcmdp/Toy-v0",
+                agent="care-toy",
+                steps_per_task=steps,
+                seed=s,
+                goals="resample",
+                eval_every=0,
+                eval_episodes=1,
+                run_dir=f"{root}/{'bf16' if bf16 else 'fp32'}-{s}",
+                interpret=False,
+                tensorboard=False,
+                progress=False,
+                agent_overrides=(f"bf16={str(bf16).lower()}", "num_threads=1"),
+            )
+            trainer = Trainer(cfg, quiet=True)
+            trainer.run()
+            trainer.close()
+            res.append(score(AgentPolicy(trainer.agent), 1000 + s))
+        ret, succ = np.array([r[0] for r in res]), np.array([r[1] for r in res])
         print(
             f"{'bf16' if bf16 else 'fp32'}: return {ret.mean():.1f} +- {_stderr(ret):.1f}, "
             f"success {succ.mean():.3f} +- {_stderr(succ):.3f} (per seed {np.round(succ, 3).tolist()}), "

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _learning import print_run  # noqa: E402
 
-from agents.train import TrainConfig, Trainer  # noqa: E402
+from agents.trainer import TrainConfig, Trainer  # noqa: E402
 
 
 def main(argv=None) -> int:

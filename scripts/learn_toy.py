@@ -21,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from agents.train import TrainConfig, Trainer
+from agents.trainer import TrainConfig, Trainer
 
 FAST = ("num_threads=1",)
 

@@ -10,8 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from bcmdp.registration import all_ids
-from bcmdp.suites import SUITES
+from bcmdp import all_ids, suite_of
 from bcmdp.tasks import METAWORLD_OBSERVATION_LAYOUT, all_tasks
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
@@ -31,13 +30,13 @@ def environments_page() -> str:
         if suite_name == "MT1":
             lines.append(f"| `{env_id}` | MT1 | 1 (`task=` required, any of the 50) | all |")
             continue
-        suite = SUITES[suite_name]
+        suite = suite_of(env_id)
         splits = ", ".join(f"`{k}` ({len(v)})" for k, v in suite.splits.items())
         lines.append(f"| `{env_id}` | {suite_name} | {suite.n_tasks} | {splits} |")
     for env_id, suite_name in all_ids().items():
         if suite_name == "MT1":
             continue
-        suite = SUITES[suite_name]
+        suite = suite_of(env_id)
         lines += ["", f"## `{env_id}`", "", "| id | task | split | description |", "|---|---|---|---|"]
         for task_id, name in enumerate(suite.tasks):
             split = ", ".join(s for s, members in suite.splits.items() if s != "all" and name in members)

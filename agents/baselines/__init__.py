@@ -1,13 +1,8 @@
-"""The paper's other rows that fit the shared SAC update. Each is one encoder plugged into SACAgent.
+"""The CARE paper's other rows, each a method (config + parts) on the SAC core.
 
-- :class:`TaskEncoderSACAgent`: multi-task SAC + task encoder (appendix table 3: a learned embedding
-  of the task id, then two fully connected layers; embedding, hidden and output sizes 50). The state
-  is concatenated with the task encoding; the encoder is shared by actor and critic and trained by
-  both losses.
-
-Multi-headed SAC, PCGrad, Soft Modularization and FiLM are not implemented.
+- :mod:`agents.baselines.task_encoder`: multi-task SAC + task encoder (appendix table 3).
 """
 
-from agents.baselines.task_encoder import TaskEncoderSACAgent, TaskEncoderSACConfig
+from agents.baselines import task_encoder
 
-__all__ = ["TaskEncoderSACAgent", "TaskEncoderSACConfig"]
+__all__ = ["task_encoder"]

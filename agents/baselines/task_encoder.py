@@ -1,16 +1,18 @@
-"""Multi-task SAC + task encoder: ``z = state :: MLP(Embedding(task_id))``."""
+"""Multi-task SAC + task encoder (the CARE paper's "MT-SAC + task encoder" row, appendix table 3):
+``z = state :: MLP(Embedding(task_id))``, a learned embedding of the task id (size 50) through two
+fully connected layers (hidden and output 50), shared by actor and critic and trained by both losses."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 
 from agents.common.nets import mlp
 from agents.common.spaces import ObsSpec
-from agents.sac.agent import SACAgent
 from agents.sac.config import SACConfig
+from agents.sac.networks import with_shared_heads
+from agents.sac.parts import Encoder, Method, Parts
 
 
 @dataclass(frozen=True)
@@ -28,20 +30,25 @@ class TaskEncoderSACConfig(SACConfig):
     """Output size of the task encoder (paper: 50)."""
 
 
-class TaskIdEncoder(nn.Module):
+class TaskIdEncoder(Encoder):
     def __init__(self, spec: ObsSpec, cfg: TaskEncoderSACConfig) -> None:
         super().__init__()
-        self.embedding = nn.Embedding(spec.n_tasks, cfg.task_embedding_dim)
+        self.embedding = torch.nn.Embedding(spec.n_tasks, cfg.task_embedding_dim)
         self.mlp = mlp(cfg.task_embedding_dim, cfg.task_encoder_hidden, cfg.task_encoder_dim, 1)
         self.out_dim = spec.state_dim + cfg.task_encoder_dim
 
-    def forward(self, obs: dict[str, torch.Tensor], *_: bool) -> torch.Tensor:
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         state = obs["observation"]
         return torch.cat([state, self.mlp(self.embedding(obs["task_id"])).to(state.dtype)], dim=-1)
 
 
-class TaskEncoderSACAgent(SACAgent):
-    """Multi-task SAC whose task input is a learned encoding of the task id."""
+def build(spec: ObsSpec, cfg: TaskEncoderSACConfig) -> Parts:
+    return with_shared_heads(TaskIdEncoder(spec, cfg), spec, cfg)
 
-    def _make_encoder(self) -> nn.Module:
-        return TaskIdEncoder(self.spec, self.config)  # type: ignore[arg-type]
+
+METHOD = Method(
+    name="sac-te",
+    config=TaskEncoderSACConfig,
+    build=build,
+    summary="multi-task SAC + task encoder (CARE paper, appendix table 3): a learned task-id embedding",
+)

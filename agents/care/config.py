@@ -5,8 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agents.sac.config import SACConfig
-
-LOSS_NAMES = ("actor", "critic")
+from agents.sac.parts import LOSSES
 
 
 @dataclass(frozen=True)
@@ -67,13 +66,13 @@ class CAREConfig(SACConfig):
         if self.top_k is not None and not 1 <= self.top_k <= self.n_experts:
             raise ValueError(f"top_k must be None or in [1, n_experts={self.n_experts}], got {self.top_k}")
         for f in ("context_losses", "encoder_losses"):
-            bad = set(getattr(self, f)) - set(LOSS_NAMES)
+            bad = set(getattr(self, f)) - set(LOSSES)
             if bad:
-                raise ValueError(f"{f} may hold only {LOSS_NAMES}, got {sorted(bad)}")
-            if not self.share_encoders and set(getattr(self, f)) != set(LOSS_NAMES):
+                raise ValueError(f"{f} may hold only {LOSSES}, got {sorted(bad)}")
+            if not self.share_encoders and set(getattr(self, f)) != set(LOSSES):
                 raise ValueError(
                     f"with share_encoders=False each stack is trained by its own loss; leave {f} at "
-                    f"{LOSS_NAMES} (it only routes gradients into a shared stack)"
+                    f"{LOSSES} (it only routes gradients into a shared stack)"
                 )
         if self.task_input != "none":
             raise ValueError("CARE reads the task from its context; task_input must be 'none'")

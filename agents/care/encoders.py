@@ -1,4 +1,5 @@
-"""CARE's encoders: the context encoder, the k state encoders, the attention and the mixture.
+"""CARE's encoder: the context encoder, the k state encoders, the attention and the mixture, and the
+rule of which loss may train which part of its output.
 
 Shapes: state ``(B, S)``, embedding ``(B, D)``, expert outputs ``(k, B, E)`` (one batched matmul per
 layer for all k experts), attention weights ``(B, k)``, output ``z = z_enc :: z_context``, ``(B, E + C)``.
@@ -8,12 +9,14 @@ from __future__ import annotations
 
 import contextlib
 
+import numpy as np
 import torch
 from torch import nn
 
 from agents.care.config import CAREConfig
 from agents.common.nets import EnsembleMLP, mlp
 from agents.common.spaces import ObsSpec
+from agents.sac.parts import Encoder
 
 
 def attention_weights(logits: torch.Tensor, top_k: int | None) -> torch.Tensor:
@@ -28,7 +31,7 @@ def attention_weights(logits: torch.Tensor, top_k: int | None) -> torch.Tensor:
     return w / w.sum(-1, keepdim=True)
 
 
-class CAREEncoder(nn.Module):
+class CAREEncoder(Encoder):
     """The state encoding of CARE, Algorithm 1 lines 2-7:
 
     ``z_context = C(embedding)``; ``z_enc^j = E_j(s)`` for j = 1..k; ``alpha = softmax(z_enc^j .
@@ -58,9 +61,6 @@ class CAREEncoder(nn.Module):
         self.autocast = True
         """Let an enclosing bf16 autocast region apply here too (False keeps these small layers in fp32)."""
 
-    def context_parameters(self) -> list[nn.Parameter]:
-        return list(self.context.parameters())
-
     def attention(self, z_experts: torch.Tensor, z_context: torch.Tensor) -> torch.Tensor:
         """``(k, B, E), (B, C) -> (B, k)`` attention weights (rows sum to 1)."""
         if self.attention_mlp is None:
@@ -70,31 +70,70 @@ class CAREEncoder(nn.Module):
             logits = self.attention_mlp(z_context)
         return attention_weights(logits, self.cfg.top_k)
 
-    def parts(
-        self, obs: dict[str, torch.Tensor], context_grad: bool = True, mixture_grad: bool = True
-    ) -> dict[str, torch.Tensor]:
+    def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Every intermediate: ``z_context``, ``z_experts``, ``weights``, ``z_enc`` and ``z``."""
         z_context = self.context(obs["embedding"])
-        if not context_grad:
-            z_context = z_context.detach()
         attention_input = z_context.detach() if self.cfg.detach_attention_input else z_context
         z_experts = self.experts(obs["observation"])
         weights = self.attention(z_experts, attention_input)
         mixed = (weights.to(z_experts.dtype).transpose(0, 1).unsqueeze(-1) * z_experts).sum(0)
         z_enc = self.mixture(mixed)
-        if not mixture_grad:
-            z_enc = z_enc.detach()
         z = torch.cat([z_enc, z_context.to(z_enc.dtype)], dim=-1)
         return {"z_context": z_context, "z_experts": z_experts, "weights": weights, "z_enc": z_enc, "z": z}
 
-    def forward(
-        self, obs: dict[str, torch.Tensor], context_grad: bool = True, mixture_grad: bool = True
-    ) -> torch.Tensor:
-        grad = torch.is_grad_enabled() and (context_grad or mixture_grad)
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         no_autocast = (
             contextlib.nullcontext()
             if self.autocast
             else torch.autocast(obs["observation"].device.type, enabled=False)
         )
-        with torch.set_grad_enabled(grad), no_autocast:
-            return self.parts(obs, context_grad, mixture_grad)["z"]
+        with no_autocast:
+            return self.parts(obs)["z"]
+
+    def route(self, grad: torch.Tensor, loss: str) -> torch.Tensor | None:
+        """Keep the ``z_enc`` columns of ``d loss / d z`` if ``loss`` is in ``encoder_losses`` and the
+        ``z_context`` columns if it is in ``context_losses`` (``z = z_enc :: z_context``)."""
+        cfg = self.cfg
+        keep_enc, keep_ctx = loss in cfg.encoder_losses, loss in cfg.context_losses
+        if keep_enc and keep_ctx:
+            return grad
+        if not (keep_enc or keep_ctx):
+            return None
+        mask = torch.zeros(grad.shape[-1], dtype=grad.dtype, device=grad.device)
+        if keep_enc:
+            mask[: cfg.encoder_dim] = 1
+        else:
+            mask[cfg.encoder_dim :] = 1
+        return grad * mask
+
+    # -- interpretability -------------------------------------------------------------------------
+    def _table(self, task_embeddings: np.ndarray) -> torch.Tensor:
+        device = next(self.parameters()).device
+        return torch.as_tensor(np.asarray(task_embeddings), dtype=torch.float32, device=device)
+
+    @torch.no_grad()
+    def context_representations(self, task_embeddings: np.ndarray) -> np.ndarray:
+        """``z_context`` of each row of a ``(n_tasks, D)`` embedding table: ``(n_tasks, context_dim)``."""
+        return self.context(self._table(task_embeddings)).float().cpu().numpy()
+
+    @torch.no_grad()
+    def attention_weights(self, task_embeddings: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
+        """Attention of each task over the k encoders, ``(n_tasks, k)``, rows summing to 1.
+
+        With ``attention="mlp"`` the weights depend on the context only and ``states`` is ignored.
+        With the paper's ``"dot"`` attention they depend on the state too: pass ``states`` as
+        ``(n_tasks, M, S)`` (M states per task, e.g. from the replay buffer) or ``(M, S)`` (the same
+        states for every task); the result is the mean over the M states. Without states, the zero
+        state is used.
+        """
+        table = self._table(task_embeddings)
+        n = table.shape[0]
+        if states is None:
+            states = np.zeros((n, 1, self.experts.layers[0].in_features), np.float32)
+        states_t = torch.as_tensor(np.asarray(states), dtype=torch.float32, device=table.device)
+        if states_t.dim() == 2:
+            states_t = states_t.unsqueeze(0).expand(n, -1, -1)
+        m = states_t.shape[1]
+        obs = {"observation": states_t.reshape(n * m, -1), "embedding": table.repeat_interleave(m, dim=0)}
+        w = self.parts(obs)["weights"].float()
+        return w.reshape(n, m, -1).mean(1).cpu().numpy()

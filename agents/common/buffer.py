@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from agents.common.seeding import resolve_device
+from agents.common.device import resolve_device
 from agents.common.spaces import obs_spec
 
 

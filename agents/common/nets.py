@@ -11,9 +11,15 @@ from torch import nn
 
 def orthogonal_init(module: nn.Module, generator: torch.Generator | None = None) -> None:
     """Orthogonal weights and zero biases for every ``nn.Linear`` and :class:`EnsembleLinear` inside
-    ``module`` (the reference implementation's initialisation), drawn from ``generator``."""
+    ``module``, and standard-normal rows for every ``nn.Embedding`` (PyTorch's own default), all drawn
+    from ``generator`` so that nothing depends on torch's global random state.
+
+    Orthogonal initialisation is bcmdp's choice (the CARE paper does not name one; the authors' released
+    code initialises with Xavier-uniform weights and zero biases)."""
     for m in module.modules():
-        if isinstance(m, nn.Linear):
+        if isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, generator=generator)
+        elif isinstance(m, nn.Linear):
             nn.init.orthogonal_(m.weight, generator=generator)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)

@@ -1,6 +1,8 @@
-"""Multi-task SAC with a per-task learned temperature."""
+"""The SAC core (per-task learned temperature) and multi-task SAC as a method on it."""
 
 from agents.sac.agent import SACAgent
 from agents.sac.config import SACConfig
+from agents.sac.method import METHOD
+from agents.sac.parts import Encoder, GradientRule, MeanGradient, Method, Parts
 
-__all__ = ["SACAgent", "SACConfig"]
+__all__ = ["METHOD", "Encoder", "GradientRule", "MeanGradient", "Method", "Parts", "SACAgent", "SACConfig"]

@@ -1,10 +1,10 @@
-"""Multi-task SAC: twin Q functions with target copies, a tanh-Gaussian actor and one learned
+"""The SAC core: twin Q functions with target copies, a tanh-Gaussian actor and one learned
 temperature per task ("disentangled" alpha), trained on stratified per-task batches.
 
-The update reads like SAC's pseudocode (critic step, actor and temperature step, Polyak step). The
-networks see the task through an *encoder* ``f(obs) -> features``: for multi-task SAC it is the state
-concatenated with a one-hot task id and has no parameters; CARE (:mod:`agents.care.agent`) plugs in its
-mixture of encoders instead and reuses this update.
+The update reads like SAC's pseudocode (critic step, actor and temperature step, Polyak step). What
+the networks see, the networks themselves and how losses become gradients are the method's
+:class:`~agents.sac.parts.Parts` (multi-task SAC, CARE, the baselines), built by
+:func:`agents.registry.make_agent`; this module does not know which method it runs.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -20,70 +21,27 @@ from gymnasium import spaces
 from torch import nn
 
 from agents.common.buffer import Batch
-from agents.common.nets import EnsembleMLP, mlp, orthogonal_init
-from agents.common.seeding import fast_bf16, resolve_device
+from agents.common.device import fast_bf16, resolve_device
+from agents.common.nets import orthogonal_init
 from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
-
-LOSSES = ("actor", "critic")
-
-
-class OneHotTaskInput(nn.Module):
-    """Multi-task SAC's input: ``state :: one_hot(task_id)`` (or the state alone). No parameters."""
-
-    def __init__(self, spec: ObsSpec, one_hot: bool) -> None:
-        super().__init__()
-        self.n_tasks = spec.n_tasks if one_hot else 0
-        self.out_dim = spec.state_dim + self.n_tasks
-
-    def forward(self, obs: dict[str, torch.Tensor], context_grad: bool = True, mixture_grad: bool = True):
-        state = obs["observation"]
-        if not self.n_tasks:
-            return state
-        one_hot = nn.functional.one_hot(obs["task_id"], self.n_tasks).to(state.dtype)
-        return torch.cat([state, one_hot], dim=-1)
-
-
-class Actor(nn.Module):
-    """Tanh-Gaussian policy head on an MLP trunk; the log-std is clamped to its bounds, so a fresh
-    policy (outputs near 0) is close to a standard Gaussian before the tanh (paper: "policy
-    initialization: standard Gaussian")."""
-
-    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig) -> None:
-        super().__init__()
-        self.trunk = mlp(in_dim, cfg.hidden_dim, 2 * action_dim, cfg.hidden_layers)
-        self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
-
-    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.trunk(features).float().chunk(2, dim=-1)
-        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
-
-
-class TwinCritic(nn.Module):
-    """Two Q functions as one ensemble: each layer is a single ``baddbmm`` over both critics."""
-
-    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig, n_critics: int = 2) -> None:
-        super().__init__()
-        self.q = EnsembleMLP(n_critics, in_dim + action_dim, cfg.hidden_dim, 1, cfg.hidden_layers)
-
-    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
-        x = torch.cat([features, action.to(features.dtype)], dim=-1)
-        return self.q(x).squeeze(-1).float()
+from agents.sac.parts import MeanGradient, Parts
 
 
 class SACAgent:
-    """Multi-task SAC.
+    """Multi-task SAC on a method's parts.
 
     Args:
-        config: the hyperparameters.
+        config: the hyperparameters (a :class:`SACConfig` or a method's subclass).
         observation_space, action_space: a bcmdp env's spaces (single or batched).
+        build: ``build(spec, config) -> Parts``, the method's parts (see :mod:`agents.sac.parts`).
         device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda:0"``, ...
         seed: seeds network initialisation and the policy-noise generator (no global RNG is used).
 
     Public API: :meth:`act`, :meth:`update`, :meth:`state_dict`, :meth:`load_state_dict`,
-    :attr:`config`, :attr:`spec`, :attr:`device`, :attr:`num_updates`, :meth:`temperatures`.
+    :attr:`config`, :attr:`spec`, :attr:`device`, :attr:`encoder`, :attr:`num_updates`,
+    :meth:`temperatures`.
     """
 
     def __init__(
@@ -91,6 +49,7 @@ class SACAgent:
         config: SACConfig,
         observation_space: spaces.Space,
         action_space: spaces.Space,
+        build: Callable[[ObsSpec, SACConfig], Parts],
         device: str | torch.device = "auto",
         seed: int = 0,
     ) -> None:
@@ -103,13 +62,14 @@ class SACAgent:
             torch.set_num_threads(config.num_threads)
         init_gen = torch.Generator().manual_seed(seed)
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
-        spec = self.spec
 
-        self.encoder = self._make_encoder()
-        self.actor_encoder = self.encoder if self.shared_encoder else self._make_encoder()
-        feat = self.encoder.out_dim
-        self.actor = Actor(feat, spec.action_dim, config)
-        self.critic = TwinCritic(feat, spec.action_dim, config)
+        parts = build(self.spec, config)
+        self.encoder = parts.encoder
+        self.shared_encoder = parts.actor_encoder is None
+        """Actor and critics read the same encoder."""
+        self.actor_encoder = self.encoder if self.shared_encoder else parts.actor_encoder
+        self.actor, self.critic = parts.actor, parts.critic
+        self.gradient = parts.gradient or MeanGradient()
         nets: dict[str, nn.Module] = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic}
         if not self.shared_encoder:
             nets["actor_encoder"] = self.actor_encoder
@@ -119,53 +79,37 @@ class SACAgent:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
         self.log_alpha = nn.Parameter(
-            torch.full((spec.n_tasks,), math.log(config.init_temperature), device=self.device)
+            torch.full((self.spec.n_tasks,), math.log(config.init_temperature), device=self.device)
         )
         self.target_entropy = (
-            float(-spec.action_dim) if config.target_entropy is None else float(config.target_entropy)
+            float(-self.spec.action_dim) if config.target_entropy is None else float(config.target_entropy)
         )
-        low = torch.tensor(spec.action_low, device=self.device)
-        high = torch.tensor(spec.action_high, device=self.device)
+        low = torch.tensor(self.spec.action_low, device=self.device)
+        high = torch.tensor(self.spec.action_high, device=self.device)
         self._action_scale, self._action_bias = (high - low) / 2, (high + low) / 2
 
-        fused = {"foreach": True}
         enc_params = list(self.encoder.parameters())
         critic_params = list(self.critic.parameters())
         actor_params = list(self.actor.parameters())
         if not self.shared_encoder:
             critic_params += enc_params
             actor_params += list(self.actor_encoder.parameters())
+        adam = {"foreach": True}
         self.optimizers: dict[str, torch.optim.Optimizer] = {
-            "critic": torch.optim.Adam(
-                critic_params, lr=config.critic_lr, betas=config.critic_betas, **fused
-            ),
-            "actor": torch.optim.Adam(actor_params, lr=config.actor_lr, betas=config.actor_betas, **fused),
+            "critic": torch.optim.Adam(critic_params, lr=config.critic_lr, betas=config.critic_betas, **adam),
+            "actor": torch.optim.Adam(actor_params, lr=config.actor_lr, betas=config.actor_betas, **adam),
             "alpha": torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, betas=config.alpha_betas),
         }
         if self.shared_encoder and enc_params:
+            # a shared encoder takes one step per update on the routed gradients of both losses
             self.optimizers["encoder"] = torch.optim.Adam(
-                enc_params, lr=self._encoder_lr, betas=config.critic_betas, **fused
+                enc_params, lr=config.critic_lr, betas=config.critic_betas, **adam
             )
         self._target_pairs = (
             list(self.critic_target.parameters()) + list(self.encoder_target.parameters()),
             list(self.critic.parameters()) + list(self.encoder.parameters()),
         )
         self.num_updates = 0
-
-    # -- hooks that CARE overrides ----------------------------------------------------------------
-    shared_encoder = True
-    """Actor and critic read the same encoder (for SAC the parameter-free one-hot input)."""
-
-    @property
-    def _encoder_lr(self) -> float:
-        return self.config.critic_lr
-
-    def _make_encoder(self) -> nn.Module:
-        return OneHotTaskInput(self.spec, one_hot=self.config.task_input == "one_hot")
-
-    def _route(self, grad: torch.Tensor | None, loss: str) -> torch.Tensor | None:
-        """The part of ``d loss / d z`` that may train the shared encoder (``None``: none of it)."""
-        return grad
 
     # -- acting -----------------------------------------------------------------------------------
     def _autocast(self):
@@ -183,8 +127,8 @@ class SACAgent:
             out["embedding"] = torch.as_tensor(np.asarray(obs["embedding"]), dtype=torch.float32)
         return {k: v.to(self.device) for k, v in out.items()}
 
-    def _policy(self, features: torch.Tensor, deterministic: bool = False):
-        mean, log_std = self.actor(features)
+    def _policy(self, z: torch.Tensor, task: torch.Tensor, deterministic: bool = False):
+        mean, log_std = self.actor(z, task)
         if deterministic:
             return torch.tanh(mean), None
         noise = torch.randn(mean.shape, generator=self.generator, device=mean.device, dtype=mean.dtype)
@@ -195,7 +139,7 @@ class SACAgent:
         """Actions for a batched observation dict: ``(N, |A|)`` float32 in the action space's bounds.
         ``deterministic`` takes the tanh of the mean (evaluation), otherwise samples (exploration)."""
         t = self.obs_to_tensors(obs)
-        action, _ = self._policy(self.actor_encoder(t), deterministic)
+        action, _ = self._policy(self.actor_encoder(t), t["task_id"], deterministic)
         return (action * self._action_scale + self._action_bias).cpu().numpy().astype(np.float32)
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -216,9 +160,9 @@ class SACAgent:
         Returns scalar metrics.
 
         A shared encoder with parameters (CARE's default) is run once on ``obs``; each loss's gradient
-        with respect to its output ``z`` is routed (:meth:`_route`) and the sum is back-propagated
-        through the encoder once, so the encoder takes one Adam step on ``J_Q + J_pi`` (the paper's
-        ``J_C``) per update."""
+        with respect to its output ``z`` is routed (:meth:`Encoder.route`) and the sum is
+        back-propagated through the encoder once, so the encoder takes one Adam step on ``J_Q + J_pi``
+        (the paper's ``J_C``) per update."""
         cfg = self.config
         obs, next_obs, task = batch.obs, batch.next_obs, batch.obs["task_id"]
         alpha = self.log_alpha.detach().exp()[task]
@@ -229,20 +173,21 @@ class SACAgent:
         # critic: J_Q against the soft Bellman target of the target critics
         with self._autocast():
             with torch.no_grad():
-                next_action, next_log_prob = self._policy(self.actor_encoder(next_obs))
-                next_q = self.critic_target(self.encoder_target(next_obs), next_action)
+                next_action, next_log_prob = self._policy(self.actor_encoder(next_obs), task)
+                next_q = self.critic_target(self.encoder_target(next_obs), next_action, task)
                 target = soft_q_target(
                     batch.reward, batch.done, next_q, next_log_prob, alpha, cfg.discount, cfg.reward_scale
                 )
             z = self.encoder(obs)
             z_critic = z.detach().requires_grad_() if joint else z
-            q = self.critic(z_critic, self._normalise_action(batch.action))
-            loss_q = critic_loss(q, target)
+            q = self.critic(z_critic, self._normalise_action(batch.action), task)
+            loss_q = critic_loss(q, target, per_sample=True)
         opt["critic"].zero_grad(set_to_none=True)
-        loss_q.backward()
+        self.gradient.backward(loss_q, task)
         opt["critic"].step()
-        grad_z = self._route(z_critic.grad, "critic") if joint else None
-        metrics = {"critic_loss": loss_q.detach(), "q_mean": q.detach().mean(), "target_q": target.mean()}
+        grad_z = self.encoder.route(z_critic.grad, "critic") if joint else None
+        metrics = {"critic_loss": loss_q.detach().mean(), "q_mean": q.detach().mean()}
+        metrics["target_q"] = target.mean()
 
         # actor and temperature: J_pi with the critics frozen, then J(alpha) per task
         if self.num_updates % cfg.actor_update_freq == 0:
@@ -253,16 +198,16 @@ class SACAgent:
                     z_actor = z.detach()
                 else:
                     z_actor = self.actor_encoder(obs)
-                action, log_prob = self._policy(z_actor)
+                action, log_prob = self._policy(z_actor, task)
                 self.critic.requires_grad_(False)
-                q_pi = self.critic(z.detach(), action)
+                q_pi = self.critic(z.detach(), action, task)
                 self.critic.requires_grad_(True)
-                loss_pi = actor_loss(log_prob, q_pi, alpha)
+                loss_pi = actor_loss(log_prob, q_pi, alpha, per_sample=True)
             opt["actor"].zero_grad(set_to_none=True)
-            loss_pi.backward()
+            self.gradient.backward(loss_pi, task)
             opt["actor"].step()
             if joint:
-                g = self._route(z_actor.grad, "actor")
+                g = self.encoder.route(z_actor.grad, "actor")
                 if g is not None:
                     grad_z = g if grad_z is None else grad_z + g
             loss_alpha = temperature_loss(self.log_alpha[task], log_prob, self.target_entropy)
@@ -270,7 +215,7 @@ class SACAgent:
             loss_alpha.backward()
             opt["alpha"].step()
             metrics.update(
-                actor_loss=loss_pi.detach(),
+                actor_loss=loss_pi.detach().mean(),
                 alpha_loss=loss_alpha.detach(),
                 entropy=-log_prob.detach().mean(),
                 alpha_mean=alpha.mean(),

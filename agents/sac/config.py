@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+
+from agents.common.config import Config
 
 
 @dataclass(frozen=True)
-class SACConfig:
+class SACConfig(Config):
     """Multi-task SAC (Meta-World's MT-SAC as used in the CARE paper, appendix tables 1-2).
 
     Defaults are the paper's where it states them; where it does not, the reference implementation's
@@ -16,7 +16,7 @@ class SACConfig:
     """
 
     name: str = "sac"
-    """Algorithm name (``make_agent`` dispatches on it)."""
+    """The method (``agents.registry.METHODS``) this config belongs to; ``make_agent`` builds its parts."""
     hidden_dim: int = 400
     """Units per hidden layer of actor and critics (paper: 400)."""
     hidden_layers: int = 3
@@ -70,8 +70,6 @@ class SACConfig:
     num_threads: int | None = None
     """If set, ``torch.set_num_threads`` at agent construction (process-wide). ``None`` leaves torch's
     default. On the 2-vCPU dev machines 1 thread was as fast as 2 (see benchmarks/bench_updates.py)."""
-    extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
-    """Free-form notes carried into logs (not read by the agent)."""
 
     def __post_init__(self) -> None:
         if self.task_input not in ("one_hot", "none"):
@@ -81,41 +79,3 @@ class SACConfig:
         for f in ("batch_per_task", "hidden_dim", "actor_update_freq", "critic_target_update_freq"):
             if getattr(self, f) < 1:
                 raise ValueError(f"{f} must be >= 1")
-
-    def replace(self, **changes: Any) -> SACConfig:
-        """A copy with some fields changed (``dataclasses.replace``)."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-friendly dict of every field (for the logged hyperparameter table)."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SACConfig:
-        """Inverse of :meth:`to_dict` (tuples restored from lists)."""
-        kw = dict(d)
-        for f in dataclasses.fields(cls):
-            if f.name in kw and isinstance(kw[f.name], list):
-                kw[f.name] = tuple(kw[f.name])
-        return cls(**kw)
-
-    @staticmethod
-    def field_docs(cls_: type | None = None) -> dict[str, str]:
-        """Field name -> its docstring (for ``--help`` text and the hyperparameter table)."""
-        import ast
-        import inspect
-
-        docs: dict[str, str] = {}
-        for klass in reversed((cls_ or SACConfig).__mro__):
-            if not dataclasses.is_dataclass(klass):
-                continue
-            tree = ast.parse(inspect.getsource(klass))
-            body = tree.body[0].body  # type: ignore[attr-defined]
-            for a, b in zip(body, body[1:]):
-                if (
-                    isinstance(a, ast.AnnAssign)
-                    and isinstance(b, ast.Expr)
-                    and isinstance(b.value, ast.Constant)
-                ):
-                    docs[a.target.id] = " ".join(str(b.value.value).split())  # type: ignore[union-attr]
-        return docs

@@ -47,17 +47,22 @@ def soft_q_target(
     return (reward_scale * reward + discount * (1.0 - done) * soft_v).detach()
 
 
-def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def critic_loss(q: torch.Tensor, target: torch.Tensor, per_sample: bool = False) -> torch.Tensor:
     """``J_Q = sum_i E[1/2 (Q_i(s, a) - y)^2]`` over the twin critics (the paper's eq. for J_Q, once per
-    critic). ``q`` is ``(n_critics, B)``, ``target`` is ``(B,)``."""
-    return 0.5 * (q - target.unsqueeze(0)).pow(2).mean(dim=1).sum()
+    critic). ``q`` is ``(n_critics, B)``, ``target`` is ``(B,)``. ``per_sample`` returns the ``(B,)``
+    terms inside the expectation (for a gradient rule that weighs tasks), whose mean is ``J_Q``."""
+    losses = 0.5 * (q - target.unsqueeze(0)).pow(2).sum(dim=0)
+    return losses if per_sample else losses.mean()
 
 
-def actor_loss(log_prob: torch.Tensor, q_pi: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+def actor_loss(
+    log_prob: torch.Tensor, q_pi: torch.Tensor, alpha: torch.Tensor, per_sample: bool = False
+) -> torch.Tensor:
     """``J_pi = E[alpha log pi(a~|s) - min_i Q_i(s, a~)]`` with ``a~`` the reparameterised sample
     (SAC eq. 7 with clipped double Q). ``q_pi`` is ``(n_critics, B)``; ``alpha`` per sample, not trained
-    here."""
-    return (alpha.detach() * log_prob - q_pi.min(dim=0).values).mean()
+    here. ``per_sample`` returns the ``(B,)`` terms inside the expectation."""
+    losses = alpha.detach() * log_prob - q_pi.min(dim=0).values
+    return losses if per_sample else losses.mean()
 
 
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:

@@ -14,20 +14,33 @@ a plain function ``obs -> actions`` is a policy.
   parameters are all named from ``observation_space``, ``action_space``, ``env_id``, ``tasks``, ``seed``
   (and have no other required one), is a *factory*: it is called with those it names and must return a
   policy. Any other callable (e.g. ``def act(obs): ...``) is the policy itself;
-- a path to a saved model: a Stable-Baselines3 ``.zip`` (the algorithm is read from the file), or
-  anything a loader registered with :func:`register_policy_loader` accepts. When the ``agents`` package
-  is importable and has ``agents.policy.load_policy``, other paths go to it.
+- a path to a saved model: anything a policy loader claims (see below), or a Stable-Baselines3
+  ``.zip`` (the algorithm is read from the file).
+
+Policy loaders make other packages' saved runs evaluable. A package declares one in the
+``bcmdp.policy_loaders`` entry-point group (in its ``pyproject.toml``)::
+
+    [project.entry-points."bcmdp.policy_loaders"]
+    my_package = "my_package.eval:LOADER"
+
+where ``LOADER`` has ``claims(spec: str) -> bool`` (cheap, and decided by the file's content, not its
+name) and ``load(spec: str, context: PolicyContext) -> policy``; bcmdp's own agents declare
+``agents.policy:RUN_LOADER`` this way. :func:`register_policy_loader` does the same at run time.
+bcmdp imports no agent package by name.
 
 Nothing here imports torch or Stable-Baselines3 until an SB3 model is actually loaded.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
+import importlib.metadata
 import importlib.util
 import inspect
 import json
 import sys
+import warnings
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -37,6 +50,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from gymnasium import spaces
 
+from bcmdp._errors import unknown
+from bcmdp.envs.toy import oracle_action
 from bcmdp.registration import suite_of
 
 Observation = Mapping[str, Any]
@@ -138,8 +153,6 @@ class OraclePolicy:
 
     def __call__(self, obs: Observation) -> np.ndarray:
         if self.toy:
-            from bcmdp.envs.toy import oracle_action
-
             return oracle_action(obs, suite=self.suite)
         from bcmdp.envs.metaworld import scripted_action  # imports metaworld, so only here
 
@@ -200,12 +213,49 @@ def as_policy(obj: Any, name: str | None = None) -> Any:
 
 # -- loading from a name ------------------------------------------------------------------------------
 
+LOADER_GROUP = "bcmdp.policy_loaders"
+"""The entry-point group through which packages make their saved policies loadable."""
+
 Loader = Callable[[str, PolicyContext], Any]
 _LOADERS: list[tuple[Callable[[str], bool], Loader]] = []
 
 
+class PolicyLoader(Protocol):
+    """What an entry point of the ``bcmdp.policy_loaders`` group names."""
+
+    def claims(self, spec: str) -> bool:
+        """Whether this loader handles ``spec`` (a path or name), decided by content and cheaply."""
+        ...
+
+    def load(self, spec: str, context: PolicyContext) -> Any:
+        """The policy (a callable, an object with ``__call__`` and ``reset``, or an SB3 model)."""
+        ...
+
+
+@functools.cache
+def entry_point_loaders() -> tuple[tuple[str, PolicyLoader], ...]:
+    """``(name, loader)`` of every installed ``bcmdp.policy_loaders`` entry point. One that cannot be
+    imported is skipped with a warning naming it (a broken plugin must not break evaluation)."""
+    found = []
+    for ep in importlib.metadata.entry_points(group=LOADER_GROUP):
+        try:
+            loader = ep.load()
+        except Exception as err:  # a plugin's own import error
+            warnings.warn(f"policy loader {ep.name!r} ({ep.value}) failed to import: {err}", stacklevel=2)
+            continue
+        if not (callable(getattr(loader, "claims", None)) and callable(getattr(loader, "load", None))):
+            warnings.warn(
+                f"policy loader {ep.name!r} ({ep.value}) has no claims(spec) and load(spec, context)",
+                stacklevel=2,
+            )
+            continue
+        found.append((ep.name, loader))
+    return tuple(found)
+
+
 def register_policy_loader(predicate: Callable[[str], bool], loader: Loader) -> None:
-    """Teach :func:`load_policy` a new kind of saved policy (tried before the built-in ones, newest first).
+    """Teach :func:`load_policy` a new kind of saved policy at run time (tried before the entry-point
+    loaders and the built-in ones, newest first).
 
     ``predicate(spec)`` says whether ``loader`` handles the name ``spec``; ``loader(spec, context)``
     returns a policy (or an SB3 model, or a function). ``context`` is a :class:`PolicyContext`.
@@ -234,20 +284,17 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
     if spec in BUILTIN:
         return _instantiate(BUILTIN[spec], context, spec)
     path = Path(spec)
+    if path.exists():
+        for name, plugin in entry_point_loaders():
+            if plugin.claims(spec):
+                try:
+                    loaded = plugin.load(spec, context)
+                except Exception as err:  # any failure of a plugin is a load failure of this name
+                    first = str(err).splitlines()[0] if str(err) else type(err).__name__
+                    raise PolicyLoadError(f"the {name!r} policy loader failed on {spec}: {first}") from err
+                return as_policy(loaded, spec)
     if path.suffix == ".zip" or (path.is_file() and zipfile.is_zipfile(path)):
         return SB3Policy(load_sb3_model(path))
-    agents_loader = _agents_loader() if path.exists() else None
-    if agents_loader is not None:
-        try:
-            loaded = agents_loader(str(path))
-        except Exception as err:  # any failure of the agents loader is a load failure of this name
-            first = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise PolicyLoadError(
-                f"{spec} is not a Stable-Baselines3 .zip and agents.policy.load_policy could not load it "
-                f"({first}); pass a saved model, 'module:attribute', or register a loader with "
-                "bcmdp.evaluation.register_policy_loader(predicate, loader)"
-            ) from err
-        return as_policy(loaded, spec)
     if ":" in spec and not path.exists():
         return _instantiate(_import_attribute(spec), context, spec)
     if path.exists():
@@ -260,17 +307,6 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
         f"policy {spec!r} is neither a file nor 'module:attribute': pass a saved model path, "
         "'package.module:attribute', 'file.py:attribute', or one of " + ", ".join(repr(b) for b in BUILTIN)
     )
-
-
-def _agents_loader() -> Callable[[str], Any] | None:
-    """``agents.policy.load_policy`` if the bundled agents package provides it."""
-    if importlib.util.find_spec("agents") is None:
-        return None
-    try:
-        module = importlib.import_module("agents.policy")
-    except ImportError:
-        return None
-    return getattr(module, "load_policy", None)
 
 
 def _parameter_names(fn: Callable) -> set[str]:
@@ -331,8 +367,6 @@ def _import_attribute(spec: str) -> Any:
     for part in attr.split("."):
         if not hasattr(obj, part):
             public = [n for n in dir(module) if not n.startswith("_")]
-            from bcmdp._errors import unknown
-
             raise PolicyLoadError(str(unknown(f"attribute of {module_name}", attr, public))) from None
         obj = getattr(obj, part)
     return obj

@@ -10,15 +10,12 @@ every episode of a task uses the one variation the seed picks for it (the CARE p
 
 from __future__ import annotations
 
-import importlib.metadata
 import os
-import platform
 import sys
 import time
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
-from datetime import UTC, datetime
 from typing import Any
 
 import gymnasium as gym
@@ -27,7 +24,7 @@ import numpy as np
 from bcmdp._errors import unknown
 from bcmdp.envs.common import N_VARIATIONS, check_goals, fixed_variation
 from bcmdp.evaluation.policy import PolicyContext, load_policy
-from bcmdp.evaluation.records import SCHEMA, SCHEMA_VERSION, EvaluationResult, _jsonable, validate_record
+from bcmdp.evaluation.records import EvaluationResult, build_record
 from bcmdp.registration import TOY_EPISODE_STEPS, resolve_id, suite_of
 
 OUT_OF_RANGE = ("clip", "raise")
@@ -35,7 +32,7 @@ _SCHEDULE_SALT = 0x5EED
 
 
 @dataclass(frozen=True)
-class Protocol:
+class EvaluationProtocol:
     """A named evaluation setting. ``max_episode_steps`` applies to Meta-World ids; toy ids keep their own
     registered episode length (50 steps) unless ``max_episode_steps`` is overridden explicitly."""
 
@@ -50,8 +47,8 @@ class Protocol:
     """One line on what the preset is for (recorded with the result)."""
 
 
-PROTOCOLS: dict[str, Protocol] = {
-    "metaworld": Protocol(
+PROTOCOLS: dict[str, EvaluationProtocol] = {
+    "metaworld": EvaluationProtocol(
         name="metaworld",
         episodes_per_task=50,
         max_episode_steps=500,
@@ -59,7 +56,7 @@ PROTOCOLS: dict[str, Protocol] = {
         summary="Meta-World's own benchmark setting: 500-step episodes, each of a task's 50 goal variations "
         "once",
     ),
-    "care": Protocol(
+    "care": EvaluationProtocol(
         name="care",
         episodes_per_task=5,
         max_episode_steps=150,
@@ -79,8 +76,8 @@ class ActionClippedWarning(UserWarning):
     """Actions outside the action space were clipped into it (``out_of_range="clip"``)."""
 
 
-def get_protocol(name: str | Protocol) -> Protocol:
-    if isinstance(name, Protocol):
+def get_protocol(name: str | EvaluationProtocol) -> EvaluationProtocol:
+    if isinstance(name, EvaluationProtocol):
         return name
     if name not in PROTOCOLS:
         raise unknown("evaluation protocol", name, PROTOCOLS)
@@ -110,29 +107,6 @@ def variation_schedule(
     return out
 
 
-def versions(embedding_model: str | None = None) -> tuple[dict[str, str | None], dict[str, Any]]:
-    """``(package versions, embedding model info)`` for the record."""
-    import bcmdp
-
-    def dist(name: str) -> str | None:
-        try:
-            return importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            return None
-
-    out = {
-        "bcmdp": bcmdp.__version__,
-        "metaworld": dist("metaworld"),
-        "mujoco": dist("mujoco"),
-        "gymnasium": gym.__version__,
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-    }
-    from bcmdp.embeddings import model_info
-
-    return out, _jsonable(model_info(embedding_model))
-
-
 def _default_strategy(family: str, n_envs: int) -> str:
     """Async (a process per sub-env) for Meta-World when there is more than one core to use."""
     return "async" if family == "metaworld" and n_envs > 1 and (os.cpu_count() or 1) > 1 else "sync"
@@ -145,7 +119,7 @@ def evaluate(
     split: str | None = None,
     episodes_per_task: int | None = None,
     seed: int = 0,
-    protocol: str | Protocol = DEFAULT_PROTOCOL,
+    protocol: str | EvaluationProtocol = DEFAULT_PROTOCOL,
     max_episode_steps: int | None = None,
     goals: str | None = None,
     envs_per_task: int = 1,
@@ -212,6 +186,7 @@ def evaluate(
         )
 
     tasks = suite.split(split)
+    task_ids = [suite.task_id(t) for t in tasks]
     n_tasks = len(tasks)
     strategy = vector_strategy or _default_strategy(suite.family, n_tasks * envs_per_task)
     make_kwargs = {
@@ -223,7 +198,6 @@ def evaluate(
     }
     if envs_per_task > 1:
         make_kwargs["num_envs"] = n_tasks * envs_per_task
-    vers, embedding = versions(env_kwargs.get("embedding_model"))
 
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
     try:
@@ -241,7 +215,7 @@ def evaluate(
             policy,
             envs,
             tasks=tasks,
-            task_ids=[suite.task_id(t) for t in tasks],
+            task_ids=task_ids,
             episodes=episodes,
             steps=steps,
             goals=goals,
@@ -253,68 +227,32 @@ def evaluate(
     finally:
         envs.close()
 
-    per_task = []
-    for i, task in enumerate(tasks):
-        successes, returns = run["successes"][i], run["returns"][i]
-        per_task.append(
-            {
-                "task": task,
-                "task_id": suite.task_id(task),
-                "episodes": episodes,
-                "success_rate": float(np.mean(successes)),
-                "mean_return": float(np.mean(returns)),
-                "std_return": float(np.std(returns)),
-                "mean_length": float(np.mean(run["lengths"][i])),
-                "variations": run["variations"][i].tolist(),
-                "successes": successes.astype(int).tolist(),
-                "returns": [round(float(r), 6) for r in returns],
-                "clipped_actions": int(run["clipped"][i]),
-            }
-        )
-    record = {
-        "schema": SCHEMA,
-        "schema_version": SCHEMA_VERSION,
-        "method": method or policy_name,
-        "policy": policy_name,
-        "env_id": env_id,
-        "split": split,
-        "seed": int(seed),
-        "protocol": {
-            "name": preset.name,
-            "summary": preset.summary,
-            "preset": {k: v for k, v in asdict(preset).items() if k not in ("name", "summary")},
-            "overrides": overrides,
-            "episodes_per_task": episodes,
-            "max_episode_steps": steps,
-            "goals": goals,
-            "success": "any step",
-            "variation_coverage": "without replacement" if goals == "resample" else "one per task per seed",
-            "out_of_range": out_of_range,
-            "envs_per_task": envs_per_task,
-        },
-        "env_kwargs": _jsonable(make_kwargs),
-        "versions": vers,
-        "embedding_model": embedding,
-        "tasks": per_task,
-        "overall": {
-            "success_rate": float(np.mean([t["success_rate"] for t in per_task])),
-            "mean_return": float(np.mean([t["mean_return"] for t in per_task])),
-            "n_tasks": n_tasks,
-            "n_episodes": n_tasks * episodes,
-            "clipped_actions": int(sum(t["clipped_actions"] for t in per_task)),
-        },
-        "time_series": None,
-        "run": {
-            "created": datetime.now(UTC).isoformat(timespec="seconds"),
-            "wall_s": round(run["wall_s"], 3),
-            "env_steps": run["env_steps"],
-            "env_steps_per_s": round(run["env_steps"] / max(run["wall_s"], 1e-9), 1),
-            "platform": platform.platform(),
-        },
+    protocol_section = {
+        "name": preset.name,
+        "summary": preset.summary,
+        "preset": {k: v for k, v in asdict(preset).items() if k not in ("name", "summary")},
+        "overrides": overrides,
+        "episodes_per_task": episodes,
+        "max_episode_steps": steps,
+        "goals": goals,
+        "success": "any step",
+        "variation_coverage": "without replacement" if goals == "resample" else "one per task per seed",
+        "out_of_range": out_of_range,
+        "envs_per_task": envs_per_task,
     }
-    record = _jsonable(record)
-    validate_record(record)
-    return EvaluationResult(record)
+    return build_record(
+        method=method or policy_name,
+        policy=policy_name,
+        env_id=env_id,
+        split=split,
+        seed=int(seed),
+        protocol=protocol_section,
+        env_kwargs=make_kwargs,
+        embedding_model=env_kwargs.get("embedding_model"),
+        tasks=tasks,
+        task_ids=task_ids,
+        outcome=run,
+    )
 
 
 def _object_name(obj: Any) -> str:

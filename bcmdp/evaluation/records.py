@@ -11,13 +11,21 @@ interrupted run leaves either the previous file or none, never half a record.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 import os
+import platform
 from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+import numpy as np
+
+import bcmdp
+from bcmdp.embeddings import model_info
 from bcmdp.io import atomic_write
 
 SCHEMA = "bcmdp.evaluation.result"
@@ -263,3 +271,94 @@ def training_record(evaluations: Sequence[tuple[int, Mapping[str, Any]]]) -> Eva
         [float(r["overall"]["success_rate"]) for _, r in evaluations],
         per_task,
     )
+
+
+def versions(embedding_model: str | None = None) -> tuple[dict[str, str | None], dict[str, Any]]:
+    """``(package versions, embedding model info)`` for the record."""
+
+    def dist(name: str) -> str | None:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return None
+
+    out = {
+        "bcmdp": bcmdp.__version__,
+        "metaworld": dist("metaworld"),
+        "mujoco": dist("mujoco"),
+        "gymnasium": gym.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+    return out, _jsonable(model_info(embedding_model))
+
+
+def build_record(
+    *,
+    method: str,
+    policy: str,
+    env_id: str,
+    split: str,
+    seed: int,
+    protocol: Mapping[str, Any],
+    env_kwargs: Mapping[str, Any],
+    embedding_model: str | None,
+    tasks: Sequence[str],
+    task_ids: Sequence[int],
+    outcome: Mapping[str, Any],
+) -> EvaluationResult:
+    """The validated record of one evaluation from what it ran (``outcome``: per task and episode
+    ``successes``, ``returns``, ``lengths``, ``variations``; per task ``clipped``; ``env_steps`` and
+    ``wall_s``) and how (the protocol section, the env keywords, the embedding model)."""
+    per_task = []
+    for i, (task, task_id) in enumerate(zip(tasks, task_ids)):
+        successes, returns = np.asarray(outcome["successes"][i]), np.asarray(outcome["returns"][i])
+        per_task.append(
+            {
+                "task": task,
+                "task_id": int(task_id),
+                "episodes": int(successes.size),
+                "success_rate": float(np.mean(successes)),
+                "mean_return": float(np.mean(returns)),
+                "std_return": float(np.std(returns)),
+                "mean_length": float(np.mean(outcome["lengths"][i])),
+                "variations": np.asarray(outcome["variations"][i]).tolist(),
+                "successes": successes.astype(int).tolist(),
+                "returns": [round(float(r), 6) for r in returns],
+                "clipped_actions": int(outcome["clipped"][i]),
+            }
+        )
+    package_versions, embedding = versions(embedding_model)
+    wall = float(outcome["wall_s"])
+    record = {
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "method": method,
+        "policy": policy,
+        "env_id": env_id,
+        "split": split,
+        "seed": int(seed),
+        "protocol": dict(protocol),
+        "env_kwargs": _jsonable(dict(env_kwargs)),
+        "versions": package_versions,
+        "embedding_model": embedding,
+        "tasks": per_task,
+        "overall": {
+            "success_rate": float(np.mean([t["success_rate"] for t in per_task])),
+            "mean_return": float(np.mean([t["mean_return"] for t in per_task])),
+            "n_tasks": len(per_task),
+            "n_episodes": int(sum(t["episodes"] for t in per_task)),
+            "clipped_actions": int(sum(t["clipped_actions"] for t in per_task)),
+        },
+        "time_series": None,
+        "run": {
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "wall_s": round(wall, 3),
+            "env_steps": int(outcome["env_steps"]),
+            "env_steps_per_s": round(int(outcome["env_steps"]) / max(wall, 1e-9), 1),
+            "platform": platform.platform(),
+        },
+    }
+    record = _jsonable(record)
+    validate_record(record)
+    return EvaluationResult(record)

@@ -115,9 +115,9 @@ def test_separate_encoders_for_actor_and_critic(small_spaces, fill) -> None:
 @pytest.mark.parametrize("attention", ["dot", "mlp"])
 def test_interpretability_readouts(attention, small_spaces, table) -> None:
     agent = make_agent("care-toy", *small_spaces, device="cpu", attention=attention, **SMALL)
-    w = agent.attention_weights(table, states=np.random.default_rng(0).normal(size=(4, 5, 6)))
+    w = agent.encoder.attention_weights(table, states=np.random.default_rng(0).normal(size=(4, 5, 6)))
     assert w.shape == (4, 4)
     np.testing.assert_allclose(w.sum(1), 1.0, rtol=1e-5)
-    assert agent.attention_weights(table).shape == (4, 4)
-    z = agent.context_representations(table)
+    assert agent.encoder.attention_weights(table).shape == (4, 4)
+    z = agent.encoder.context_representations(table)
     assert z.shape == (4, 50) and np.isfinite(z).all()

@@ -8,10 +8,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import bcmdp  # noqa: F401
+import bcmdp
+import bcmdp.evaluation
 from agents import interpret
-from agents.policy import AgentPolicy, load_policy
-from agents.train import TrainConfig, Trainer
+from agents.policy import RUN_LOADER, AgentPolicy, load_run_policy
+from agents.trainer import TrainConfig, Trainer
 from bcmdp import cli
 from bcmdp.evaluation import Policy, evaluate
 
@@ -58,7 +59,7 @@ def _obs(split: str):
 @pytest.mark.parametrize("which", ["run dir", "checkpoint file"])
 def test_loaded_policy_acts_like_the_trained_agent(trained, which):
     run, trainer = trained
-    policy = load_policy(run if which == "run dir" else run / "checkpoint.pt")
+    policy = load_run_policy(run if which == "run dir" else run / "checkpoint.pt")
     assert isinstance(policy, Policy) and callable(policy.reset)
     for split in ("train", "test"):  # held-out tasks: ids the agent never trained on
         obs = _obs(split)
@@ -87,6 +88,22 @@ def test_bcmdp_evaluate_takes_a_run_folder(trained, tmp_path):
     assert saved["split"] == "test" and saved["overall"]["n_tasks"] == len(record["tasks"])
 
 
+def test_bcmdp_finds_the_agents_loader_through_its_entry_point_and_by_content(trained, tmp_path):
+    from bcmdp.evaluation.policy import LOADER_GROUP, entry_point_loaders
+
+    run, trainer = trained
+    loaders = dict(entry_point_loaders())
+    assert loaders["agents"] is RUN_LOADER, f"the {LOADER_GROUP} entry point is not installed"
+    # a checkpoint is recognised by its content, whatever it is called (a torch file is a zip too)
+    renamed = tmp_path / "model.zip"
+    renamed.write_bytes((run / "checkpoint.pt").read_bytes())
+    assert RUN_LOADER.claims(str(renamed)) and RUN_LOADER.claims(str(run))
+    assert not RUN_LOADER.claims(str(tmp_path)) and not RUN_LOADER.claims(str(run / "eval.csv"))
+    obs = _obs("test")
+    policy = bcmdp.evaluation.load_policy(str(renamed), None)
+    np.testing.assert_array_equal(policy(obs), trainer.agent.act(obs, deterministic=True))
+
+
 def test_agent_policy_refuses_observations_it_cannot_read(trained):
     _, trainer = trained
     policy = AgentPolicy(trainer.agent, name="care")
@@ -111,7 +128,7 @@ def test_interpret_cli_writes_the_figures_from_a_checkpoint(trained, tmp_path, c
     np.testing.assert_allclose(att.sum(1), 1.0, rtol=1e-5)
     # the attention of a task follows its context: tasks differ in their weights
     assert np.ptp(att, axis=0).max() > 1e-4
-    z = trainer.agent.context_representations(interpret.suite_embeddings(trainer.suite))
+    z = trainer.agent.encoder.context_representations(interpret.suite_embeddings(trainer.suite))
     np.testing.assert_allclose(
         np.asarray(data["context_similarity"]), interpret.cosine_similarity(z), atol=1e-6
     )

@@ -13,7 +13,7 @@ import torch
 
 import bcmdp  # noqa: F401
 from agents.checkpoint import load_checkpoint
-from agents.train import TrainConfig, Trainer
+from agents.trainer import TrainConfig, Trainer
 
 TINY = (
     "hidden_dim=32",

@@ -11,7 +11,7 @@ import torch
 
 import bcmdp  # noqa: F401
 from agents import PRESETS, make_agent
-from agents.common import ReplayBuffer
+from agents.common import ReplayBuffer, field_docs
 from agents.registry import get_config
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
@@ -158,7 +158,7 @@ def test_presets_and_errors(small_spaces) -> None:
     with pytest.raises(ValueError, match="share_encoders"):
         cfg.replace(share_encoders=False, context_losses=("critic",))
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
-    docs = type(cfg).field_docs(type(cfg))
+    docs = field_docs(type(cfg))
     assert "n_experts" in docs and "batch_per_task" in docs and all(docs.values())
 
 

@@ -12,9 +12,11 @@ import torch
 import bcmdp
 from agents import checkpoint as ckpt
 from agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from agents.logging import CSVLog, field_docs, hparam_table
-from agents.registry import PRESETS
-from agents.train import TrainConfig, apply_overrides, build_parser, main, resolve_preset
+from agents.common.config import apply_overrides, field_docs
+from agents.registry import PRESETS, preset_for
+from agents.run_log import CSVLog, hparam_table
+from agents.train import main
+from agents.trainer import TrainConfig
 
 TINY = [
     "--set", "hidden_dim=32",
@@ -138,19 +140,32 @@ def test_agent_overrides_are_typed_and_unknown_fields_name_the_closest():
         apply_overrides(PRESETS["care-mt10"], ["n_expert=4"])
     with pytest.raises(ValueError, match="FIELD=VALUE"):
         apply_overrides(PRESETS["care-mt10"], ["bf16"])
+    # every value is checked against the field's annotation before anything runs
+    for bad, fragment in (
+        ("batch_per_task=abc", "batch_per_task=abc: expected an integer"),
+        ("batch_per_task=1.5", "expected an integer"),
+        ("tau=fast", "expected a number"),
+        ("bf16=maybe", "expected true or false"),
+        ("actor_betas=0.9", "expected 2 comma-separated values"),
+        ("top_k=two", "expected an integer"),
+    ):
+        with pytest.raises(ValueError, match=fragment):
+            apply_overrides(PRESETS["care-mt10"], [bad])
+    changed = apply_overrides(PRESETS["care-mt10"], ["top_k=none", "actor_betas=0.5,0.9"])
+    assert changed.actor_betas == (0.5, 0.9) and changed.top_k is None
 
 
 def test_care_and_sac_pick_the_paper_preset_for_the_suite():
-    assert resolve_preset("care", bcmdp.get_suite("MT10")) == "care-mt10"
-    assert resolve_preset("care", bcmdp.get_suite("MT50")) == "care-mt50"
-    assert resolve_preset("sac", bcmdp.get_suite("MT10-ZS")) == "sac-mt10"
-    assert resolve_preset("care", bcmdp.get_suite("Toy")) == "care-toy"
-    assert PRESETS[resolve_preset("care", bcmdp.get_suite("MT10"))].n_experts == 6
+    assert preset_for("care", bcmdp.get_suite("MT10")) == "care-mt10"
+    assert preset_for("care", bcmdp.get_suite("MT50")) == "care-mt50"
+    assert preset_for("sac", bcmdp.get_suite("MT10-ZS")) == "sac-mt10"
+    assert preset_for("care", bcmdp.get_suite("Toy")) == "care-toy"
+    assert PRESETS[preset_for("care", bcmdp.get_suite("MT10"))].n_experts == 6
     with pytest.raises(KeyError, match="care-mt10"):
-        resolve_preset("care-mt1O", bcmdp.get_suite("MT10"))
+        preset_for("care-mt1O", bcmdp.get_suite("MT10"))
 
 
-def test_defaults_are_the_papers_and_help_shows_every_field():
+def test_defaults_are_the_papers_and_help_shows_every_field(capsys, monkeypatch):
     cfg = TrainConfig()
     assert (cfg.env_id, cfg.agent, cfg.steps_per_task, cfg.eval_every, cfg.eval_episodes) == (
         "bcmdp/MT10-v0",
@@ -159,7 +174,11 @@ def test_defaults_are_the_papers_and_help_shows_every_field():
         10_000,
         5,
     )
-    text = build_parser().format_help()
+    monkeypatch.setenv("COLUMNS", "400")  # one help line per flag
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
     docs = field_docs(TrainConfig)
     assert set(docs) >= {"env_id", "steps_per_task", "eval_every", "checkpoint_every"}
     for name in ("--env-id", "--steps-per-task", "--eval-every", "--resume", "--set", "--no-interpret"):

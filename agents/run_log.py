@@ -8,38 +8,15 @@ numbers, so ``pandas.read_csv`` or the ``csv`` module read them back.
 
 from __future__ import annotations
 
-import ast
 import csv
 import dataclasses
-import inspect
 import math
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-
-def field_docs(cls: type) -> dict[str, str]:
-    """Field name -> the docstring written under it, for a dataclass and its dataclass bases."""
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if not dataclasses.is_dataclass(klass):
-            continue
-        try:
-            source = inspect.getsource(klass)
-        except (OSError, TypeError):
-            continue
-        body = ast.parse(inspect.cleandoc("\n" + source) if source[:1].isspace() else source).body[0].body
-        for node, nxt in zip(body, body[1:]):
-            if (
-                isinstance(node, ast.AnnAssign)
-                and isinstance(node.target, ast.Name)
-                and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)
-            ):
-                docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
+from agents.common.config import field_docs
 
 
 def hparam_rows(sections: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:
@@ -48,8 +25,6 @@ def hparam_rows(sections: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:
     for section, config in sections.items():
         docs = field_docs(type(config))
         for f in dataclasses.fields(config):
-            if f.name == "extra":
-                continue
             value = getattr(config, f.name)
             rows.append(
                 (section, f.name, repr(value) if isinstance(value, str) else str(value), docs.get(f.name, ""))

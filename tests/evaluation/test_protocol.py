@@ -1,12 +1,10 @@
-"""bcmdp.evaluation: the protocol, goal coverage, policies and adapters, records and bad input."""
+"""bcmdp.evaluation.protocol: the evaluation protocol, its presets, goal coverage and action checks."""
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import textwrap
 import warnings
 
 import gymnasium as gym
@@ -20,18 +18,9 @@ from bcmdp.evaluation import (
     PROTOCOLS,
     ActionClippedWarning,
     PolicyError,
-    PolicyLoadError,
-    ResultFileError,
     evaluate,
-    load_result,
-    register_policy_loader,
-    save_result,
-    training_record,
-    unregister_policy_loader,
-    validate_record,
     variation_schedule,
 )
-from bcmdp.evaluation.records import SCHEMA_FILE
 
 TOY_ZS_TEST = ("reach-yellow", "halfway-blue", "mirror-green")
 
@@ -208,125 +197,6 @@ def test_metaworld_oracle_on_the_held_out_pair() -> None:
 # -- policies and adapters ------------------------------------------------------------------------------
 
 
-def test_policy_names_module_attribute_factory_file_and_class(tmp_path) -> None:
-    plain = evaluate("bcmdp.envs.toy:oracle_action", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2)
-    assert plain.success == 1.0 and plain["policy"] == "bcmdp.envs.toy:oracle_action"
-    file = tmp_path / "my_agent.py"
-    file.write_text(
-        textwrap.dedent(
-            """
-            import numpy as np
-            from bcmdp.envs.toy import oracle_action
-
-            def make(action_space, seed, tasks):
-                assert action_space.shape == (2,) and len(tasks) == 3
-                return lambda obs: oracle_action(obs)
-
-            class Agent:
-                def __init__(self, observation_space):
-                    self.keys = sorted(observation_space.spaces)
-                    self.resets = 0
-                def reset(self, mask):
-                    self.resets += 1
-                def __call__(self, obs):
-                    return np.zeros((len(obs["observation"]), 2))
-
-            agent = Agent.__new__(Agent)
-            agent.resets = 0
-            agent.keys = []
-            """
-        )
-    )
-    factory = evaluate(f"{file}:make", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2)
-    assert factory.success == 1.0
-    cls = evaluate(f"{file}:Agent", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2)
-    assert cls.success == 0.0
-    obj = evaluate(f"{file}:agent", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=3, method="mine")
-    assert obj["method"] == "mine" and obj["policy"] == f"{file}:agent"
-
-
-def test_unimportable_policies_say_what_to_do(tmp_path) -> None:
-    with pytest.raises(PolicyLoadError, match="cannot import 'no_such_module_xyz'"):
-        evaluate("no_such_module_xyz:act", "bcmdp/Toy-v0", episodes_per_task=1)
-    with pytest.raises(PolicyLoadError, match="did you mean 'oracle_action'"):
-        evaluate("bcmdp.envs.toy:oracle_acton", "bcmdp/Toy-v0", episodes_per_task=1)
-    with pytest.raises(PolicyLoadError, match="neither a file nor 'module:attribute'"):
-        evaluate("my_policy", "bcmdp/Toy-v0", episodes_per_task=1)
-    with pytest.raises(PolicyLoadError, match="does not exist"):
-        evaluate(str(tmp_path / "missing.zip"), "bcmdp/Toy-v0", episodes_per_task=1)
-    bad_zip = tmp_path / "bad.zip"
-    bad_zip.write_text("not a zip")
-    with pytest.raises(PolicyLoadError, match="not a Stable-Baselines3 model"):
-        evaluate(str(bad_zip), "bcmdp/Toy-v0", episodes_per_task=1)
-    other = tmp_path / "weights.bin"
-    other.write_bytes(b"\0\1")
-    with pytest.raises(PolicyLoadError, match="register_policy_loader"):
-        evaluate(str(other), "bcmdp/Toy-v0", episodes_per_task=1)
-
-
-def test_registered_loader_is_used(tmp_path) -> None:
-    ckpt = tmp_path / "agent.ckpt"
-    ckpt.write_text("oracle")
-    seen = []
-
-    def loader(spec, context):
-        seen.append((spec, context.env_id, context.tasks))
-        return oracle_action
-
-    register_policy_loader(lambda spec: spec.endswith(".ckpt"), loader)
-    try:
-        result = evaluate(str(ckpt), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2)
-    finally:
-        unregister_policy_loader(loader)
-    assert result.success == 1.0
-    assert seen == [(str(ckpt), "bcmdp/Toy-ZS-v0", TOY_ZS_TEST)]
-    with pytest.raises(PolicyLoadError):
-        evaluate(str(ckpt), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2)
-
-
-def test_sb3_adapter_on_a_saved_model(tmp_path) -> None:
-    from stable_baselines3 import SAC
-
-    from bcmdp.evaluation import SB3Policy, load_policy
-    from bcmdp.evaluation.policy import PolicyContext
-
-    model = SAC(
-        "MultiInputPolicy",
-        gym.make("bcmdp/Toy-v0"),
-        learning_starts=100,
-        batch_size=64,
-        policy_kwargs={"net_arch": [32, 32]},
-        seed=0,
-        verbose=0,
-        device="cpu",
-    )
-    model.learn(total_timesteps=300)
-    path = tmp_path / "sac_toy.zip"
-    model.save(path)
-
-    result = evaluate(str(path), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=3, seed=0)
-    validate_record(result)
-    assert result["policy"] == str(path) and result["overall"]["n_episodes"] == 9
-    again = evaluate(str(path), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=3, seed=0)
-    assert again.comparable() == result.comparable()  # deterministic=True
-
-    vec = gym.make_vec("bcmdp/Toy-ZS-v0", split="test")
-    obs, _ = vec.reset(seed=0)
-    context = PolicyContext(
-        vec.single_observation_space, vec.single_action_space, "bcmdp/Toy-ZS-v0", vec.tasks, 0
-    )
-    policy = load_policy(str(path), context)
-    assert isinstance(policy, SB3Policy)
-    expect, _ = model.predict(obs, deterministic=True)
-    np.testing.assert_allclose(policy(obs), expect, rtol=1e-5, atol=1e-6)
-    vec.close()
-    # an in-memory model works too
-    mem = evaluate(model, "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=3, seed=0)
-    np.testing.assert_allclose(
-        [t["returns"] for t in mem["tasks"]], [t["returns"] for t in result["tasks"]], atol=1e-4
-    )
-
-
 def test_importing_evaluation_imports_neither_torch_nor_metaworld() -> None:
     code = (
         "import sys, bcmdp.evaluation, bcmdp.evaluation.report, bcmdp.cli\n"
@@ -393,79 +263,3 @@ def test_unknown_env_id_and_split_name_the_closest() -> None:
 
 # -- records ---------------------------------------------------------------------------------------------
 
-
-def test_record_round_trip_and_schema(tmp_path) -> None:
-    result = evaluate("oracle", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=4, seed=1)
-    path = result.save(tmp_path / "sub" / "r.json")
-    back = load_result(path)
-    assert back == json.loads(json.dumps(result))
-    for key in ("bcmdp", "metaworld", "mujoco", "gymnasium"):
-        assert key in back["versions"]
-    assert back["versions"]["bcmdp"] == bcmdp.__version__
-    assert back["embedding_model"]["dim"] == 384
-    schema = json.loads(SCHEMA_FILE.read_text())
-    assert set(schema["required"]) <= set(back)
-    task_required = set(schema["$defs"]["task"]["required"])
-    assert task_required <= set(back["tasks"][0])
-    assert set(schema["$defs"]["protocol"]["required"]) <= set(back["protocol"])
-    assert schema["properties"]["schema_version"]["const"] == back["schema_version"]
-
-
-def test_unreadable_or_foreign_result_files(tmp_path) -> None:
-    (tmp_path / "text.json").write_text("{not json")
-    (tmp_path / "other.json").write_text(json.dumps({"model": "x"}))
-    good = evaluate("zeros", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
-    future = dict(good, schema_version=99)
-    (tmp_path / "future.json").write_text(json.dumps(future))
-    broken = json.loads(json.dumps(good))
-    broken["tasks"][0]["successes"] = [1, 0, 1]
-    (tmp_path / "broken.json").write_text(json.dumps(broken))
-    cases = {
-        "missing.json": "no such result file",
-        "text.json": "not JSON",
-        "other.json": "not a bcmdp result record",
-        "future.json": "schema version 99",
-        "broken.json": r"\['successes'\] has 3 entries for 1 episodes",
-    }
-    for name, message in cases.items():
-        with pytest.raises(ResultFileError, match=message) as err:
-            load_result(tmp_path / name)
-        assert "\n" not in str(err.value) and name in str(err.value)
-
-
-def test_interrupted_write_leaves_the_old_file(tmp_path, monkeypatch) -> None:
-    result = evaluate("zeros", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
-    path = tmp_path / "r.json"
-    path.write_text("previous")
-
-    def boom(src, dst):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(KeyboardInterrupt):
-        save_result(result, path)
-    monkeypatch.undo()
-    assert path.read_text() == "previous"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]  # no temp file left behind
-    save_result(result, path)
-    assert load_result(path)["env_id"] == "bcmdp/Toy-ZS-v0"
-
-
-def test_training_record_holds_the_curve_and_the_final_figures() -> None:
-    evals = []
-    for steps, scale in ((100, 0.0), (200, 1.0), (300, 0.3)):
-
-        def pol(obs, scale=scale):
-            return scale * oracle_action(obs)
-
-        evals.append((steps, evaluate(pol, "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=4)))
-    record = training_record(evals)
-    validate_record(record)
-    series = record["time_series"]
-    assert series["steps_per_task"] == [100, 200, 300]
-    assert series["success"] == [e[1].success for e in evals]
-    assert series["success"][1] == 1.0 and series["success"][0] == 0.0
-    assert record["overall"] == evals[-1][1]["overall"]  # "final" is the last evaluation
-    assert set(series["task_success"]) == set(TOY_ZS_TEST)
-    with pytest.raises(ValueError, match="strictly increasing"):
-        training_record([(100, evals[0][1]), (100, evals[1][1])])

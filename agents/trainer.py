@@ -1,0 +1,534 @@
+"""The trainer: one training run of a method on a bcmdp env, with evaluations, logs, checkpoints and
+exact resume. ``Trainer(TrainConfig(...)).run()``; the command line is :mod:`agents.train`.
+
+The loop is Algorithm 1 of the CARE paper run for all tasks at once: one vector-env step (one sub-env
+per task), the transitions into the per-task replay buffer, one update on 128 transitions per task.
+
+A run folder holds ``config.json``, ``hparams.md``, ``train.csv``, ``eval.csv``, ``evaluations.json``
+(a ``bcmdp.evaluation`` record per split with the learning curve), ``eval-<split>.json``, ``tb/``
+(TensorBoard), ``checkpoint.pt`` and, at the end, the interpretability figures (``attention.png``,
+``similarity.png``). Ctrl-C or SIGTERM finishes the current episode, writes the checkpoint and stops; a
+second one aborts at once, leaving the last good checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import signal
+import sys
+import threading
+import time
+import types
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import torch
+import tyro
+
+from agents.checkpoint import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    load_checkpoint,
+    numpy_rng_state,
+    save_checkpoint,
+    set_numpy_rng_state,
+    to_numpy,
+)
+from agents.common.buffer import ReplayBuffer
+from agents.common.config import Config, apply_overrides
+from agents.common.device import resolve_device
+from agents.common.seeding import training_rng
+from agents.envs import env_kwargs, episode_steps, make_train_envs, train_suite
+from agents.interpret import buffer_states, write_figures
+from agents.policy import AgentPolicy, spaces_payload
+from agents.registry import config_from_dict, get_config, make_agent, preset_for
+from agents.run_log import RunLogger, hparam_table
+from bcmdp.evaluation import evaluate, save_result, training_record
+from bcmdp.io import atomic_write
+
+
+@dataclass(frozen=True)
+class TrainConfig(Config):
+    """What to train on, for how long, and what to record. The agent's own hyperparameters live in its
+    config (``--agent`` picks a preset, ``--set FIELD=VALUE`` changes fields of it)."""
+
+    env_id: str = "bcmdp/MT10-v0"
+    """A bcmdp id; training uses one sub-env per task of ``split``."""
+    split: str | None = None
+    """The training split; None: the id's default (``train`` for zero-shot ids, whose ``test`` tasks are
+    then evaluated as held out)."""
+    task: str | None = None
+    """The task of ``bcmdp/MT1-v0`` (required there, refused elsewhere)."""
+    agent: str = "care"
+    """An agent preset (see ``agents.registry.PRESETS``), or ``care`` / ``sac`` for the paper's preset
+    that fits the suite (``care-mt10`` up to 10 tasks, ``care-mt50`` beyond, ``care-toy`` on the toy)."""
+    steps_per_task: int = 2_000_000
+    """Env steps per task (paper: 2M). Rounded up to whole episodes."""
+    seed: int = 0
+    """Seeds the networks, the policy noise, buffer sampling, exploration, the envs and the fixed goals."""
+    max_episode_steps: int | None = None
+    """Episode length; None: 150 on Meta-World ids (the paper's horizon) and 50 on toy ids."""
+    goals: str = "fixed"
+    """``fixed``: one goal variation per task per seed, the same one the ``care`` evaluation protocol
+    uses with that seed (the paper's setting); ``resample``: a fresh variation every episode."""
+    eval_every: int = 10_000
+    """Evaluate every this many env steps per task (paper: 10,000), at the first episode boundary at or
+    after each multiple (step 0 included), and always at the end; 0: only at the end."""
+    eval_episodes: int = 5
+    """Evaluation episodes per task (paper: 5)."""
+    eval_protocol: str = "care"
+    """The ``bcmdp.evaluation`` protocol preset of the periodic evaluations."""
+    checkpoint_every: int = 50_000
+    """Write ``checkpoint.pt`` every this many env steps per task (at an episode boundary) and at exit."""
+    run_dir: str | None = None
+    """The run folder; None: ``runs/<env>-<agent>-s<seed>-<time>`` under the current folder."""
+    device: str = "auto"
+    """``auto`` (CUDA when present, else CPU), ``cpu``, ``cuda:0``, ..."""
+    vector_strategy: str = "sync"
+    """Training vector env for Meta-World ids: ``sync`` (this process) or ``async`` (a process per task)."""
+    eval_vector_strategy: str | None = None
+    """Evaluation vector env; None: ``bcmdp.evaluation``'s choice (async for Meta-World on several
+    cores)."""
+    interpret: bool = True
+    """Write the attention and similarity figures at the end (CARE agents)."""
+    tensorboard: bool = True
+    """Also log to TensorBoard (``run_dir/tb``) when tensorboard is installed."""
+    progress: bool = True
+    """Show a tqdm progress bar (env steps/s, updates/s, latest success)."""
+    agent_overrides: Annotated[
+        tuple[str, ...], tyro.conf.arg(name="set", metavar="FIELD=VALUE"), tyro.conf.UseAppendAction
+    ] = ()
+    """``FIELD=VALUE`` changes to the agent preset, typed by the field (repeatable: ``--set
+    batch_per_task=64 --set n_experts=4``)."""
+
+
+RESUMABLE_CHANGES = ("run_dir", "steps_per_task", "progress", "interpret", "tensorboard")
+"""TrainConfig fields a resumed run may change (the run folder, the budget and display switches)."""
+
+RUN_FILES = (
+    "config.json",
+    "hparams.md",
+    "train.csv",
+    "eval.csv",
+    "evaluations.json",
+    "interpret.json",
+    "attention.png",
+    "similarity.png",
+    "checkpoint.pt",
+)
+"""What a run writes into its folder (besides ``eval-<split>.json`` and ``tb/``)."""
+
+
+class StopRequest:
+    """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+
+    def uninstall(self) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: types.FrameType | None) -> None:
+        if self.requested:
+            self.uninstall()
+            raise KeyboardInterrupt
+        self.signum = signum
+        name = signal.Signals(signum).name
+        print(
+            f"\n{name}: finishing this episode, then writing the checkpoint (again aborts at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+class Trainer:
+    """One training run: envs, agent, buffer, logs, checkpoints. ``Trainer(cfg).run()``.
+
+    ``resume`` continues the run folder's checkpoint exactly; ``stop_after_steps`` (tests) stops at the
+    first episode boundary at or after that many steps per task as if Ctrl-C had been pressed.
+    ``on_update`` (tests) sees every update's metrics. A new run refuses a folder that holds a run unless
+    ``overwrite`` is set (then the old run's files are deleted first).
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        resume: bool = False,
+        stop_after_steps: int | None = None,
+        on_update: Callable[[int, dict[str, float]], None] | None = None,
+        quiet: bool = False,
+        overwrite: bool = False,
+    ) -> None:
+        self.quiet = quiet
+        self.stop_after_steps = stop_after_steps
+        self.on_update = on_update
+        self.stop = StopRequest()
+        run_dir = Path(cfg.run_dir) if cfg.run_dir else None
+        state = None
+        if resume:
+            if run_dir is None:
+                raise ValueError("--resume needs the run folder")
+            state = load_checkpoint(run_dir)
+            saved = TrainConfig.from_dict(json.loads(state["config"]["train"]))
+            changes = {k: getattr(cfg, k) for k in RESUMABLE_CHANGES}
+            changes["run_dir"] = str(run_dir)
+            if cfg.steps_per_task <= 0:  # not given: keep the saved budget
+                changes["steps_per_task"] = saved.steps_per_task
+            cfg = dataclasses.replace(saved, **changes)
+        if cfg.steps_per_task <= 0:
+            raise ValueError(f"steps_per_task must be positive, got {cfg.steps_per_task}")
+        self.cfg = cfg
+        self.suite = train_suite(cfg.env_id, cfg.task)
+        self.split = cfg.split or self.suite.default_split
+        self.suite.split(self.split)  # an unknown split names the closest
+        self.held_out = "test" if self.suite.is_zero_shot and self.split == "train" else None
+        if state is not None:
+            self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
+            self.preset = json.loads(state["config"]["preset"])
+        else:
+            self.preset = preset_for(cfg.agent, self.suite)
+            self.agent_config = apply_overrides(get_config(self.preset), cfg.agent_overrides)
+        if run_dir is None:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            env = cfg.env_id.split("/")[-1]
+            run_dir = Path("runs") / f"{env}-{self.preset}-s{cfg.seed}-{stamp}"
+            self.cfg = cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
+        self.run_dir = run_dir
+        if state is None:
+            _claim_run_dir(run_dir, overwrite)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+
+        self.device = resolve_device(cfg.device)
+        self.horizon = episode_steps(self.suite, cfg.env_id, cfg.max_episode_steps)
+        self.total_steps = -(-cfg.steps_per_task // self.horizon) * self.horizon
+        self.envs = make_train_envs(
+            cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy
+        )
+        self.tasks = tuple(self.envs.tasks)
+        self.n_envs = self.envs.num_envs
+        obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
+        self.agent = make_agent(self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed)
+        self.buffer = ReplayBuffer(
+            obs_space, act_space, capacity=self.agent_config.buffer_capacity, device=self.device
+        )
+        self.rng = training_rng(cfg.seed)
+        self.act_low = np.broadcast_to(act_space.low, act_space.shape).astype(np.float32)
+        self.act_high = np.broadcast_to(act_space.high, act_space.shape).astype(np.float32)
+
+        # counters (all in env steps per task, i.e. vector steps)
+        self.step = 0
+        self.episode = 0
+        self.next_eval = 0
+        self.next_checkpoint = cfg.checkpoint_every
+        self.evaluations: dict[str, list[tuple[int, dict[str, Any]]]] = {}
+        self.latest_success: float | None = None
+        self.resumed_from: int | None = None
+        if state is not None:
+            self._restore(state)
+        self.logger = RunLogger(self.run_dir, tensorboard=cfg.tensorboard, purge_step=self.resumed_from)
+        if self.resumed_from is not None:
+            self.logger.truncate_after(self.resumed_from)
+
+    # -- bookkeeping ---------------------------------------------------------------------------------
+    def say(self, *args: Any) -> None:
+        if not self.quiet:
+            print(*args, flush=True)
+
+    def hparams(self) -> str:
+        return hparam_table({"train": self.cfg, self.preset: self.agent_config})
+
+    def _checkpoint_payload(self) -> dict[str, Any]:
+        return {
+            "config": {
+                "train": json.dumps(self.cfg.to_dict()),
+                "agent": json.dumps(self.agent_config.to_dict()),
+                "preset": json.dumps(self.preset),
+            },
+            "agent": self.agent.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "rng": {"numpy": numpy_rng_state(self.rng), "torch": torch.get_rng_state()},
+            "env_rng": json.dumps(self.envs.get_rng_state()),
+            "counters": {
+                "step": self.step,
+                "episode": self.episode,
+                "next_eval": self.next_eval,
+                "next_checkpoint": self.next_checkpoint,
+                "total_steps": self.total_steps,
+            },
+            "evaluations": json.dumps(self.evaluations),
+            "spaces": spaces_payload(self.envs.single_observation_space, self.envs.single_action_space),
+            "tasks": list(self.tasks),
+            "env_id": self.cfg.env_id,
+            "split": self.split,
+        }
+
+    def save(self) -> Path:
+        return save_checkpoint(self.run_dir / CHECKPOINT_NAME, self._checkpoint_payload())
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        if list(state.get("tasks", [])) != list(self.tasks):
+            raise CheckpointError(
+                f"the checkpoint was trained on tasks {state.get('tasks')}, "
+                f"this env serves {list(self.tasks)}"
+            )
+        self.agent.load_state_dict(state["agent"])
+        self.buffer.load_state_dict(to_numpy(state["buffer"]))
+        set_numpy_rng_state(self.rng, state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        env_states = json.loads(state["env_rng"])
+        if len(env_states) != self.n_envs:
+            raise CheckpointError(
+                f"the checkpoint holds {len(env_states)} env states, the env has {self.n_envs} sub-envs"
+            )
+        self.envs.set_rng_state(env_states)
+        c = state["counters"]
+        self.step, self.episode = int(c["step"]), int(c["episode"])
+        self.next_eval, self.next_checkpoint = int(c["next_eval"]), int(c["next_checkpoint"])
+        self.evaluations = {
+            k: [(int(s), r) for s, r in v] for k, v in json.loads(state["evaluations"]).items()
+        }
+        if self.evaluations.get(self.split):
+            self.latest_success = self.evaluations[self.split][-1][1]["overall"]["success_rate"]
+        self.resumed_from = self.step
+
+    # -- evaluation ----------------------------------------------------------------------------------
+    def evaluate(self) -> None:
+        policy = AgentPolicy(self.agent, name=self.preset)
+        splits = [self.split] + ([self.held_out] if self.held_out else [])
+        row: dict[str, Any] = {"step": self.step}
+        for split in splits:
+            t0 = time.perf_counter()
+            record = evaluate(
+                policy,
+                self.cfg.env_id,
+                split=split,
+                episodes_per_task=self.cfg.eval_episodes,
+                seed=self.cfg.seed,
+                protocol=self.cfg.eval_protocol,
+                max_episode_steps=self.horizon,
+                goals=self.cfg.goals,
+                vector_strategy=self.cfg.eval_vector_strategy,
+                env_kwargs=env_kwargs(self.suite),
+                method=f"{self.preset} (agents.train)",
+            )
+            self.evaluations.setdefault(split, []).append((self.step, dict(record)))
+            prefix = "eval" if split == self.split else f"eval_{split}"
+            metrics = {"success": record.success, "return": float(record["overall"]["mean_return"])}
+            metrics.update({f"success/{t}": s for t, s in record.task_success.items()})
+            for key, value in metrics.items():
+                row[f"{split}/{key}"] = value
+            row[f"{split}/wall_s"] = time.perf_counter() - t0
+            if self.logger.writer is not None:
+                for key, value in metrics.items():
+                    self.logger.writer.add_scalar(f"{prefix}/{key}", value, self.step)
+            if split == self.split:
+                self.latest_success = record.success
+        self.logger.csv("eval").write(row)
+        self._write_records()
+
+    def _write_records(self) -> None:
+        out = {}
+        for split, evals in self.evaluations.items():
+            rec = training_record(evals)
+            out[split] = rec
+            save_result(rec, self.run_dir / f"eval-{split}.json")
+        with atomic_write(self.run_dir / "evaluations.json", "w") as fh:
+            fh.write(json.dumps(out, indent=1))
+
+    # -- the loop ------------------------------------------------------------------------------------
+    def _act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.step < self.agent_config.init_steps:
+            return self.rng.uniform(
+                self.act_low, self.act_high, size=(self.n_envs, *self.act_low.shape)
+            ).astype(np.float32)
+        return self.agent.act(obs, deterministic=False)
+
+    def _episode(self, bar: Any) -> dict[str, float]:
+        """One episode of every sub-env in lockstep, one update per step after the random phase."""
+        cfg = self.agent_config
+        # the first reset seeds the envs; its seed is also the goal seed of fixed goals
+        obs, _ = self.envs.reset(seed=self.cfg.seed if self.episode == 0 else None)
+        ep_return = np.zeros(self.n_envs)
+        ep_success = np.zeros(self.n_envs, dtype=bool)
+        sums: dict[str, float] = {}
+        n_updates = 0
+        t0 = time.perf_counter()
+        for _ in range(self.horizon):
+            action = self._act(obs)
+            next_obs, reward, terminated, truncated, info = self.envs.step(action)
+            self.buffer.add(obs, action, reward, next_obs, terminated)
+            ep_return += reward
+            ep_success |= np.asarray(info.get("success", np.zeros(self.n_envs))) > 0
+            if self.step >= cfg.init_steps:
+                for _ in range(cfg.updates_per_step):
+                    metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_per_task))
+                    n_updates += 1
+                    for k, v in metrics.items():
+                        sums[k] = sums.get(k, 0.0) + v
+                    if self.on_update is not None:
+                        self.on_update(self.step, metrics)
+            obs = next_obs
+            self.step += 1
+            if bar is not None:
+                bar.update(1)
+            if terminated.any():  # Meta-World and the toy never terminate; stay correct if one does
+                break
+        wall = time.perf_counter() - t0
+        self.episode += 1
+        row = {
+            "step": self.step,
+            "episode": self.episode,
+            "train_success": float(ep_success.mean()),
+            "train_return": float(ep_return.mean()),
+            "env_steps_per_s": self.horizon * self.n_envs / wall,
+            "updates_per_s": n_updates / wall,
+            "wall_s": wall,
+        }
+        row.update({k: v / n_updates for k, v in sums.items()} if n_updates else {})
+        row["alpha_mean"] = float(np.mean(self.agent.temperatures()[self.envs.task_ids]))
+        return row
+
+    def run(self) -> dict[str, Any]:
+        """Train to ``steps_per_task`` (or until interrupted); returns a summary dict."""
+        cfg = self.cfg
+        with atomic_write(self.run_dir / "config.json", "w") as fh:
+            payload = {"train": cfg.to_dict(), "preset": self.preset, "agent": self.agent_config.to_dict()}
+            fh.write(json.dumps(payload, indent=1))
+        table = self.hparams()
+        with atomic_write(self.run_dir / "hparams.md", "w") as fh:
+            fh.write(table + "\n")
+        resumed = self.resumed_from is not None
+        verb = f"resuming at step {self.step:,} per task" if resumed else "training"
+        self.say(
+            f"{verb}: {self.preset} on {cfg.env_id} split={self.split} ({self.n_envs} tasks), "
+            f"{self.total_steps:,} steps per task, device {self.device}, run folder {self.run_dir}"
+        )
+        if not resumed:  # the table is in hparams.md; print it once per run
+            self.logger.text("hparams", table)
+            self.say(table)
+        self.say(self.buffer.summary())
+
+        bar = None
+        if cfg.progress and not self.quiet:
+            from tqdm.auto import tqdm  # optional display dependency
+
+            bar = tqdm(
+                total=self.total_steps, initial=self.step, unit="step", desc="steps/task", dynamic_ncols=True
+            )
+        self.stop.install()
+        stopped = False
+        t_start, step_start = time.perf_counter(), self.step
+        try:
+            while True:
+                done = self.step >= self.total_steps
+                evals = self.evaluations.get(self.split) or [(-1, None)]
+                periodic = cfg.eval_every > 0 and self.step >= self.next_eval
+                if periodic or (done and evals[-1][0] != self.step):  # always one at the end
+                    self.evaluate()
+                    while cfg.eval_every > 0 and self.next_eval <= self.step:
+                        self.next_eval += cfg.eval_every
+                if done:
+                    break
+                if self.stop.requested or (
+                    self.stop_after_steps is not None and self.step >= self.stop_after_steps
+                ):
+                    stopped = True
+                    break
+                if self.step >= self.next_checkpoint:
+                    while self.next_checkpoint <= self.step:
+                        self.next_checkpoint += cfg.checkpoint_every
+                    self.save()
+                row = self._episode(bar)
+                self.logger.log("train", self.step, row)
+                if bar is not None:
+                    post = {
+                        "env/s": f"{row['env_steps_per_s']:.0f}",
+                        "upd/s": f"{row['updates_per_s']:.1f}",
+                        "train_succ": f"{row['train_success']:.2f}",
+                    }
+                    if self.latest_success is not None:
+                        post["eval_succ"] = f"{self.latest_success:.2f}"
+                    bar.set_postfix(post, refresh=False)
+            path = self.save()
+        finally:
+            self.stop.uninstall()
+            if bar is not None:
+                bar.close()
+            self.logger.flush()
+        wall = time.perf_counter() - t_start
+        steps = self.step - step_start
+        summary = {
+            "run_dir": str(self.run_dir),
+            "checkpoint": str(path),
+            "steps_per_task": self.step,
+            "stopped_early": stopped,
+            "signal": signal.Signals(self.stop.signum).name if self.stop.signum is not None else None,
+            "wall_s": wall,
+            "env_steps_per_s": steps * self.n_envs / wall if wall > 0 else float("nan"),
+            "success": self.latest_success,
+        }
+        if self.held_out and self.evaluations.get(self.held_out):
+            summary["held_out_success"] = self.evaluations[self.held_out][-1][1]["overall"]["success_rate"]
+        if stopped:
+            self.say(
+                f"stopped at step {self.step:,} per task; continue with: "
+                f"python -m agents.train --resume {self.run_dir}"
+            )
+        elif cfg.interpret:
+            try:
+                figures = write_figures(
+                    self.agent,
+                    self.suite,
+                    self.run_dir,
+                    states=buffer_states(self.buffer.state, self.buffer.size),
+                )
+                summary["figures"] = [str(p) for p in figures]
+            except ImportError as err:  # matplotlib is optional
+                self.say(f"interpretability figures skipped: {err}")
+        self.say(json.dumps(summary, indent=1))
+        return summary
+
+    def close(self) -> None:
+        self.envs.close()
+        self.logger.close()
+
+
+def _claim_run_dir(run_dir: Path, overwrite: bool) -> None:
+    """Refuse to start a new run in a folder holding one (or, with ``overwrite``, delete its files)."""
+    if not run_dir.is_dir():
+        return
+    old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
+    old += sorted(run_dir.glob("eval-*.json")) + ([run_dir / "tb"] if (run_dir / "tb").is_dir() else [])
+    if not old:
+        return
+    if not overwrite:
+        raise FileExistsError(
+            f"{run_dir} already holds a run ({', '.join(p.name for p in old[:4])}"
+            f"{', ...' if len(old) > 4 else ''}): continue it with --resume {run_dir}, choose another "
+            "--run-dir, or pass --overwrite to delete it and start again"
+        )
+    for path in old:
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
