@@ -36,19 +36,39 @@ _TOY = {
     "init_temperature": 0.01,
 }
 
+_MLP_CRITIC = {"attention": "mlp", "context_losses": ("critic",), "encoder_losses": ("critic",)}
+
+# The released code's CARE (mtrl at e282c3f: config/agent/components/metaworld_*.yaml and the command
+# in docs_src/source/pages/tutorials/baseline.rst), read from its source; docs/fidelity.md lists each
+# difference from the paper's text and from bcmdp's defaults. MT10 uses its command's 4 experts; it has
+# no MT50 command, so MT50 keeps the paper's 10.
+_MTRL_CARE = {
+    "attention": "mlp",  # moe_layer.AttentionBasedExperts: an MLP of the task encoding
+    "attention_layers": 2,  # build_mlp(50, 50, k, num_layers=2)
+    "mixture_mlp": False,  # MixtureofExpertsEncoder returns the weighted mean of the experts
+    "context_input_relu": True,  # TaskEncoder: ReLU on the pretrained vector
+    "context_projection": (100, 50),  # then Linear(768, 100), ReLU, Linear(100, 50), ReLU
+    "context_layers": 2,  # then build_mlp(50, 50, 50, num_layers=2)
+    "context_losses": ("critic",),  # task_encoder_cfg.losses_to_train: the critic (of the SAC losses)
+    "encoder_losses": ("critic",),  # the actor reads a detached encoder
+    "detach_attention_input": False,  # the yaml's should_detach_task-encoding is never read
+    "encoder_tau": 0.05,
+    "init": "xavier_uniform",
+    "log_std_bounding": "tanh",
+}
+
 PRESETS: dict[str, SACConfig] = {
     # the paper's settings (appendix tables 1, 2 and 8)
     "sac-mt10": SACConfig(),
     "sac-mt50": SACConfig(),
     "care-mt10": CAREConfig.for_suite(10),
     "care-mt50": CAREConfig.for_suite(50),
-    # the reference implementation's choices where it differs from the paper
-    "care-mt10-ref": CAREConfig.for_suite(
-        10, attention="mlp", context_losses=("critic",), encoder_losses=("critic",)
-    ),
-    "care-mt50-ref": CAREConfig.for_suite(
-        50, attention="mlp", context_losses=("critic",), encoder_losses=("critic",)
-    ),
+    # the paper's CARE with two of the released code's choices: MLP attention, critic-only encoders
+    "care-mlp-critic-mt10": CAREConfig.for_suite(10, **_MLP_CRITIC),
+    "care-mlp-critic-mt50": CAREConfig.for_suite(50, **_MLP_CRITIC),
+    # the CARE of the authors' released code (facebookresearch/mtrl), every difference switched over
+    "care-mtrl-mt10": CAREConfig.for_suite(10, **_MTRL_CARE, n_experts=4),
+    "care-mtrl-mt50": CAREConfig.for_suite(50, **_MTRL_CARE),
     # baselines (appendix table 3)
     "sac-te-mt10": task_encoder.TaskEncoderSACConfig(),
     "sac-te-mt50": task_encoder.TaskEncoderSACConfig(),

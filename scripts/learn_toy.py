@@ -7,7 +7,7 @@ b) ``bcmdp/Toy-ZS-v0``: CARE and an id-only multi-task SAC (``sac-toy``: state +
    held-out task's description embedding, whose words (skill, colour) it has seen in other tasks.
 
     python scripts/learn_toy.py                 # both parts, seed 0
-    python scripts/learn_toy.py --part b --agents care-toy sac-toy care-toy-ref
+    python scripts/learn_toy.py --part b --agents care-toy sac-toy
     python scripts/learn_toy.py --part a --steps-per-task 1500 --seed 1
 
 The evaluation is bcmdp's ``care`` protocol (fixed goal per task and seed, 5 episodes per task) on

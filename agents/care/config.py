@@ -12,8 +12,8 @@ from agents.sac.parts import LOSSES
 class CAREConfig(SACConfig):
     """CARE (Sodhani, Zhang & Pineau 2021, Algorithm 1 and appendix table 8) on top of multi-task SAC.
 
-    Where the paper and the reference implementation differ, the switch defaults to the paper and the
-    ``care-*-ref`` presets select the reference implementation's choice.
+    Where the paper and the authors' released code differ, the switch defaults to the paper; the
+    ``care-mtrl-*`` presets select the released code's choice for every switch (docs/fidelity.md).
     """
 
     name: str = "care"
@@ -27,10 +27,17 @@ class CAREConfig(SACConfig):
     """Hidden layers of each state encoder (1 hidden layer = two linear layers) (ref: two layers)."""
     encoder_dim: int = 50
     """Output size of each state encoder, z_enc^j (ref: 50; must equal context_dim for dot attention)."""
+    context_input_relu: bool = False
+    """Apply a ReLU to the raw language vector before the context encoder (bcmdp and the paper: no; the
+    released code's ``TaskEncoder`` does, which zeroes the vector's negative components)."""
+    context_projection: tuple[int, ...] = ()
+    """Widths of Linear+ReLU layers applied to the language vector before the context MLP (paper: none;
+    the released code projects 768 -> 100 -> 50 this way: ``(100, 50)``)."""
     context_hidden: int = 50
     """Hidden units of the context encoder (paper: two layer feedforward network, hidden 50)."""
     context_layers: int = 1
-    """Hidden layers of the context encoder (paper: two layers = 1 hidden layer)."""
+    """Hidden layers of the context encoder's MLP (paper: two layers = 1 hidden layer; the released code's
+    trunk has 2 hidden layers of 50)."""
     context_dim: int = 50
     """Output size of the context encoder, z_context (paper: 50)."""
     mixture_mlp: bool = True
@@ -39,12 +46,17 @@ class CAREConfig(SACConfig):
     attention: str = "dot"
     """``"dot"``: alpha = softmax_j(z_enc^j . stopgrad(z_context)), state dependent (paper);
     ``"mlp"``: alpha = softmax(MLP(z_context)), a k-way logit head on the context only (ref)."""
+    attention_layers: int = 1
+    """Hidden layers (of ``context_hidden`` units) of the ``"mlp"`` attention head (bcmdp: 1; the released
+    code: 2, i.e. 50 -> 50 -> 50 -> k)."""
     top_k: int | None = None
     """``None``: soft attention over all k encoders (paper's CARE). An int: keep only the top_k largest
     weights and renormalise them to sum to 1 (the paper's hard-attention ablation)."""
     detach_attention_input: bool = True
     """Stop the gradient from the attention into the context encoder (paper: z_context is detached
-    before the attention). z_context is then trained only through its concatenation into z."""
+    before the attention). z_context is then trained only through its concatenation into z. The released
+    config asks for it under the key ``should_detach_task-encoding``, which its code never reads (it
+    reads ``should_detach_task_encoding``), so the released runs did not detach: ``care-mtrl-*`` set False."""
     context_losses: tuple[str, ...] = ("actor", "critic")
     """Losses whose gradient trains the context encoder (paper, Algorithm 3: J_Q + J_pi; ref:
     ("critic",), the actor reads a detached encoder). Applies when encoders are shared."""
@@ -79,5 +91,6 @@ class CAREConfig(SACConfig):
 
     @classmethod
     def for_suite(cls, n_tasks: int, **changes) -> CAREConfig:
-        """The paper's number of experts for a suite: 6 up to 10 tasks (MT10), 10 beyond (MT50)."""
-        return cls(n_experts=6 if n_tasks <= 10 else 10, **changes)
+        """The paper's number of experts for a suite (6 up to 10 tasks, MT10; 10 beyond, MT50), unless
+        ``changes`` name another."""
+        return cls(**{"n_experts": 6 if n_tasks <= 10 else 10, **changes})

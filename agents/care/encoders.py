@@ -47,12 +47,21 @@ class CAREEncoder(Encoder):
                 "context=('task_id', 'embedding') has it)"
             )
         self.cfg = cfg
-        self.context = mlp(spec.embedding_dim, cfg.context_hidden, cfg.context_dim, cfg.context_layers)
+        prep: list[nn.Module] = [nn.ReLU()] if cfg.context_input_relu else []
+        width = spec.embedding_dim
+        for out in cfg.context_projection:
+            prep += [nn.Linear(width, out), nn.ReLU()]
+            width = out
+        self.context_input = nn.Sequential(*prep)
+        """What the language vector goes through before the context MLP (empty in the paper's CARE)."""
+        self.context = mlp(width, cfg.context_hidden, cfg.context_dim, cfg.context_layers)
         self.experts = EnsembleMLP(
             cfg.n_experts, spec.state_dim, cfg.encoder_hidden, cfg.encoder_dim, cfg.encoder_layers
         )
         self.attention_mlp = (
-            mlp(cfg.context_dim, cfg.context_hidden, cfg.n_experts, 1) if cfg.attention == "mlp" else None
+            mlp(cfg.context_dim, cfg.context_hidden, cfg.n_experts, cfg.attention_layers)
+            if cfg.attention == "mlp"
+            else None
         )
         self.mixture = (
             mlp(cfg.encoder_dim, cfg.encoder_dim, cfg.encoder_dim, 1) if cfg.mixture_mlp else nn.Identity()
@@ -60,6 +69,10 @@ class CAREEncoder(Encoder):
         self.out_dim = cfg.encoder_dim + cfg.context_dim
         self.autocast = True
         """Let an enclosing bf16 autocast region apply here too (False keeps these small layers in fp32)."""
+
+    def encode_context(self, embedding: torch.Tensor) -> torch.Tensor:
+        """``z_context`` of a batch of language embeddings ``(B, D) -> (B, context_dim)``."""
+        return self.context(self.context_input(embedding))
 
     def attention(self, z_experts: torch.Tensor, z_context: torch.Tensor) -> torch.Tensor:
         """``(k, B, E), (B, C) -> (B, k)`` attention weights (rows sum to 1)."""
@@ -72,7 +85,7 @@ class CAREEncoder(Encoder):
 
     def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Every intermediate: ``z_context``, ``z_experts``, ``weights``, ``z_enc`` and ``z``."""
-        z_context = self.context(obs["embedding"])
+        z_context = self.encode_context(obs["embedding"])
         attention_input = z_context.detach() if self.cfg.detach_attention_input else z_context
         z_experts = self.experts(obs["observation"])
         weights = self.attention(z_experts, attention_input)
@@ -114,7 +127,7 @@ class CAREEncoder(Encoder):
     @torch.no_grad()
     def context_representations(self, task_embeddings: np.ndarray) -> np.ndarray:
         """``z_context`` of each row of a ``(n_tasks, D)`` embedding table: ``(n_tasks, context_dim)``."""
-        return self.context(self._table(task_embeddings)).float().cpu().numpy()
+        return self.encode_context(self._table(task_embeddings)).float().cpu().numpy()
 
     @torch.no_grad()
     def attention_weights(self, task_embeddings: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:

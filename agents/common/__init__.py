@@ -3,7 +3,7 @@
 from agents.common.buffer import Batch, ReplayBuffer
 from agents.common.config import Config, apply_overrides, field_docs
 from agents.common.device import fast_bf16, resolve_device
-from agents.common.nets import EnsembleLinear, EnsembleMLP, mlp, orthogonal_init
+from agents.common.nets import EnsembleLinear, EnsembleMLP, init_weights, mlp
 from agents.common.seeding import training_rng
 from agents.common.spaces import ObsSpec, obs_spec
 
@@ -16,10 +16,10 @@ __all__ = [
     "ReplayBuffer",
     "apply_overrides",
     "fast_bf16",
+    "init_weights",
     "field_docs",
     "mlp",
     "obs_spec",
-    "orthogonal_init",
     "resolve_device",
     "training_rng",
 ]

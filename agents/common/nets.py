@@ -9,25 +9,26 @@ import torch
 from torch import nn
 
 
-def orthogonal_init(module: nn.Module, generator: torch.Generator | None = None) -> None:
-    """Orthogonal weights and zero biases for every ``nn.Linear`` and :class:`EnsembleLinear` inside
-    ``module``, and standard-normal rows for every ``nn.Embedding`` (PyTorch's own default), all drawn
-    from ``generator`` so that nothing depends on torch's global random state.
+def init_weights(module: nn.Module, scheme: str, generator: torch.Generator | None = None) -> None:
+    """Initialise every ``nn.Linear`` and :class:`EnsembleLinear` inside ``module`` with ``scheme``
+    weights and zero biases, and every ``nn.Embedding`` with standard-normal rows (PyTorch's own
+    default), all drawn from ``generator`` so that nothing depends on torch's global random state.
 
-    Orthogonal initialisation is bcmdp's choice (the CARE paper does not name one; the authors' released
-    code initialises with Xavier-uniform weights and zero biases)."""
+    ``scheme``: ``"orthogonal"`` (bcmdp's default; the CARE paper does not name one) or
+    ``"xavier_uniform"`` (the authors' released code). Each member of an ensemble is initialised as the
+    ``nn.Linear`` it stands for (on its ``(out, in)`` view)."""
+    fill = {"orthogonal": nn.init.orthogonal_, "xavier_uniform": nn.init.xavier_uniform_}[scheme]
     for m in module.modules():
         if isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, generator=generator)
         elif isinstance(m, nn.Linear):
-            nn.init.orthogonal_(m.weight, generator=generator)
+            fill(m.weight, generator=generator)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
         elif isinstance(m, EnsembleLinear):
             with torch.no_grad():
                 for w in m.weight:  # init only; the forward pass has no loop
-                    # (in, out) -> orthogonal on the (out, in) view, like nn.Linear
-                    nn.init.orthogonal_(w.T, generator=generator)
+                    fill(w.T, generator=generator)
                 m.bias.zero_()
 
 

@@ -22,7 +22,7 @@ from torch import nn
 
 from agents.common.buffer import Batch
 from agents.common.device import fast_bf16, resolve_device
-from agents.common.nets import orthogonal_init
+from agents.common.nets import init_weights
 from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
@@ -74,7 +74,7 @@ class SACAgent:
         if not self.shared_encoder:
             nets["actor_encoder"] = self.actor_encoder
         self.nets = nn.ModuleDict(nets)
-        orthogonal_init(self.nets, generator=init_gen)
+        init_weights(self.nets, config.init, generator=init_gen)
         self.nets.to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
@@ -105,10 +105,9 @@ class SACAgent:
             self.optimizers["encoder"] = torch.optim.Adam(
                 enc_params, lr=config.critic_lr, betas=config.critic_betas, **adam
             )
-        self._target_pairs = (
-            list(self.critic_target.parameters()) + list(self.encoder_target.parameters()),
-            list(self.critic.parameters()) + list(self.encoder.parameters()),
-        )
+        self._critic_pairs = (list(self.critic_target.parameters()), list(self.critic.parameters()))
+        self._encoder_pairs = (list(self.encoder_target.parameters()), list(self.encoder.parameters()))
+        self.encoder_tau = config.tau if config.encoder_tau is None else config.encoder_tau
         self.num_updates = 0
 
     # -- acting -----------------------------------------------------------------------------------
@@ -229,7 +228,9 @@ class SACAgent:
 
         if self.num_updates % cfg.critic_target_update_freq == 0:
             with torch.no_grad():
-                torch._foreach_lerp_(self._target_pairs[0], self._target_pairs[1], cfg.tau)
+                torch._foreach_lerp_(*self._critic_pairs, cfg.tau)
+                if self._encoder_pairs[0]:
+                    torch._foreach_lerp_(*self._encoder_pairs, self.encoder_tau)
         self.num_updates += 1
         names = list(metrics)
         return dict(zip(names, torch.stack([metrics[k].float() for k in names]).tolist()))

@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 from agents.common.config import Config
 
+LOG_STD_BOUNDING = ("clamp", "tanh")
+INITS = ("orthogonal", "xavier_uniform")
+
 
 @dataclass(frozen=True)
 class SACConfig(Config):
@@ -37,7 +40,10 @@ class SACConfig(Config):
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the critic target (paper: 1.0)."""
     tau: float = 0.005
-    """Polyak rate of the target critics (and of a target encoder, where there is one) (ref: 0.005)."""
+    """Polyak rate of the target critics (ref ``critic_tau``: 0.005)."""
+    encoder_tau: float | None = None
+    """Polyak rate of the target encoder (a method's encoder copy that encodes the critic target's next
+    observation); None: ``tau`` (bcmdp). The released code uses ``encoder_tau`` 0.05."""
     actor_lr: float = 3e-4
     """Adam learning rate of the policy (paper: 3e-4)."""
     actor_betas: tuple[float, float] = (0.9, 0.999)
@@ -55,9 +61,16 @@ class SACConfig(Config):
     target_entropy: float | None = None
     """Target entropy of the temperature loss; ``None`` means -|A| (SAC's heuristic)."""
     log_std_min: float = -20.0
-    """Lower clamp of the policy's log standard deviation (ref: -20)."""
+    """Lower bound of the policy's log standard deviation (ref: -20)."""
     log_std_max: float = 2.0
-    """Upper clamp of the policy's log standard deviation (ref: 2)."""
+    """Upper bound of the policy's log standard deviation (ref: 2)."""
+    log_std_bounding: str = "clamp"
+    """How the actor's log-std output is kept in ``[log_std_min, log_std_max]``: ``"clamp"`` (bcmdp; the
+    paper does not say) or ``"tanh"``: ``min + (max - min) (tanh(x) + 1) / 2``, a smooth squashing
+    (the released code, ``mtrl/agent/components/actor.py``)."""
+    init: str = "orthogonal"
+    """Weight initialisation of every linear layer, biases zero: ``"orthogonal"`` (bcmdp; the paper does not
+    say) or ``"xavier_uniform"`` (the released code's ``weight_init``)."""
     actor_update_freq: int = 1
     """Update the actor and temperature every this many critic updates (ref: 1)."""
     critic_target_update_freq: int = 1
@@ -76,6 +89,10 @@ class SACConfig(Config):
             raise ValueError(f"task_input must be 'one_hot' or 'none', got {self.task_input!r}")
         if self.log_std_min >= self.log_std_max:
             raise ValueError("log_std_min must be below log_std_max")
+        if self.log_std_bounding not in LOG_STD_BOUNDING:
+            raise ValueError(f"log_std_bounding must be in {LOG_STD_BOUNDING}, not {self.log_std_bounding!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         for f in ("batch_per_task", "hidden_dim", "actor_update_freq", "critic_target_update_freq"):
             if getattr(self, f) < 1:
                 raise ValueError(f"{f} must be >= 1")

@@ -28,21 +28,29 @@ class StateTaskInput(Encoder):
         return torch.cat([state, one_hot], dim=-1)
 
 
+def bound_log_std(log_std: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
+    """The actor's raw log-std output kept in ``[log_std_min, log_std_max]`` (``cfg.log_std_bounding``)."""
+    lo, hi = cfg.log_std_min, cfg.log_std_max
+    if cfg.log_std_bounding == "tanh":
+        return lo + 0.5 * (hi - lo) * (torch.tanh(log_std) + 1.0)
+    return log_std.clamp(lo, hi)
+
+
 class Actor(nn.Module):
-    """Tanh-Gaussian policy head on an MLP trunk; the log-std is clamped to its bounds, so a fresh
-    policy (outputs near 0) is close to a standard Gaussian before the tanh (paper: "policy
+    """Tanh-Gaussian policy head on an MLP trunk; the log-std is bounded (clamped by default, so a fresh
+    policy with outputs near 0 is close to a standard Gaussian before the tanh; paper: "policy
     initialization: standard Gaussian"). One network for every task (``task_id`` is not read)."""
 
     def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig) -> None:
         super().__init__()
         self.trunk = mlp(in_dim, cfg.hidden_dim, 2 * action_dim, cfg.hidden_layers)
-        self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
+        self.cfg = cfg
 
     def forward(
         self, z: torch.Tensor, task_id: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.trunk(z).float().chunk(2, dim=-1)
-        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
+        return mean, bound_log_std(log_std, self.cfg)
 
 
 class TwinCritic(nn.Module):

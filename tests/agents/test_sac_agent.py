@@ -15,7 +15,7 @@ from agents.common import ReplayBuffer, field_docs
 from agents.registry import get_config
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
-NAMES = ["sac-toy", "care-toy", "care-mt10", "care-mt10-ref", "sac-te-mt10"]
+NAMES = ["sac-toy", "care-toy", "care-mt10", "care-mlp-critic-mt10", "care-mtrl-mt10", "sac-te-mt10"]
 
 
 def small_agent(name, spaces_, seed=0, **changes):

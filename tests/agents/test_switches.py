@@ -1,0 +1,88 @@
+"""The switches that select the paper's or the released code's side of each difference
+(docs/fidelity.md): log-std bounding, initialisation, target-encoder rate, CARE's context encoder and
+attention head, and the care-mtrl presets that set them all."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from agents import PRESETS, make_agent
+from agents.common import EnsembleLinear, ReplayBuffer, init_weights
+from agents.sac.config import SACConfig
+from agents.sac.networks import bound_log_std
+
+SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
+
+
+def test_log_std_bounding_clamp_and_tanh() -> None:
+    x = torch.tensor([-100.0, -1.0, 0.0, 1.0, 100.0])
+    clamp = bound_log_std(x, SACConfig())
+    torch.testing.assert_close(clamp, torch.tensor([-20.0, -1.0, 0.0, 1.0, 2.0]))
+    tanh = bound_log_std(x, SACConfig(log_std_bounding="tanh"))
+    torch.testing.assert_close(tanh, -20.0 + 11.0 * (torch.tanh(x) + 1.0))
+    assert tanh[2].item() == pytest.approx(-9.0)  # a zero output sits mid-range, not at std 1
+    assert (tanh >= -20).all() and (tanh <= 2).all()
+    with pytest.raises(ValueError, match="log_std_bounding"):
+        SACConfig(log_std_bounding="clip")
+
+
+def test_init_schemes_orthogonal_and_xavier_are_what_they_say() -> None:
+    net = nn.Sequential(nn.Linear(20, 40), nn.ReLU(), nn.Linear(40, 30))
+    ens = EnsembleLinear(3, 20, 40)
+    init_weights(nn.ModuleList([net, ens]), "orthogonal", torch.Generator().manual_seed(0))
+    w = net[0].weight.detach()  # (40, 20): orthonormal columns
+    torch.testing.assert_close(w.T @ w, torch.eye(20), atol=1e-5, rtol=0)
+    m = ens.weight[1].detach()  # (in 20, out 40), initialised on its (out, in) view like nn.Linear
+    torch.testing.assert_close(m @ m.T, torch.eye(20), atol=1e-5, rtol=0)
+    init_weights(nn.ModuleList([net, ens]), "xavier_uniform", torch.Generator().manual_seed(0))
+    bound = (6.0 / (20 + 40)) ** 0.5
+    for weight in (net[0].weight, ens.weight):
+        assert weight.abs().max() <= bound and weight.abs().max() > 0.9 * bound
+        assert weight.std().item() == pytest.approx(bound / 3**0.5, rel=0.15)  # uniform(-b, b)
+    assert all(torch.count_nonzero(m.bias) == 0 for m in (net[0], net[2], ens))
+    with pytest.raises(ValueError, match="init"):
+        SACConfig(init="kaiming")
+
+
+def test_encoder_tau_sets_the_target_encoders_rate_apart_from_the_critics(small_spaces, fill) -> None:
+    agent = make_agent("care-toy", *small_spaces, device="cpu", seed=0, encoder_tau=0.5, **SMALL)
+    buf = ReplayBuffer(*small_spaces, 4000)
+    fill(buf, np.random.default_rng(0), 20)
+    before = {k: v.clone() for k, v in agent.encoder_target.state_dict().items()}
+    critic_before = {k: v.clone() for k, v in agent.critic_target.state_dict().items()}
+    agent.update(buf.sample(np.random.default_rng(1), 8))
+    online, critic = agent.encoder.state_dict(), agent.critic.state_dict()
+    for k, v in agent.encoder_target.state_dict().items():
+        torch.testing.assert_close(v, before[k] + 0.5 * (online[k] - before[k]))
+    for k, v in agent.critic_target.state_dict().items():
+        torch.testing.assert_close(v, critic_before[k] + 0.02 * (critic[k] - critic_before[k]))
+
+
+def test_care_mtrl_builds_the_released_codes_encoder(small_spaces) -> None:
+    cfg = PRESETS["care-mtrl-mt10"]
+    assert (cfg.n_experts, cfg.attention) == (4, "mlp")
+    assert (cfg.mixture_mlp, cfg.detach_attention_input) == (False, False)
+    assert (cfg.context_losses, cfg.encoder_losses) == (("critic",), ("critic",))
+    assert (cfg.encoder_tau, cfg.init, cfg.log_std_bounding) == (0.05, "xavier_uniform", "tanh")
+    assert PRESETS["care-mtrl-mt50"].n_experts == 10
+    agent = make_agent(cfg, *small_spaces, device="cpu", seed=0, **SMALL)
+    enc = agent.encoder
+    prep = [type(m).__name__ for m in enc.context_input]
+    assert prep == ["ReLU", "Linear", "ReLU", "Linear", "ReLU"]
+    assert [m.out_features for m in enc.context_input if isinstance(m, nn.Linear)] == [100, 50]
+    linears = lambda seq: [m for m in seq if isinstance(m, nn.Linear)]  # noqa: E731
+    assert [(m.in_features, m.out_features) for m in linears(enc.context)] == [(50, 50)] * 3
+    shapes = [(m.in_features, m.out_features) for m in linears(enc.attention_mlp)]
+    assert shapes == [(50, 50), (50, 50), (50, 4)]
+    assert isinstance(enc.mixture, nn.Identity)
+    # the attention depends on the context only, and its gradient reaches the context encoder
+    table = np.random.default_rng(0).normal(size=(4, 8)).astype(np.float32)
+    states = np.random.default_rng(1).normal(size=(4, 3, 6))
+    w = enc.attention_weights(table, states)
+    np.testing.assert_allclose(w, enc.attention_weights(table, states * 5), rtol=1e-6)
+    obs = {"observation": torch.randn(4, 6), "embedding": torch.as_tensor(table)}
+    enc.parts(obs)["z_enc"].sum().backward()
+    assert enc.context[0].weight.grad is not None and enc.context[0].weight.grad.abs().sum() > 0
