@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bcmdp import embeddings as E
+from bcmdp import mtrl
 from bcmdp.tasks import all_tasks, all_texts
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,13 +47,15 @@ def test_import_does_not_load_torch_or_transformers():
 
 def test_shipped_table_covers_every_task_text():
     manifest, vectors = E.shipped_table()
-    texts = all_texts()
+    texts = E.table_texts()
+    assert texts[: len(all_texts())] == all_texts()  # bcmdp's own texts first, then mtrl's 50
+    assert set(texts[len(all_texts()) :]) == set(mtrl.descriptions().values())
     by_text = {row["text"]: row for row in manifest["rows"]}
     missing = [t for t in texts if t not in by_text]
     assert not missing, f"not in the table (run scripts/make_embedding_table.py): {missing[:5]}"
     for text in texts:
         assert by_text[text]["sha256"] == E.text_sha256(text)
-    assert [r["text"] for r in manifest["rows"]] == list(texts), "table out of date with all_texts()"
+    assert [r["text"] for r in manifest["rows"]] == list(texts), "table out of date with table_texts()"
     assert vectors.dtype == np.float32 and vectors.shape == (len(manifest["rows"]), manifest["dim"])
     assert manifest["dim"] == E.embedding_dim() == 384
     np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
