@@ -6,13 +6,16 @@ Every environment family (Meta-World, toy) builds one :class:`TaskContexts` for 
 
 from __future__ import annotations
 
+import hashlib
 import string
 from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
 from bcmdp._errors import unknown
+from bcmdp.embeddings import check_transform, embed_tasks, model_info, resolve_descriptions, text_sha256
 from bcmdp.suites import Suite
 from bcmdp.tasks import get_task
 
@@ -26,6 +29,9 @@ TEXT_CHARSET = frozenset(string.ascii_letters + string.digits + " .,;:'()-/")
 """Characters allowed in a description when the ``text`` key is requested (and in overrides)."""
 
 TEXT_MAX_LENGTH = 256
+
+CONTEXT_KWARGS = ("context", "embedding_model", "descriptions", "embedding_cache_dir", "embedding_transform")
+"""The env keywords that choose the context: exactly the keywords of :class:`TaskContexts`."""
 
 
 def parse_context(context: str | Iterable[str] | None) -> tuple[str, ...]:
@@ -66,11 +72,45 @@ def check_descriptions(descriptions: Mapping[str, str] | None, tasks: Sequence[s
     return checked
 
 
+def centre(table: np.ndarray, suite: Suite) -> np.ndarray:
+    """``table`` (one row per task of ``suite``) minus the mean row of the suite's training tasks (its
+    default split: ``"train"`` for zero-shot suites, every task otherwise), computed in float64.
+
+    The mean never involves a held-out task, and it is the same for every split of the suite, so a
+    held-out task's vector is shifted exactly as the training tasks' are.
+    """
+    train = [suite.task_id(t) for t in suite.split(suite.default_split)]
+    if len(train) < 2:
+        raise ValueError(
+            f"embedding_transform='center' on suite {suite.name} would subtract the one training task's "
+            "own vector and leave zeros; use embedding_transform='none' for a one-task suite"
+        )
+    exact = np.asarray(table, dtype=np.float64)
+    return (exact - exact[train].mean(axis=0)).astype(np.float32)
+
+
 class TaskContexts:
     """The context of every task of a suite, computed once and handed out per task id.
 
-    Embeddings are computed for the suite's full task list, so a held-out task has its row even in an env
-    built on the training split.
+    Args:
+        suite: the suite; embeddings are computed for its full task list, so a held-out task has its row
+            even in an env built on the training split.
+        context: which keys the observation holds (see :func:`parse_context`).
+        embedding_model: the model of the ``embedding`` key (see :func:`bcmdp.embeddings.embed_texts`):
+            ``None`` for the shipped all-MiniLM-L6-v2 table, ``"mtrl-roberta"`` for the CARE authors'
+            own vectors (needs ``descriptions="mtrl"``), a model folder or a Hugging Face id.
+        descriptions: the text of each task: ``None`` or ``"bcmdp"`` for bcmdp's own, ``"mtrl"`` for the
+            CARE authors' (Meta-World only, verbatim, see :mod:`bcmdp.mtrl`), or a mapping
+            ``{task: text}`` overriding some of bcmdp's.
+        embedding_cache_dir: where computed (not shipped) embeddings are cached.
+        embedding_transform: ``"none"`` (default: every row as the model or table gives it, as the CARE
+            paper fed its RoBERTa vectors) or ``"center"``: subtract the mean row of the suite's training
+            tasks (:func:`centre`), for embeddings whose rows share one dominant direction (mtrl's raw
+            RoBERTa vectors have pairwise cosine 0.997 to 0.99995). Recorded in :attr:`info`.
+
+    The ``embedding`` space is ``Box(-1, 1)`` when every served value lies in it (the unit-norm rows of
+    the default model), and unbounded otherwise (mtrl's vectors have a component near 11); values are
+    served exactly, never clipped.
     """
 
     def __init__(
@@ -78,31 +118,59 @@ class TaskContexts:
         suite: Suite,
         context: str | Iterable[str] | None = None,
         embedding_model: str | None = None,
-        descriptions: Mapping[str, str] | None = None,
+        descriptions: str | Mapping[str, str] | None = None,
         embedding_cache_dir: str | None = None,
+        embedding_transform: str = "none",
     ) -> None:
         self.suite = suite
         self.keys = parse_context(context)
         self.embedding_model = embedding_model
-        overrides = check_descriptions(descriptions, suite.tasks)
-        self.descriptions = tuple(overrides.get(t, get_task(t).description) for t in suite.tasks)
+        self.embedding_transform = check_transform(embedding_transform)
+        self.descriptions_source, texts = resolve_descriptions(descriptions, suite.tasks)
+        if self.descriptions_source == "custom":
+            texts = check_descriptions(texts, suite.tasks)
+        self.descriptions = tuple(texts.get(t, get_task(t).description) for t in suite.tasks)
         self.embeddings: np.ndarray | None = None
+        self.embedding_info: dict[str, Any] | None = None
         if "embedding" in self.keys:
-            from bcmdp.embeddings import embed_tasks
-
             table = embed_tasks(
                 list(suite.tasks),
                 model=embedding_model,
-                descriptions=overrides,
+                descriptions=texts,
                 cache_dir=embedding_cache_dir,
             )
+            if self.embedding_transform == "center":
+                table = centre(table, suite)
             self.embeddings = np.ascontiguousarray(table, dtype=np.float32)
+            self.embeddings.setflags(write=False)
+            self.embedding_info = model_info(embedding_model, self.embedding_transform)
         n = suite.n_tasks
         self._values = [self._task_values(i) for i in range(n)]
 
     @property
     def embedding_dim(self) -> int | None:
         return None if self.embeddings is None else int(self.embeddings.shape[1])
+
+    @property
+    def embedding_bound(self) -> float:
+        """1.0 when every served embedding value lies in [-1, 1], else infinity (an unbounded Box)."""
+        if self.embeddings is None or np.abs(self.embeddings).max() <= 1.0:
+            return 1.0
+        return float(np.inf)
+
+    def settings(self) -> dict[str, Any]:
+        """The context half of an env's ``settings``: which keys, which text, which vectors (by hash)."""
+        return {
+            "context": list(self.keys),
+            "descriptions": self.descriptions_source,
+            "descriptions_sha256": text_sha256("\n".join(self.descriptions)),
+            "embedding_model": None if self.embedding_info is None else self.embedding_info["model"],
+            "embedding_transform": None if self.embeddings is None else self.embedding_transform,
+            "embedding_dim": self.embedding_dim,
+            "embedding_sha256": (
+                None if self.embeddings is None else hashlib.sha256(self.embeddings.tobytes()).hexdigest()
+            ),
+        }
 
     def spaces(self) -> dict[str, spaces.Space]:
         """The context sub-spaces, in the order of ``self.keys``."""
@@ -112,7 +180,8 @@ class TaskContexts:
             if key == "task_id":
                 out[key] = spaces.Discrete(n)
             elif key == "embedding":
-                out[key] = spaces.Box(-1.0, 1.0, shape=(self.embedding_dim,), dtype=np.float32)
+                bound = self.embedding_bound
+                out[key] = spaces.Box(-bound, bound, shape=(self.embedding_dim,), dtype=np.float32)
             elif key == "one_hot":
                 out[key] = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
             elif key == "text":
@@ -128,7 +197,7 @@ class TaskContexts:
             if key == "task_id":
                 values[key] = np.int64(task_id)
             elif key == "embedding":
-                values[key] = np.clip(self.embeddings[task_id], -1.0, 1.0)
+                values[key] = self.embeddings[task_id].copy()
             elif key == "one_hot":
                 values[key] = np.eye(self.suite.n_tasks, dtype=np.float32)[task_id]
             elif key == "text":

@@ -1,13 +1,15 @@
-"""Pieces every environment family shares: which tasks an env serves, task sampling, sub-env layout."""
+"""Pieces every environment family shares: which tasks an env serves, task sampling, sub-env layout,
+the opt-in reward normaliser and the read-only ``settings`` record."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
 from bcmdp._errors import unknown
+from bcmdp.context import TaskContexts
 from bcmdp.suites import Suite, get_suite
 from bcmdp.tasks import get_task
 
@@ -104,3 +106,125 @@ def requested_variation(options: Mapping[str, Any], task: str) -> int | None:
     ):
         raise ValueError(f"options['variation'] must be an int in [0, {N_VARIATIONS}), got {variation!r}")
     return int(variation)
+
+
+# --------------------------------------------------------------------------------- reward normalisation
+
+REWARD_NORMALIZATION_RATE = 0.001
+"""The moving-average rate of the released code's reward normaliser (garage's ``reward_alpha``)."""
+REWARD_NORMALIZATION_EPS = 1e-8
+
+
+def check_normalize_reward(normalize_reward: Any) -> bool:
+    """The ``normalize_reward=`` keyword, which must be a bool."""
+    if not isinstance(normalize_reward, bool | np.bool_):
+        raise TypeError(
+            f"normalize_reward must be True or False, got {normalize_reward!r}: True scales each task's "
+            "rewards by their running standard deviation (the CARE release's normaliser), False (the "
+            "default) leaves them as the simulator gives them"
+        )
+    return bool(normalize_reward)
+
+
+class RewardNormalizer:
+    """The CARE release's reward normaliser, one independent stream per task (or per sub-env).
+
+    Semantics read from mtenv's ``envs/metaworld/wrappers/normalized_env.py`` (garage's
+    ``NormalizedEnv``), which mtrl wraps around each task's env in training and evaluation alike: at every
+    step, ``mean <- (1 - a) mean + a r``, then ``var <- (1 - a) var + a (r - mean)**2`` (``a`` =
+    :data:`REWARD_NORMALIZATION_RATE`, starting from mean 0 and variance 1), and the reward becomes
+    ``r / (sqrt(var) + 1e-8)``: a scale only, no mean is subtracted. Resets do not clear the statistics;
+    they live as long as the env, and are part of its resumable state and its pickle.
+    """
+
+    def __init__(self, n_streams: int) -> None:
+        self.mean = np.zeros(n_streams, dtype=np.float64)
+        self.var = np.ones(n_streams, dtype=np.float64)
+
+    def __call__(self, stream: Any, reward: Any) -> Any:
+        """Update stream(s) ``stream`` with ``reward`` (a float, or an array beside an index array) and
+        return the normalised reward(s)."""
+        a = REWARD_NORMALIZATION_RATE
+        mean = (1.0 - a) * self.mean[stream] + a * reward
+        var = (1.0 - a) * self.var[stream] + a * np.square(reward - mean)
+        self.mean[stream] = mean
+        self.var[stream] = var
+        return reward / (np.sqrt(var) + REWARD_NORMALIZATION_EPS)
+
+    def get_state(self, streams: Sequence[int] | None = None) -> dict[str, list[float]]:
+        """The statistics of ``streams`` (default all) as plain floats (exact through JSON)."""
+        rows = slice(None) if streams is None else list(streams)
+        return {"mean": self.mean[rows].tolist(), "var": self.var[rows].tolist()}
+
+    def set_state(self, state: Mapping[str, Sequence[float]], streams: Sequence[int] | None = None) -> None:
+        rows = slice(None) if streams is None else list(streams)
+        n = len(self.mean[rows])
+        mean = np.asarray(state["mean"], dtype=np.float64)
+        var = np.asarray(state["var"], dtype=np.float64)
+        if mean.shape != (n,) or var.shape != (n,):
+            raise ValueError(
+                f"reward normaliser state holds {mean.shape} means and {var.shape} variances, expected {n} "
+                "of each: it was saved from an env with other tasks or sub-envs"
+            )
+        self.mean[rows], self.var[rows] = mean, var
+
+
+def make_reward_normalizer(normalize_reward: Any, n_streams: int) -> RewardNormalizer | None:
+    """A normaliser with ``n_streams`` streams when ``normalize_reward`` is True, else None."""
+    return RewardNormalizer(n_streams) if check_normalize_reward(normalize_reward) else None
+
+
+def normalizer_state(normalizer: RewardNormalizer | None, streams: Sequence[int] | None = None) -> Any:
+    """What a resumable state stores for ``normalizer``: its statistics, or None when it is off."""
+    return None if normalizer is None else normalizer.get_state(streams)
+
+
+def restore_normalizer(
+    normalizer: RewardNormalizer | None, saved: Any, streams: Sequence[int] | None = None
+) -> None:
+    """Restore :func:`normalizer_state`'s output; a state from an env with the other setting is an error."""
+    if (normalizer is None) != (saved is None):
+        was, now = saved is not None, normalizer is not None
+        raise ValueError(
+            f"this state comes from an env with normalize_reward={was}, but this env has "
+            f"normalize_reward={now}: build the env with normalize_reward={was} to resume it"
+        )
+    if normalizer is not None:
+        normalizer.set_state(saved, streams)
+
+
+# ------------------------------------------------------------------------------------------- settings
+
+
+class Settings(dict):
+    """A read-only dict (``json.dumps`` takes it as is): the settings that make two numbers comparable."""
+
+    def _read_only(self, *args: Any, **kwargs: Any) -> NoReturn:
+        raise TypeError("env settings are read-only; build a new env to change them")
+
+    __setitem__ = __delitem__ = __ior__ = clear = pop = popitem = setdefault = update = _read_only
+
+    def __reduce__(self):
+        return (Settings, (dict(self),))
+
+
+def env_settings(
+    family: str,
+    suite: Suite,
+    contexts: TaskContexts,
+    goals: str,
+    reward_version: str | None,
+    normalize_reward: bool,
+) -> Settings:
+    """An env's ``settings``: family, suite, ``reward_version`` (None for the toy, which has one reward),
+    ``normalize_reward``, ``goals``, and the context's (:meth:`TaskContexts.settings`)."""
+    ctx = contexts.settings()
+    ctx["context"] = tuple(ctx["context"])
+    return Settings(
+        family=family,
+        suite=suite.name,
+        reward_version=reward_version,
+        normalize_reward=bool(normalize_reward),
+        goals=goals,
+        **ctx,
+    )

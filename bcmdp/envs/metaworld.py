@@ -29,14 +29,20 @@ from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from metaworld.types import Task
 
 from bcmdp._errors import unknown
-from bcmdp.context import TaskContexts
+from bcmdp.context import CONTEXT_KWARGS, TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
+    Settings,
     TaskSampler,
+    check_normalize_reward,
     check_options,
+    env_settings,
     env_tasks,
+    make_reward_normalizer,
+    normalizer_state,
     requested_variation,
     resolve_suite,
+    restore_normalizer,
     sub_env_tasks,
     task_in_suite,
 )
@@ -112,6 +118,15 @@ class MetaWorldBCMDP(gym.Env):
     uniform over the 50, or ``"fixed"``: one per task, drawn from the last ``reset(seed=...)``).
     Episode length is Gymnasium's TimeLimit (``max_episode_steps``, 500 by default); ``terminated`` is
     always False, as in Meta-World.
+
+    ``reward_version`` picks Meta-World's reward functions (``"v2"``, default, or ``"v1"``);
+    ``normalize_reward=True`` scales each task's rewards by their running standard deviation as the CARE
+    release does (:class:`bcmdp.envs.common.RewardNormalizer`; off by default). ``info["raw_reward"]`` is
+    always the simulator's own reward, so returns and success never depend on the normaliser.
+    ``embedding_transform`` and the other context keywords: see :class:`bcmdp.context.TaskContexts`.
+    ``settings`` (a read-only dict that ``json.dumps`` takes) names everything that decides whether two
+    numbers are comparable: reward version, normalisation, goals, context keys, descriptions source and
+    hash, embedding model, transform and the served table's hash.
     """
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
@@ -124,10 +139,12 @@ class MetaWorldBCMDP(gym.Env):
         task_sampling: str = "round-robin",
         context: str | Iterable[str] | None = None,
         embedding_model: str | None = None,
-        descriptions: Mapping[str, str] | None = None,
+        descriptions: str | Mapping[str, str] | None = None,
         embedding_cache_dir: str | None = None,
+        embedding_transform: str = "none",
         goals: str = "resample",
         reward_version: str = "v2",
+        normalize_reward: bool = False,
         render_mode: str | None = None,
         camera_name: str | None = None,
         width: int = 480,
@@ -150,7 +167,11 @@ class MetaWorldBCMDP(gym.Env):
         self._render_kwargs = {"camera_name": camera_name, "width": width, "height": height}
         self.sampler = TaskSampler(self.tasks, task_sampling)
         self.contexts = _contexts or TaskContexts(
-            self.suite, context, embedding_model, descriptions, embedding_cache_dir
+            self.suite, context, embedding_model, descriptions, embedding_cache_dir, embedding_transform
+        )
+        self.reward_normalizer = make_reward_normalizer(normalize_reward, self.suite.n_tasks)
+        self.settings: Settings = env_settings(
+            "metaworld", self.suite, self.contexts, goals, reward_version, normalize_reward
         )
         self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
@@ -217,7 +238,9 @@ class MetaWorldBCMDP(gym.Env):
         if action.shape != (4,):
             raise ValueError(f"action must have shape (4,), got {action.shape}")
         state, reward, _, _, sim_info = self._sims[self.task].step(action)
-        info = {**sim_info, **self._task_info()}
+        info = {**sim_info, **self._task_info(), "raw_reward": float(reward)}
+        if self.reward_normalizer is not None:
+            reward = self.reward_normalizer(self.task_id, float(reward))
         return self.contexts.observation(state, self.task_id), float(reward), False, False, info
 
     def _task_info(self) -> dict[str, Any]:
@@ -236,23 +259,30 @@ class MetaWorldBCMDP(gym.Env):
             raise gym.error.ResetNeeded("call reset() before render()")
         return self._sims[self.task].render()
 
-    # -- exact resume without pickle: every random state as plain, JSON-serialisable data --------------
-    def get_rng_state(self) -> dict[str, Any]:
-        """The env's random state (task sampler, goal draws, fixed-goal seed) as plain data.
+    # -- exact resume without pickle: the whole resumable state as plain, JSON-serialisable data ------
+    def get_resume_state(self) -> dict[str, Any]:
+        """Everything a restored env needs to continue exactly, as plain data: the random state (task
+        sampler, goal draws, fixed-goal seed) and the reward normaliser's statistics (None when off).
 
-        With :meth:`set_rng_state` at an episode boundary, a restored env continues exactly; trainers
+        With :meth:`set_resume_state` at an episode boundary, a restored env continues exactly; trainers
         store this in safe (non-pickle) checkpoints.
         """
         return {
             "np_random": self.np_random.bit_generator.state,
             "sampler_next": self.sampler._next,
             "fixed_seed": self._fixed_seed,
+            "reward_normalizer": normalizer_state(self.reward_normalizer),
         }
 
-    def set_rng_state(self, state: Mapping[str, Any]) -> None:
+    def set_resume_state(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`get_resume_state` returned."""
+        restore_normalizer(self.reward_normalizer, state.get("reward_normalizer"))
         self.np_random.bit_generator.state = dict(state["np_random"])
         self.sampler._next = state["sampler_next"]
         self._fixed_seed = state["fixed_seed"]
+
+    get_rng_state = get_resume_state  # the earlier names, kept for existing callers
+    set_rng_state = set_resume_state
 
     # -- pickling: Meta-World's own pickle does not restore the physics mid-episode --------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -309,14 +339,9 @@ def make_vector_env(
     suite_obj = resolve_suite(suite, task)
     tasks = sub_env_tasks(env_tasks(suite_obj, split, task), num_envs)
     # Validate every keyword (and compute or fetch embeddings) once, here, not in each sub-env.
-    contexts = TaskContexts(
-        suite_obj,
-        env_kwargs.pop("context", None),
-        env_kwargs.pop("embedding_model", None),
-        env_kwargs.pop("descriptions", None),
-        env_kwargs.pop("embedding_cache_dir", None),
-    )
+    contexts = TaskContexts(suite_obj, **{k: env_kwargs.pop(k) for k in CONTEXT_KWARGS if k in env_kwargs})
     env_kwargs.pop("task_sampling", None)  # one task per sub-env: nothing to sample
+    check_normalize_reward(env_kwargs.get("normalize_reward", False))
     fns = [
         functools.partial(
             _make_sub_env,
@@ -331,6 +356,7 @@ def make_vector_env(
     vector_cls = gym.vector.SyncVectorEnv if vector_strategy == "sync" else gym.vector.AsyncVectorEnv
     envs = vector_cls(fns, autoreset_mode=autoreset_mode)
     envs.tasks = tuple(tasks)
+    envs.settings = envs.get_attr("settings")[0]
     envs.task_ids = np.array([suite_obj.task_id(t) for t in tasks])
     return envs
 

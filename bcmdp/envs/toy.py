@@ -50,11 +50,16 @@ from gymnasium.vector.utils import batch_space
 from bcmdp._errors import unknown
 from bcmdp.context import TaskContexts
 from bcmdp.envs.common import (
+    Settings,
     TaskSampler,
     check_options,
+    env_settings,
     env_tasks,
+    make_reward_normalizer,
+    normalizer_state,
     requested_variation,
     resolve_suite,
+    restore_normalizer,
     sub_env_tasks,
     task_in_suite,
 )
@@ -194,10 +199,13 @@ class ToyBCMDP(gym.Env):
         split: the split whose tasks the sampler draws from (default: the suite's default split).
         task: serve this one task only (any task of the suite).
         task_sampling: ``"round-robin"`` (from a seeded random start) or ``"uniform"``.
-        context, embedding_model, descriptions, embedding_cache_dir: the context half of the observation,
-            see :class:`bcmdp.context.TaskContexts`.
+        context, embedding_model, descriptions, embedding_cache_dir, embedding_transform: the context
+            half of the observation, see :class:`bcmdp.context.TaskContexts` (the toy has no mtrl text).
         goals: ``"resample"`` draws a new layout every episode; ``"fixed"`` draws one layout per task per
             seed and reuses it for every episode of that task until the next ``reset(seed=...)``.
+        normalize_reward: scale each task's rewards by their running standard deviation, as the CARE
+            release does on Meta-World (:class:`bcmdp.envs.common.RewardNormalizer`); off by default.
+            ``info["raw_reward"]`` always holds the unscaled reward.
         render_mode: ``None`` or ``"rgb_array"``.
     """
 
@@ -211,9 +219,11 @@ class ToyBCMDP(gym.Env):
         task_sampling: str = "round-robin",
         context: str | Iterable[str] | None = None,
         embedding_model: str | None = None,
-        descriptions: Mapping[str, str] | None = None,
+        descriptions: str | Mapping[str, str] | None = None,
         embedding_cache_dir: str | None = None,
+        embedding_transform: str = "none",
         goals: str = "resample",
+        normalize_reward: bool = False,
         render_mode: str | None = None,
     ) -> None:
         _check_render_mode(render_mode, self.metadata["render_modes"])
@@ -227,6 +237,11 @@ class ToyBCMDP(gym.Env):
             embedding_model=embedding_model,
             descriptions=descriptions,
             embedding_cache_dir=embedding_cache_dir,
+            embedding_transform=embedding_transform,
+        )
+        self.reward_normalizer = make_reward_normalizer(normalize_reward, self.suite.n_tasks)
+        self.settings: Settings = env_settings(
+            "toy", self.suite, self.contexts, goals, None, normalize_reward
         )
         self.goals = goals
         self.render_mode = render_mode
@@ -240,23 +255,29 @@ class ToyBCMDP(gym.Env):
         self._task_id = self.suite.task_id(self._task)
         self._variation = NO_VARIATION
 
-    # -- exact resume without pickle: the random state as plain, JSON-serialisable data ---------------
-    def get_rng_state(self) -> dict[str, Any]:
-        """The env's random state (generator, task sampler position, fixed layouts) as plain data.
+    # -- exact resume without pickle: the whole resumable state as plain, JSON-serialisable data ------
+    def get_resume_state(self) -> dict[str, Any]:
+        """Everything a restored env needs to continue exactly, as plain data: generator, task sampler
+        position, fixed layouts and the reward normaliser's statistics (None when off).
 
-        With :meth:`set_rng_state` at an episode boundary, a restored env continues exactly.
+        With :meth:`set_resume_state` at an episode boundary, a restored env continues exactly.
         """
         return {
             "np_random": self.np_random.bit_generator.state,
             "sampler_next": self.sampler._next,
             "fixed": {t: s.tolist() for t, s in self._fixed.items()},
+            "reward_normalizer": normalizer_state(self.reward_normalizer),
         }
 
-    def set_rng_state(self, state: Mapping[str, Any]) -> None:
-        """Restore what :meth:`get_rng_state` returned."""
+    def set_resume_state(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`get_resume_state` returned."""
+        restore_normalizer(self.reward_normalizer, state.get("reward_normalizer"))
         self.np_random.bit_generator.state = dict(state["np_random"])
         self.sampler._next = state["sampler_next"]
         self._fixed = {t: np.asarray(s, dtype=np.float64) for t, s in state["fixed"].items()}
+
+    get_rng_state = get_resume_state  # the earlier names, kept for existing callers
+    set_rng_state = set_resume_state
 
     @property
     def task(self) -> str:
@@ -304,7 +325,11 @@ class ToyBCMDP(gym.Env):
         self._state[0:2] = np.clip(agent, -ARENA, ARENA)
         distance = float(_distance(self._state[0:2] - self._target))
         success = float(distance < SUCCESS_RADIUS)
-        return self._observation(), -distance, False, False, self._info(success=success)
+        reward = -distance
+        info = self._info(success=success, raw_reward=reward)
+        if self.reward_normalizer is not None:
+            reward = float(self.reward_normalizer(self._task_id, reward))
+        return self._observation(), reward, False, False, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -334,7 +359,8 @@ class ToyVectorEnv(VectorEnv):
     envs do), so sub-env ``i`` follows exactly the trajectory of ``ToyBCMDP(suite, task=tasks[i])`` reset
     with seed ``s + i`` and given the same actions, across autoresets too. Episodes are truncated after
     ``max_episode_steps``; autoreset follows ``autoreset_mode`` (``NEXT_STEP``, Gymnasium's default,
-    ``SAME_STEP`` or ``DISABLED``).
+    ``SAME_STEP`` or ``DISABLED``). With ``normalize_reward=True`` each sub-env has its own normaliser
+    stream, as each sub-env of the Meta-World vector env has its own.
     """
 
     def __init__(
@@ -347,9 +373,11 @@ class ToyVectorEnv(VectorEnv):
         task_sampling: str = "round-robin",
         context: str | Iterable[str] | None = None,
         embedding_model: str | None = None,
-        descriptions: Mapping[str, str] | None = None,
+        descriptions: str | Mapping[str, str] | None = None,
         embedding_cache_dir: str | None = None,
+        embedding_transform: str = "none",
         goals: str = "resample",
+        normalize_reward: bool = False,
         render_mode: str | None = None,
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
     ) -> None:
@@ -379,6 +407,10 @@ class ToyVectorEnv(VectorEnv):
             embedding_model=embedding_model,
             descriptions=descriptions,
             embedding_cache_dir=embedding_cache_dir,
+            embedding_transform=embedding_transform,
+        )
+        self.settings: Settings = env_settings(
+            "toy", self.suite, self.contexts, goals, None, normalize_reward
         )
         self.single_observation_space = self.contexts.observation_space(_state_space())
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -390,6 +422,7 @@ class ToyVectorEnv(VectorEnv):
         codes = np.array([parse_task(t) for t in self.tasks], dtype=np.int64).reshape(n, 2)
         self._skill, self._colour = codes[:, 0].copy(), codes[:, 1].copy()
         self._samplers = [TaskSampler((t,), task_sampling) for t in self.tasks]
+        self.reward_normalizer = make_reward_normalizer(normalize_reward, n)
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._fixed: list[np.ndarray | None] = [None] * n
         self._states = np.zeros((n, STATE_DIM), dtype=np.float64)
@@ -412,10 +445,11 @@ class ToyVectorEnv(VectorEnv):
 
     # --- exact resume without pickle -----------------------------------------------------------------
 
-    def get_rng_state(self) -> list[dict[str, Any]]:
-        """One JSON-serialisable dict per sub-env (generator, sampler position, fixed layout).
+    def get_resume_state(self) -> list[dict[str, Any]]:
+        """One JSON-serialisable dict per sub-env: generator, sampler position, fixed layout and the
+        sub-env's reward normaliser statistics (None when off).
 
-        With :meth:`set_rng_state` at an episode boundary (then ``reset()`` without a seed), a restored
+        With :meth:`set_resume_state` at an episode boundary (then ``reset()`` without a seed), a restored
         env continues exactly as the original would have.
         """
         return [
@@ -423,14 +457,17 @@ class ToyVectorEnv(VectorEnv):
                 "np_random": None if rng is None else rng.bit_generator.state,
                 "sampler_next": sampler._next,
                 "fixed": None if fixed is None else fixed.tolist(),
+                "reward_normalizer": normalizer_state(self.reward_normalizer, [i]),
             }
-            for rng, sampler, fixed in zip(self._rngs, self._samplers, self._fixed)
+            for i, (rng, sampler, fixed) in enumerate(zip(self._rngs, self._samplers, self._fixed))
         ]
 
-    def set_rng_state(self, state: Sequence[Mapping[str, Any]]) -> None:
-        """Restore what :meth:`get_rng_state` returned (one entry per sub-env)."""
+    def set_resume_state(self, state: Sequence[Mapping[str, Any]]) -> None:
+        """Restore what :meth:`get_resume_state` returned (one entry per sub-env)."""
         if len(state) != self.num_envs:
             raise ValueError(f"expected {self.num_envs} sub-env RNG states, got {len(state)}")
+        for i, s in enumerate(state):
+            restore_normalizer(self.reward_normalizer, s.get("reward_normalizer"), [i])
         for i, s in enumerate(state):
             if s["np_random"] is None:
                 self._rngs[i] = None
@@ -440,6 +477,9 @@ class ToyVectorEnv(VectorEnv):
                 self._rngs[i] = rng
             self._samplers[i]._next = s["sampler_next"]
             self._fixed[i] = None if s["fixed"] is None else np.asarray(s["fixed"], dtype=np.float64)
+
+    get_rng_state = get_resume_state  # the earlier names, kept for existing callers
+    set_rng_state = set_resume_state
 
     # --- Gymnasium API -------------------------------------------------------------------------------
 
@@ -498,7 +538,7 @@ class ToyVectorEnv(VectorEnv):
         np.clip(agent, -ARENA, ARENA, out=agent)
         states[:, 0:2] = agent
         distance = _distance(agent - self._targets)
-        rewards = -distance
+        raw = -distance  # the reward before any normalisation (zeroed below where a sub-env resets)
         success = (distance < SUCCESS_RADIUS).astype(np.float64)
         self._elapsed += 1
         terminated = np.zeros(n, dtype=bool)
@@ -510,7 +550,7 @@ class ToyVectorEnv(VectorEnv):
                 reset_ids = np.flatnonzero(autoreset)
                 for i in reset_ids:
                     self._reset_sub_env(i)
-                rewards[reset_ids] = 0.0
+                raw[reset_ids] = 0.0
                 truncated[reset_ids] = False
                 success[reset_ids] = 0.0
                 stepped = ~autoreset
@@ -518,10 +558,13 @@ class ToyVectorEnv(VectorEnv):
                 stepped = self._all
             info = self._base_info(self._all)
             info["success"], info["_success"] = success, stepped.copy()
+            info["raw_reward"], info["_raw_reward"] = raw, stepped.copy()
             obs = self._observation()
         elif self.autoreset_mode == AutoresetMode.SAME_STEP:
+            stepped = self._all
             info = self._base_info(self._all)
             info["success"], info["_success"] = success, self._all.copy()
+            info["raw_reward"], info["_raw_reward"] = raw, self._all.copy()
             done = truncated | terminated
             if done.any():
                 done_ids = np.flatnonzero(done)
@@ -531,18 +574,27 @@ class ToyVectorEnv(VectorEnv):
                     final_obs[i] = {k: v[i] for k, v in final.items()}
                 final_info = self._base_info(done)
                 final_info["success"], final_info["_success"] = success.copy(), done.copy()
+                final_info["raw_reward"], final_info["_raw_reward"] = raw.copy(), done.copy()
                 for i in done_ids:
                     self._reset_sub_env(i)
                 info["success"] = np.where(done, 0.0, success)
                 info["_success"] = ~done
+                info["raw_reward"] = np.where(done, 0.0, raw)
+                info["_raw_reward"] = ~done
                 info["final_obs"], info["_final_obs"] = final_obs, done.copy()
                 info["final_info"], info["_final_info"] = final_info, done.copy()
             obs = self._observation()
         else:
+            stepped = self._all
             info = self._base_info(self._all)
             info["success"], info["_success"] = success, self._all.copy()
+            info["raw_reward"], info["_raw_reward"] = raw, self._all.copy()
             obs = self._observation()
 
+        rewards = raw.copy()
+        if self.reward_normalizer is not None:
+            rows = np.flatnonzero(stepped)
+            rewards[rows] = self.reward_normalizer(rows, raw[rows])
         self._autoreset = truncated | terminated
         return obs, rewards, terminated, truncated, info
 

@@ -124,7 +124,9 @@ def variation_schedule(
     return out
 
 
-def versions(embedding_model: str | None = None) -> tuple[dict[str, str | None], dict[str, Any]]:
+def versions(
+    embedding_model: str | None = None, embedding_transform: str = "none"
+) -> tuple[dict[str, str | None], dict[str, Any]]:
     """``(package versions, embedding model info)`` for the record."""
     import bcmdp
 
@@ -144,7 +146,7 @@ def versions(embedding_model: str | None = None) -> tuple[dict[str, str | None],
     }
     from bcmdp.embeddings import model_info
 
-    return out, _jsonable(model_info(embedding_model))
+    return out, _jsonable(model_info(embedding_model, embedding_transform))
 
 
 def _default_strategy(family: str, n_envs: int) -> str:
@@ -247,7 +249,9 @@ def evaluate(
     }
     if envs_per_task > 1:
         make_kwargs["num_envs"] = n_tasks * envs_per_task
-    vers, embedding = versions(env_kwargs.get("embedding_model"))
+    vers, embedding = versions(
+        env_kwargs.get("embedding_model"), env_kwargs.get("embedding_transform", "none")
+    )
 
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
     try:
@@ -453,9 +457,9 @@ def _run(
                         warned = True
                     np.add.at(clipped, row[bad & valid], 1)
                     actions = np.clip(actions, low, high)
-                obs, reward, terminated, truncated, info = envs.step(actions.astype(action_space.dtype))
+                obs, _, terminated, truncated, info = envs.step(actions.astype(action_space.dtype))
                 env_steps += n
-                ret += reward
+                ret += info["raw_reward"]  # the simulator's reward, whether or not the env normalises
                 length += 1
                 hit |= np.asarray(info["success"], dtype=np.float64) > 0
                 done = np.asarray(terminated) | np.asarray(truncated)
