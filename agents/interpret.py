@@ -24,16 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from bcmdp.embeddings import cosine_similarity
+
 MAX_STATES = 256
 """States per task averaged over for the attention map."""
-
-
-def cosine_similarity(x: np.ndarray) -> np.ndarray:
-    """Pairwise cosine similarity of the rows of ``x``."""
-    x = np.asarray(x, dtype=np.float64)
-    norm = np.linalg.norm(x, axis=1, keepdims=True)
-    unit = x / np.maximum(norm, 1e-12)
-    return unit @ unit.T
 
 
 def buffer_states(state: Any, size: Any, max_states: int = MAX_STATES) -> dict[int, np.ndarray]:

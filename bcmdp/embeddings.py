@@ -44,6 +44,8 @@ __all__ = [
     "DESCRIPTION_SOURCES",
     "CacheError",
     "EmbeddingError",
+    "check_transform",
+    "cosine_similarity",
     "embed_tasks",
     "embed_texts",
     "embedding_dim",
@@ -250,6 +252,13 @@ def table_texts() -> tuple[str, ...]:
     """Every text of the default model's shipped table, in row order: ``all_texts()`` (bcmdp's own), then
     mtrl's 50 descriptions (so ``descriptions="mtrl"`` with the default model needs no model run)."""
     return tuple(dict.fromkeys((*all_texts(), *mtrl.descriptions().values())))
+
+
+def cosine_similarity(x: np.ndarray) -> np.ndarray:
+    """Pairwise cosine similarity of the rows of ``x`` (float64)."""
+    x = np.asarray(x, dtype=np.float64)
+    unit = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+    return unit @ unit.T
 
 
 def _is_default(model: str | os.PathLike[str] | None) -> bool:

@@ -42,3 +42,13 @@ def test_generated_pages_are_current():
         text=True,
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_context_figures_and_tables_are_current():
+    """docs/contexts.md's similarity tables match the shipped vectors, the pictures exist and still draw."""
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "make_context_figures.py"), "--check"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr

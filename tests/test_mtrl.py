@@ -114,6 +114,7 @@ def test_descriptions_are_mtrl_text_verbatim_under_v3_names():
     assert "revolvinig" in texts["door-close"]  # typos are kept (see docs/contexts.md)
     assert texts["disassemble"] == "Pick a nut out of the a peg. Randomize the nut positions."
     assert not texts["plate-slide"].endswith(".")
+    assert texts["soccer"].startswith("Kick a soccer into") and "Randomize" not in texts["hand-insert"]
 
 
 def test_every_vector_equals_its_source_json_value():
