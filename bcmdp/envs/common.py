@@ -142,8 +142,8 @@ class RewardNormalizer:
         self.var = np.ones(n_streams, dtype=np.float64)
 
     def __call__(self, stream: Any, reward: Any) -> Any:
-        """Update stream(s) ``stream`` with ``reward`` (a float, or an array beside an index array) and
-        return the normalised reward(s)."""
+        """Update stream(s) ``stream`` with ``reward`` (a float, or an array beside an index array or
+        slice) and return the normalised reward(s)."""
         a = REWARD_NORMALIZATION_RATE
         mean = (1.0 - a) * self.mean[stream] + a * reward
         var = (1.0 - a) * self.var[stream] + a * np.square(reward - mean)

@@ -593,7 +593,7 @@ class ToyVectorEnv(VectorEnv):
 
         rewards = raw.copy()
         if self.reward_normalizer is not None:
-            rows = np.flatnonzero(stepped)
+            rows = slice(None) if stepped.all() else np.flatnonzero(stepped)
             rewards[rows] = self.reward_normalizer(rows, raw[rows])
         self._autoreset = truncated | terminated
         return obs, rewards, terminated, truncated, info
