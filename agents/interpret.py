@@ -27,18 +27,10 @@ import numpy as np
 from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
 from agents.envs import train_suite
 from agents.policy import load_agent
-from bcmdp.embeddings import embed_tasks
+from bcmdp.embeddings import cosine_similarity, embed_tasks
 
 MAX_STATES = 256
 """States per task averaged over for the attention map."""
-
-
-def cosine_similarity(x: np.ndarray) -> np.ndarray:
-    """Pairwise cosine similarity of the rows of ``x``."""
-    x = np.asarray(x, dtype=np.float64)
-    norm = np.linalg.norm(x, axis=1, keepdims=True)
-    unit = x / np.maximum(norm, 1e-12)
-    return unit @ unit.T
 
 
 def buffer_states(state: Any, size: Any, max_states: int = MAX_STATES) -> dict[int, np.ndarray]:

@@ -267,7 +267,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "buffer": self.buffer.state_dict(),
             "rng": {"numpy": numpy_rng_state(self.rng), "torch": torch.get_rng_state()},
-            "env_rng": json.dumps(self.envs.get_rng_state()),
+            "env_rng": json.dumps(self.envs.get_resume_state()),
             "counters": {
                 "step": self.step,
                 "episode": self.episode,
@@ -300,7 +300,7 @@ class Trainer:
             raise CheckpointError(
                 f"the checkpoint holds {len(env_states)} env states, the env has {self.n_envs} sub-envs"
             )
-        self.envs.set_rng_state(env_states)
+        self.envs.set_resume_state(env_states)
         c = state["counters"]
         self.step, self.episode = int(c["step"]), int(c["episode"])
         self.next_eval, self.next_checkpoint = int(c["next_eval"]), int(c["next_checkpoint"])

@@ -1,15 +1,17 @@
 """Pieces every environment family shares: which tasks an env serves, task sampling, goal modes, the
-sub-env layout and the per-task vector env that Meta-World's ids return."""
+sub-env layout, the per-task vector env that Meta-World's ids return, the opt-in reward normaliser and
+the read-only ``settings`` record."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, SyncVectorEnv
 
 from bcmdp._errors import unknown
+from bcmdp.context import TaskContexts
 from bcmdp.suites import Suite
 from bcmdp.tasks import get_task
 
@@ -160,19 +162,22 @@ def requested_variation(options: Mapping[str, Any], task: str) -> int | None:
 class _PerTaskVectorEnv:
     """What bcmdp adds to Gymnasium's sync and async vector envs when each sub-env serves one task.
 
-    ``tasks`` and ``task_ids`` name the task of each sub-env; :meth:`get_rng_state` and
-    :meth:`set_rng_state` read and restore every sub-env's random state as plain data (for exact resume
-    without pickle, in this process or across processes); :meth:`reset` gives every sub-env the vector
+    ``tasks`` and ``task_ids`` name the task of each sub-env and ``settings`` the env's comparability
+    record (see :func:`env_settings`); :meth:`get_resume_state` and :meth:`set_resume_state` read and
+    restore every sub-env's resumable state as plain data (for exact resume without pickle, in this
+    process or across processes); :meth:`reset` gives every sub-env the vector
     env's seed as its goal seed (``goals="fixed"``: one goal per task per seed, shared by copies), and
     :meth:`step` refuses actions of the wrong shape or with NaN/inf before any sub-env moves.
     """
 
     tasks: tuple[str, ...]
     task_ids: np.ndarray
+    settings: Settings
 
     def _setup_tasks(self, tasks: Sequence[str], task_ids: Sequence[int]) -> None:
         self.tasks = tuple(tasks)
         self.task_ids = np.asarray(task_ids, dtype=np.int64)
+        self.settings = self.get_attr("settings")[0]  # type: ignore[attr-defined]
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None):
         if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
@@ -183,15 +188,19 @@ class _PerTaskVectorEnv:
         actions = check_vector_actions(actions, (self.num_envs, *self.single_action_space.shape))  # type: ignore[attr-defined]
         return super().step(actions)  # type: ignore[misc]
 
-    def get_rng_state(self) -> list[dict[str, Any]]:
-        """Every sub-env's random state, in sub-env order (JSON-serialisable)."""
-        return list(self.get_attr("rng_state"))  # type: ignore[attr-defined]
+    def get_resume_state(self) -> list[dict[str, Any]]:
+        """Every sub-env's resumable state, in sub-env order (JSON-serialisable)."""
+        return list(self.get_attr("resume_state"))  # type: ignore[attr-defined]
 
-    def set_rng_state(self, states: Sequence[Mapping[str, Any]]) -> None:
-        """Restore what :meth:`get_rng_state` returned; then ``reset()`` without a seed continues exactly."""
+    def set_resume_state(self, states: Sequence[Mapping[str, Any]]) -> None:
+        """Restore what :meth:`get_resume_state` returned; then ``reset()`` without a seed continues
+        exactly."""
         if len(states) != len(self.tasks):
             raise ValueError(f"expected {len(self.tasks)} sub-env states, got {len(states)}")
-        self.set_attr("rng_state", list(states))  # type: ignore[attr-defined]
+        self.set_attr("resume_state", list(states))  # type: ignore[attr-defined]
+
+    get_rng_state = get_resume_state  # the earlier names, kept for existing callers
+    set_rng_state = set_resume_state
 
 
 class SyncPerTaskVectorEnv(_PerTaskVectorEnv, SyncVectorEnv):
@@ -247,3 +256,125 @@ def check_vector_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
             f"the action of sub-env {i} is not finite: {arr[i].tolist()}; no sub-env was stepped"
         )
     return arr
+
+
+# --------------------------------------------------------------------------------- reward normalisation
+
+REWARD_NORMALIZATION_RATE = 0.001
+"""The moving-average rate of the released code's reward normaliser (garage's ``reward_alpha``)."""
+REWARD_NORMALIZATION_EPS = 1e-8
+
+
+def check_normalize_reward(normalize_reward: Any) -> bool:
+    """The ``normalize_reward=`` keyword, which must be a bool."""
+    if not isinstance(normalize_reward, bool | np.bool_):
+        raise TypeError(
+            f"normalize_reward must be True or False, got {normalize_reward!r}: True scales each task's "
+            "rewards by their running standard deviation (the CARE release's normaliser), False (the "
+            "default) leaves them as the simulator gives them"
+        )
+    return bool(normalize_reward)
+
+
+class RewardNormalizer:
+    """The CARE release's reward normaliser, one independent stream per task (or per sub-env).
+
+    Semantics read from mtenv's ``envs/metaworld/wrappers/normalized_env.py`` (garage's
+    ``NormalizedEnv``), which mtrl wraps around each task's env in training and evaluation alike: at every
+    step, ``mean <- (1 - a) mean + a r``, then ``var <- (1 - a) var + a (r - mean)**2`` (``a`` =
+    :data:`REWARD_NORMALIZATION_RATE`, starting from mean 0 and variance 1), and the reward becomes
+    ``r / (sqrt(var) + 1e-8)``: a scale only, no mean is subtracted. Resets do not clear the statistics;
+    they live as long as the env, and are part of its resumable state and its pickle.
+    """
+
+    def __init__(self, n_streams: int) -> None:
+        self.mean = np.zeros(n_streams, dtype=np.float64)
+        self.var = np.ones(n_streams, dtype=np.float64)
+
+    def __call__(self, stream: Any, reward: Any) -> Any:
+        """Update stream(s) ``stream`` with ``reward`` (a float, or an array beside an index array or
+        slice) and return the normalised reward(s)."""
+        a = REWARD_NORMALIZATION_RATE
+        mean = (1.0 - a) * self.mean[stream] + a * reward
+        var = (1.0 - a) * self.var[stream] + a * np.square(reward - mean)
+        self.mean[stream] = mean
+        self.var[stream] = var
+        return reward / (np.sqrt(var) + REWARD_NORMALIZATION_EPS)
+
+    def get_state(self, streams: Sequence[int] | None = None) -> dict[str, list[float]]:
+        """The statistics of ``streams`` (default all) as plain floats (exact through JSON)."""
+        rows = slice(None) if streams is None else list(streams)
+        return {"mean": self.mean[rows].tolist(), "var": self.var[rows].tolist()}
+
+    def set_state(self, state: Mapping[str, Sequence[float]], streams: Sequence[int] | None = None) -> None:
+        rows = slice(None) if streams is None else list(streams)
+        n = len(self.mean[rows])
+        mean = np.asarray(state["mean"], dtype=np.float64)
+        var = np.asarray(state["var"], dtype=np.float64)
+        if mean.shape != (n,) or var.shape != (n,):
+            raise ValueError(
+                f"reward normaliser state holds {mean.shape} means and {var.shape} variances, expected {n} "
+                "of each: it was saved from an env with other tasks or sub-envs"
+            )
+        self.mean[rows], self.var[rows] = mean, var
+
+
+def make_reward_normalizer(normalize_reward: Any, n_streams: int) -> RewardNormalizer | None:
+    """A normaliser with ``n_streams`` streams when ``normalize_reward`` is True, else None."""
+    return RewardNormalizer(n_streams) if check_normalize_reward(normalize_reward) else None
+
+
+def normalizer_state(normalizer: RewardNormalizer | None, streams: Sequence[int] | None = None) -> Any:
+    """What a resumable state stores for ``normalizer``: its statistics, or None when it is off."""
+    return None if normalizer is None else normalizer.get_state(streams)
+
+
+def restore_normalizer(
+    normalizer: RewardNormalizer | None, saved: Any, streams: Sequence[int] | None = None
+) -> None:
+    """Restore :func:`normalizer_state`'s output; a state from an env with the other setting is an error."""
+    if (normalizer is None) != (saved is None):
+        was, now = saved is not None, normalizer is not None
+        raise ValueError(
+            f"this state comes from an env with normalize_reward={was}, but this env has "
+            f"normalize_reward={now}: build the env with normalize_reward={was} to resume it"
+        )
+    if normalizer is not None:
+        normalizer.set_state(saved, streams)
+
+
+# ------------------------------------------------------------------------------------------- settings
+
+
+class Settings(dict):
+    """A read-only dict (``json.dumps`` takes it as is): the settings that make two numbers comparable."""
+
+    def _read_only(self, *args: Any, **kwargs: Any) -> NoReturn:
+        raise TypeError("env settings are read-only; build a new env to change them")
+
+    __setitem__ = __delitem__ = __ior__ = clear = pop = popitem = setdefault = update = _read_only
+
+    def __reduce__(self):
+        return (Settings, (dict(self),))
+
+
+def env_settings(
+    family: str,
+    suite: Suite,
+    contexts: TaskContexts,
+    goals: str,
+    reward_version: str | None,
+    normalize_reward: bool,
+) -> Settings:
+    """An env's ``settings``: family, suite, ``reward_version`` (None for the toy, which has one reward),
+    ``normalize_reward``, ``goals``, and the context's (:meth:`TaskContexts.settings`)."""
+    ctx = contexts.settings()
+    ctx["context"] = tuple(ctx["context"])
+    return Settings(
+        family=family,
+        suite=suite.name,
+        reward_version=reward_version,
+        normalize_reward=bool(normalize_reward),
+        goals=goals,
+        **ctx,
+    )

@@ -29,20 +29,26 @@ from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from metaworld.types import Task
 
 from bcmdp._errors import unknown
-from bcmdp.context import TaskContexts
+from bcmdp.context import CONTEXT_KWARGS, TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
     RESET_OPTIONS,
+    Settings,
     TaskSampler,
     check_action,
     check_goals,
+    check_normalize_reward,
     check_options,
     check_vector_strategy,
+    env_settings,
     env_tasks,
     fixed_variation,
     goal_seed_after_reset,
+    make_reward_normalizer,
+    normalizer_state,
     per_task_vector_env,
     requested_variation,
+    restore_normalizer,
     sub_env_tasks,
     task_in_suite,
 )
@@ -118,6 +124,15 @@ class MetaWorldBCMDP(gym.Env):
     is the seed of the last ``reset(seed=...)`` unless ``options={"goal_seed": s}`` sets it).
     Episode length is Gymnasium's TimeLimit (``max_episode_steps``, 500 by default); ``terminated`` is
     always False, as in Meta-World.
+
+    ``reward_version`` picks Meta-World's reward functions (``"v2"``, default, or ``"v1"``);
+    ``normalize_reward=True`` scales each task's rewards by their running standard deviation as the CARE
+    release does (:class:`bcmdp.envs.common.RewardNormalizer`; off by default). ``info["raw_reward"]`` is
+    always the simulator's own reward, so returns and success never depend on the normaliser.
+    ``embedding_transform`` and the other context keywords: see :class:`bcmdp.context.TaskContexts`.
+    ``settings`` (a read-only dict that ``json.dumps`` takes) names everything that decides whether two
+    numbers are comparable: reward version, normalisation, goals, context keys, descriptions source and
+    hash, embedding model, transform and the served table's hash.
     """
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
@@ -130,10 +145,12 @@ class MetaWorldBCMDP(gym.Env):
         task_sampling: str = "round-robin",
         context: str | Iterable[str] | None = None,
         embedding_model: str | None = None,
-        descriptions: Mapping[str, str] | None = None,
+        descriptions: str | Mapping[str, str] | None = None,
         embedding_cache_dir: str | None = None,
+        embedding_transform: str = "none",
         goals: str = "resample",
         reward_version: str = "v2",
+        normalize_reward: bool = False,
         render_mode: str | None = None,
         camera_name: str | None = None,
         width: int = 480,
@@ -154,7 +171,11 @@ class MetaWorldBCMDP(gym.Env):
         self._render_kwargs = {"camera_name": camera_name, "width": width, "height": height}
         self.sampler = TaskSampler(self.tasks, task_sampling)
         self.contexts = _contexts or TaskContexts(
-            self.suite, context, embedding_model, descriptions, embedding_cache_dir
+            self.suite, context, embedding_model, descriptions, embedding_cache_dir, embedding_transform
+        )
+        self.reward_normalizer = make_reward_normalizer(normalize_reward, self.suite.n_tasks)
+        self.settings: Settings = env_settings(
+            "metaworld", self.suite, self.contexts, goals, reward_version, normalize_reward
         )
         self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
@@ -215,7 +236,9 @@ class MetaWorldBCMDP(gym.Env):
             raise gym.error.ResetNeeded("call reset() before step()")
         action = check_action(action, self.action_space.shape)
         state, reward, _, _, sim_info = self._sims[self.task].step(action)
-        info = {**sim_info, **self._task_info()}
+        info = {**sim_info, **self._task_info(), "raw_reward": float(reward)}
+        if self.reward_normalizer is not None:
+            reward = self.reward_normalizer(self.task_id, float(reward))
         return self.contexts.observation(state, self.task_id), float(reward), False, False, info
 
     def _task_info(self) -> dict[str, Any]:
@@ -234,33 +257,40 @@ class MetaWorldBCMDP(gym.Env):
             raise gym.error.ResetNeeded("call reset() before render()")
         return self._sims[self.task].render()
 
-    # -- exact resume without pickle: every random state as plain, JSON-serialisable data --------------
-    def get_rng_state(self) -> dict[str, Any]:
-        """The env's random state (task sampler, goal draws, fixed-goal seed) as plain data.
+    # -- exact resume without pickle: the whole resumable state as plain, JSON-serialisable data ------
+    def get_resume_state(self) -> dict[str, Any]:
+        """Everything a restored env needs to continue exactly, as plain data: the random state (task
+        sampler, goal draws, fixed-goal seed) and the reward normaliser's statistics (None when off).
 
-        With :meth:`set_rng_state` at an episode boundary, a restored env continues exactly; trainers
+        With :meth:`set_resume_state` at an episode boundary, a restored env continues exactly; trainers
         store this in safe (non-pickle) checkpoints.
         """
         return {
             "np_random": self.np_random.bit_generator.state,
             "sampler_next": self.sampler._next,
             "goal_seed": self._goal_seed,
+            "reward_normalizer": normalizer_state(self.reward_normalizer),
         }
 
-    def set_rng_state(self, state: Mapping[str, Any]) -> None:
+    def set_resume_state(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`get_resume_state` returned."""
+        restore_normalizer(self.reward_normalizer, state.get("reward_normalizer"))
         self.np_random.bit_generator.state = dict(state["np_random"])
         self.sampler._next = state["sampler_next"]
         self._goal_seed = state["goal_seed"]
 
     @property
-    def rng_state(self) -> dict[str, Any]:
-        """:meth:`get_rng_state` / :meth:`set_rng_state` as an attribute, so a vector env can set each
-        sub-env's state with ``set_attr("rng_state", states)``, in this process or another."""
-        return self.get_rng_state()
+    def resume_state(self) -> dict[str, Any]:
+        """:meth:`get_resume_state` / :meth:`set_resume_state` as an attribute, so a vector env can set
+        each sub-env's state with ``set_attr("resume_state", states)``, in this process or another."""
+        return self.get_resume_state()
 
-    @rng_state.setter
-    def rng_state(self, state: Mapping[str, Any]) -> None:
-        self.set_rng_state(state)
+    @resume_state.setter
+    def resume_state(self, state: Mapping[str, Any]) -> None:
+        self.set_resume_state(state)
+
+    get_rng_state = get_resume_state  # the earlier names, kept for existing callers
+    set_rng_state = set_resume_state
 
     # -- pickling: Meta-World's own pickle does not restore the physics mid-episode --------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -319,14 +349,9 @@ def make_vector_env(
     suite_obj = get_suite(suite, task=task)
     tasks = sub_env_tasks(env_tasks(suite_obj, split, task), num_envs)
     # Validate every keyword (and compute or fetch embeddings) once, here, not in each sub-env.
-    contexts = TaskContexts(
-        suite_obj,
-        env_kwargs.pop("context", None),
-        env_kwargs.pop("embedding_model", None),
-        env_kwargs.pop("descriptions", None),
-        env_kwargs.pop("embedding_cache_dir", None),
-    )
+    contexts = TaskContexts(suite_obj, **{k: env_kwargs.pop(k) for k in CONTEXT_KWARGS if k in env_kwargs})
     env_kwargs.pop("task_sampling", None)  # one task per sub-env: nothing to sample
+    check_normalize_reward(env_kwargs.get("normalize_reward", False))
     fns = [
         functools.partial(
             _make_sub_env,

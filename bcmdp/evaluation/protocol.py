@@ -202,6 +202,7 @@ def evaluate(
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
     try:
         sub_tasks = tuple(envs.tasks)
+        settings = dict(envs.settings)
         context = PolicyContext(
             observation_space=envs.single_observation_space,
             action_space=envs.single_action_space,
@@ -249,6 +250,8 @@ def evaluate(
         protocol=protocol_section,
         env_kwargs=make_kwargs,
         embedding_model=env_kwargs.get("embedding_model"),
+        embedding_transform=env_kwargs.get("embedding_transform", "none"),
+        env_settings=settings,
         tasks=tasks,
         task_ids=task_ids,
         outcome=run,
@@ -367,9 +370,9 @@ def _run(
                         warned = True
                     np.add.at(clipped, row[bad & valid], 1)
                     actions = np.clip(actions, low, high)
-                obs, reward, terminated, truncated, info = envs.step(actions.astype(action_space.dtype))
+                obs, _, terminated, truncated, info = envs.step(actions.astype(action_space.dtype))
                 env_steps += n
-                ret += reward
+                ret += info["raw_reward"]  # the simulator's reward, whether or not the env normalises
                 length += 1
                 hit |= np.asarray(info["success"], dtype=np.float64) > 0
                 done = np.asarray(terminated) | np.asarray(truncated)

@@ -273,7 +273,9 @@ def training_record(evaluations: Sequence[tuple[int, Mapping[str, Any]]]) -> Eva
     )
 
 
-def versions(embedding_model: str | None = None) -> tuple[dict[str, str | None], dict[str, Any]]:
+def versions(
+    embedding_model: str | None = None, embedding_transform: str = "none"
+) -> tuple[dict[str, str | None], dict[str, Any]]:
     """``(package versions, embedding model info)`` for the record."""
 
     def dist(name: str) -> str | None:
@@ -290,7 +292,7 @@ def versions(embedding_model: str | None = None) -> tuple[dict[str, str | None],
         "numpy": np.__version__,
         "python": platform.python_version(),
     }
-    return out, _jsonable(model_info(embedding_model))
+    return out, _jsonable(model_info(embedding_model, embedding_transform))
 
 
 def build_record(
@@ -303,13 +305,16 @@ def build_record(
     protocol: Mapping[str, Any],
     env_kwargs: Mapping[str, Any],
     embedding_model: str | None,
+    embedding_transform: str,
+    env_settings: Mapping[str, Any] | None,
     tasks: Sequence[str],
     task_ids: Sequence[int],
     outcome: Mapping[str, Any],
 ) -> EvaluationResult:
     """The validated record of one evaluation from what it ran (``outcome``: per task and episode
     ``successes``, ``returns``, ``lengths``, ``variations``; per task ``clipped``; ``env_steps`` and
-    ``wall_s``) and how (the protocol section, the env keywords, the embedding model)."""
+    ``wall_s``) and how (the protocol section, the env keywords, the embedding model, and the env's own
+    ``settings``: rewards, normalisation, context; what decides whether two numbers are comparable)."""
     per_task = []
     for i, (task, task_id) in enumerate(zip(tasks, task_ids)):
         successes, returns = np.asarray(outcome["successes"][i]), np.asarray(outcome["returns"][i])
@@ -328,7 +333,7 @@ def build_record(
                 "clipped_actions": int(outcome["clipped"][i]),
             }
         )
-    package_versions, embedding = versions(embedding_model)
+    package_versions, embedding = versions(embedding_model, embedding_transform)
     wall = float(outcome["wall_s"])
     record = {
         "schema": SCHEMA,
@@ -340,6 +345,7 @@ def build_record(
         "seed": int(seed),
         "protocol": dict(protocol),
         "env_kwargs": _jsonable(dict(env_kwargs)),
+        "env_settings": _jsonable(dict(env_settings or {})),
         "versions": package_versions,
         "embedding_model": embedding,
         "tasks": per_task,
