@@ -26,14 +26,16 @@ def train_suite(env_id: str, task: str | None) -> Suite:
     return suite
 
 
-def episode_steps(suite: Suite, env_id: str, max_episode_steps: int | None) -> int:
-    """The training episode length: ``max_episode_steps`` when given, else the paper's 150 on Meta-World
-    ids and the registered length (50) on toy ids."""
+def episode_steps(
+    suite: Suite, env_id: str, max_episode_steps: int | None, metaworld_default: int = PAPER_EPISODE_STEPS
+) -> int:
+    """The training episode length: ``max_episode_steps`` when given, else ``metaworld_default`` (the
+    paper's 150) on Meta-World ids and the registered length (50) on toy ids."""
     if max_episode_steps is not None:
         return int(max_episode_steps)
     if suite.family == "toy":
         return int(gym.spec(bcmdp.resolve_id(env_id)).max_episode_steps)
-    return PAPER_EPISODE_STEPS
+    return int(metaworld_default)
 
 
 def env_kwargs(suite: Suite) -> dict[str, Any]:
@@ -43,10 +45,17 @@ def env_kwargs(suite: Suite) -> dict[str, Any]:
 
 
 def make_train_envs(
-    env_id: str, suite: Suite, split: str, horizon: int, goals: str, vector_strategy: str
+    env_id: str,
+    suite: Suite,
+    split: str,
+    horizon: int,
+    goals: str,
+    vector_strategy: str,
+    experiment_kwargs: dict[str, Any],
 ) -> gym.vector.VectorEnv:
     """One sub-env per task of ``split``, episodes of ``horizon`` steps, no autoreset (the trainer resets
-    every sub-env at once at the episode boundary). On both env families the result has ``tasks``,
+    every sub-env at once at the episode boundary), with the experiment's env keywords (rewards,
+    normalisation, context). On both env families the result has ``tasks``,
     ``task_ids`` and ``get_rng_state`` / ``set_rng_state``; ``reset(seed=s)`` fixes goals (``goals="fixed"``)
     to those the ``care`` evaluation protocol runs with seed ``s``."""
     return gym.make_vec(
@@ -57,4 +66,5 @@ def make_train_envs(
         vector_strategy=vector_strategy,
         autoreset_mode=gym.vector.AutoresetMode.DISABLED,
         **env_kwargs(suite),
+        **experiment_kwargs,
     )

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,8 @@ import numpy as np
 from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
 from agents.envs import train_suite
 from agents.policy import load_agent
-from bcmdp.embeddings import cosine_similarity, embed_tasks
+from bcmdp.context import TaskContexts
+from bcmdp.embeddings import cosine_similarity
 
 MAX_STATES = 256
 """States per task averaged over for the attention map."""
@@ -46,17 +47,27 @@ def buffer_states(state: Any, size: Any, max_states: int = MAX_STATES) -> dict[i
     return out
 
 
-def suite_embeddings(suite: Any, embedding_model: str | None = None) -> np.ndarray:
-    """The language embedding of every task of ``suite`` (held-out ones included), ``(n_tasks, D)``."""
-    return np.asarray(embed_tasks(list(suite.tasks), model=embedding_model), dtype=np.float32)
+CONTEXT_KEYWORDS = ("descriptions", "embedding_model", "embedding_transform")
+"""The env keywords that decide the language embedding an agent read."""
+
+
+def suite_embeddings(suite: Any, context: Mapping[str, Any] | None = None) -> np.ndarray:
+    """The language embedding of every task of ``suite`` (held-out ones included), ``(n_tasks, D)``, as
+    an env built with the ``context`` keywords (``descriptions``, ``embedding_model``,
+    ``embedding_transform``) serves it."""
+    kwargs = {k: v for k, v in (context or {}).items() if k in CONTEXT_KEYWORDS and v is not None}
+    return np.asarray(TaskContexts(suite, context=("task_id", "embedding"), **kwargs).embeddings)
 
 
 def interpret(
-    agent: Any, suite: Any, states: dict[int, np.ndarray] | None = None, embedding_model=None
+    agent: Any,
+    suite: Any,
+    states: dict[int, np.ndarray] | None = None,
+    context: Mapping[str, Any] | None = None,
 ) -> dict:
     """The matrices of the figures: ``tasks``, ``pretrained_similarity`` and, for CARE,
     ``context_similarity`` and ``attention`` (``n_tasks x k``)."""
-    table = suite_embeddings(suite, embedding_model)
+    table = suite_embeddings(suite, context)
     out: dict[str, Any] = {
         "tasks": list(suite.tasks),
         "pretrained_similarity": cosine_similarity(table).tolist(),
@@ -101,7 +112,7 @@ def write_figures(
     suite: Any,
     out_dir: str | Path,
     states: dict[int, np.ndarray] | None = None,
-    embedding_model: str | None = None,
+    context: Mapping[str, Any] | None = None,
 ) -> list[Path]:
     """Write ``attention.png`` (CARE only), ``similarity.png`` and ``interpret.json`` to ``out_dir``."""
     import matplotlib
@@ -111,7 +122,7 @@ def write_figures(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = interpret(agent, suite, states, embedding_model)
+    data = interpret(agent, suite, states, context)
     tasks = data["tasks"]
     written = []
     (out_dir / "interpret.json").write_text(json.dumps(data, indent=1))
@@ -168,7 +179,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     suite = train_suite(train["env_id"], train.get("task"))
     buf = to_numpy(state["buffer"])
     out = Path(args.out) if args.out else checkpoint_path(args.run).parent
-    for path in write_figures(agent, suite, out, states=buffer_states(buf["state"], buf["size"])):
+    states = buffer_states(buf["state"], buf["size"])
+    for path in write_figures(agent, suite, out, states=states, context=train):
         print(path)
     return 0
 

@@ -80,7 +80,7 @@ def spaces_from_payload(p: dict[str, Any]) -> tuple[spaces.Dict, spaces.Box]:
         "task_id": spaces.Discrete(int(p["n_tasks"])),
     }
     if int(p["embedding_dim"]):
-        obs["embedding"] = spaces.Box(-1.0, 1.0, shape=(int(p["embedding_dim"]),), dtype=np.float32)
+        obs["embedding"] = spaces.Box(-np.inf, np.inf, shape=(int(p["embedding_dim"]),), dtype=np.float32)
     low = np.asarray(p["action_low"], np.float32)
     high = np.asarray(p["action_high"], np.float32)
     return spaces.Dict(obs), spaces.Box(low, high, dtype=np.float32)

@@ -50,7 +50,10 @@ from agents.policy import AgentPolicy, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
 from agents.run_log import RunLogger, hparam_table
 from bcmdp.evaluation import evaluate, save_result, training_record
+from bcmdp.experiments import DEFAULT_EXPERIMENT, env_kwargs_for, get_experiment
+from bcmdp.experiments import ENV_KEYWORDS as EXPERIMENT_ENV_KEYWORDS
 from bcmdp.io import atomic_write
+from bcmdp.suites import Suite
 
 
 @dataclass(frozen=True)
@@ -72,18 +75,39 @@ class TrainConfig(Config):
     """Env steps per task (paper: 2M). Rounded up to whole episodes."""
     seed: int = 0
     """Seeds the networks, the policy noise, buffer sampling, exploration, the envs and the fixed goals."""
+    experiment: str = DEFAULT_EXPERIMENT
+    """The named experiment (``bcmdp.experiments``) that fills every env and evaluation setting below left
+    at None: ``bcmdp`` (this project's defaults: v2 rewards, bcmdp's text and MiniLM) or ``paper`` (the CARE
+    paper's as far as Meta-World v3 allows: v1 rewards normalised as the released code does, the authors'
+    text and RoBERTa vectors). Fields set explicitly win and are listed as deviations in the run."""
+    reward_version: str | None = None
+    """Meta-World's reward functions, ``v2`` or ``v1``; None: the experiment's (not used on toy ids)."""
+    normalize_reward: bool | None = None
+    """Scale each task's rewards by their running standard deviation as the released CARE code does (in
+    training and evaluation envs; success and recorded returns use raw rewards); None: the experiment's."""
+    descriptions: str | None = None
+    """The task text: ``bcmdp`` (this project's) or ``mtrl`` (the CARE authors'); None: the experiment's."""
+    embedding_model: str | None = None
+    """The language model of the context: ``all-MiniLM-L6-v2`` (shipped), ``mtrl-roberta`` (the authors'
+    vectors, with ``mtrl`` text), a model folder or a Hugging Face id; None: the experiment's."""
+    embedding_transform: str | None = None
+    """``none`` or ``center`` (subtract the training tasks' mean embedding); None: the experiment's."""
     max_episode_steps: int | None = None
-    """Episode length; None: 150 on Meta-World ids (the paper's horizon) and 50 on toy ids."""
-    goals: str = "fixed"
+    """Episode length; None: the experiment's (150, the paper's horizon) on Meta-World ids and the
+    registered 50 on toy ids."""
+    goals: str | None = None
     """``fixed``: one goal variation per task per seed, the same one the ``care`` evaluation protocol
-    uses with that seed (the paper's setting); ``resample``: a fresh variation every episode."""
-    eval_every: int = 10_000
-    """Evaluate every this many env steps per task (paper: 10,000), at the first episode boundary at or
-    after each multiple (step 0 included), and always at the end; 0: only at the end."""
-    eval_episodes: int = 5
-    """Evaluation episodes per task (paper: 5)."""
-    eval_protocol: str = "care"
-    """The ``bcmdp.evaluation`` protocol preset of the periodic evaluations."""
+    uses with that seed (the paper's setting); ``resample``: a fresh variation every episode; None: the
+    experiment's (fixed)."""
+    eval_every: int | None = None
+    """Evaluate every this many env steps per task, at the first episode boundary at or after each
+    multiple (step 0 included), and always at the end; 0: only at the end; None: the experiment's
+    (both: 10,000; paper: 10,000)."""
+    eval_episodes: int | None = None
+    """Evaluation episodes per task; None: the experiment's (both: 5; paper: 5)."""
+    eval_protocol: str | None = None
+    """The ``bcmdp.evaluation`` protocol preset of the periodic evaluations; None: the experiment's
+    (``care``)."""
     checkpoint_every: int = 50_000
     """Write ``checkpoint.pt`` every this many env steps per task (at an episode boundary) and at exit."""
     run_dir: str | None = None
@@ -106,6 +130,38 @@ class TrainConfig(Config):
     ] = ()
     """``FIELD=VALUE`` changes to the agent preset, typed by the field (repeatable: ``--set
     batch_per_task=64 --set n_experts=4``)."""
+
+    def resolved(self, suite: Suite) -> TrainConfig:
+        """This config with every setting left at None filled from its experiment (for ``suite``'s env
+        family), so that a run records concrete values."""
+        exp = get_experiment(self.experiment)
+        fill: dict[str, Any] = {}
+        for key, value in env_kwargs_for(exp, suite.family).items():
+            if getattr(self, key) is None:
+                fill[key] = value
+        for key in ("goals", "eval_every", "eval_episodes", "eval_protocol"):
+            if getattr(self, key) is None:
+                fill[key] = getattr(exp, key)
+        if self.max_episode_steps is None:
+            fill["max_episode_steps"] = episode_steps(suite, self.env_id, None, exp.max_episode_steps)
+        return dataclasses.replace(self, **fill)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """The experiment's env keywords of a resolved config (what every env of the run is built with)."""
+        return {k: getattr(self, k) for k in EXPERIMENT_ENV_KEYWORDS if getattr(self, k) is not None}
+
+    def deviations(self) -> dict[str, tuple[Any, Any]]:
+        """``{field: (experiment's value, this run's)}`` for the settings of a resolved config that differ
+        from its experiment's."""
+        exp = get_experiment(self.experiment)
+        out = {}
+        for key in EXPERIMENT_ENV_KEYWORDS:
+            if key in exp.env_kwargs and getattr(self, key) != exp.env_kwargs[key]:
+                out[key] = (exp.env_kwargs[key], getattr(self, key))
+        for key in ("goals", "eval_every", "eval_episodes", "eval_protocol"):
+            if getattr(self, key) != getattr(exp, key):
+                out[key] = (getattr(exp, key), getattr(self, key))
+        return out
 
 
 RESUMABLE_CHANGES = ("run_dir", "steps_per_task", "progress", "interpret", "tensorboard")
@@ -197,8 +253,8 @@ class Trainer:
             cfg = dataclasses.replace(saved, **changes)
         if cfg.steps_per_task <= 0:
             raise ValueError(f"steps_per_task must be positive, got {cfg.steps_per_task}")
-        self.cfg = cfg
         self.suite = train_suite(cfg.env_id, cfg.task)
+        self.cfg = cfg = cfg.resolved(self.suite)
         self.split = cfg.split or self.suite.default_split
         self.suite.split(self.split)  # an unknown split names the closest
         self.held_out = "test" if self.suite.is_zero_shot and self.split == "train" else None
@@ -219,10 +275,10 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
 
         self.device = resolve_device(cfg.device)
-        self.horizon = episode_steps(self.suite, cfg.env_id, cfg.max_episode_steps)
+        self.horizon = int(cfg.max_episode_steps)
         self.total_steps = -(-cfg.steps_per_task // self.horizon) * self.horizon
         self.envs = make_train_envs(
-            cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy
+            cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy, cfg.env_kwargs()
         )
         self.tasks = tuple(self.envs.tasks)
         self.n_envs = self.envs.num_envs
@@ -255,7 +311,12 @@ class Trainer:
             print(*args, flush=True)
 
     def hparams(self) -> str:
-        return hparam_table({"train": self.cfg, self.preset: self.agent_config})
+        table = hparam_table({"train": self.cfg, self.preset: self.agent_config})
+        deviations = self.cfg.deviations()
+        if deviations:
+            changed = "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in deviations.items())
+            table += f"\n\nDeviations from the {self.cfg.experiment!r} experiment: {changed}"
+        return table
 
     def _checkpoint_payload(self) -> dict[str, Any]:
         return {
@@ -328,7 +389,7 @@ class Trainer:
                 max_episode_steps=self.horizon,
                 goals=self.cfg.goals,
                 vector_strategy=self.cfg.eval_vector_strategy,
-                env_kwargs=env_kwargs(self.suite),
+                env_kwargs={**env_kwargs(self.suite), **self.cfg.env_kwargs()},
                 method=f"{self.preset} (agents.train)",
             )
             self.evaluations.setdefault(split, []).append((self.step, dict(record)))
@@ -412,7 +473,14 @@ class Trainer:
         """Train to ``steps_per_task`` (or until interrupted); returns a summary dict."""
         cfg = self.cfg
         with atomic_write(self.run_dir / "config.json", "w") as fh:
-            payload = {"train": cfg.to_dict(), "preset": self.preset, "agent": self.agent_config.to_dict()}
+            payload = {
+                "train": cfg.to_dict(),
+                "preset": self.preset,
+                "agent": self.agent_config.to_dict(),
+                "experiment": get_experiment(cfg.experiment).to_dict(),
+                "deviations": {k: list(v) for k, v in cfg.deviations().items()},
+                "env_settings": dict(self.envs.settings),
+            }
             fh.write(json.dumps(payload, indent=1))
         table = self.hparams()
         with atomic_write(self.run_dir / "hparams.md", "w") as fh:
@@ -501,6 +569,7 @@ class Trainer:
                     self.suite,
                     self.run_dir,
                     states=buffer_states(self.buffer.state, self.buffer.size),
+                    context=self.cfg.env_kwargs(),
                 )
                 summary["figures"] = [str(p) for p in figures]
             except ImportError as err:  # matplotlib is optional

@@ -5,6 +5,7 @@ the simulator is loaded only when an environment is built.
 """
 
 from bcmdp import registration as _registration
+from bcmdp.experiments import EXPERIMENTS, get_experiment
 from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import SUITES, get_suite
 from bcmdp.tasks import TaskSpec, get_task
@@ -13,4 +14,15 @@ __version__ = "0.1.0"
 
 _registration.register_all()
 
-__all__ = ["SUITES", "TaskSpec", "all_ids", "get_suite", "get_task", "resolve_id", "suite_of", "__version__"]
+__all__ = [
+    "EXPERIMENTS",
+    "SUITES",
+    "TaskSpec",
+    "__version__",
+    "all_ids",
+    "get_experiment",
+    "get_suite",
+    "get_task",
+    "resolve_id",
+    "suite_of",
+]

@@ -18,7 +18,16 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PUBLIC = {"bcmdp", "bcmdp.suites", "bcmdp.tasks", "bcmdp.embeddings", "bcmdp.evaluation", "bcmdp.io"}
+PUBLIC = {
+    "bcmdp",
+    "bcmdp.suites",
+    "bcmdp.tasks",
+    "bcmdp.context",
+    "bcmdp.embeddings",
+    "bcmdp.evaluation",
+    "bcmdp.experiments",
+    "bcmdp.io",
+}
 DYNAMIC = {"import_module", "__import__", "find_spec", "import_string"}
 HEAVY = {
     "torch",

@@ -166,7 +166,7 @@ def test_care_and_sac_pick_the_paper_preset_for_the_suite():
 
 
 def test_defaults_are_the_papers_and_help_shows_every_field(capsys, monkeypatch):
-    cfg = TrainConfig()
+    cfg = TrainConfig().resolved(bcmdp.get_suite("MT10"))  # the experiment fills what is left at None
     assert (cfg.env_id, cfg.agent, cfg.steps_per_task, cfg.eval_every, cfg.eval_episodes) == (
         "bcmdp/MT10-v0",
         "care",
@@ -174,6 +174,17 @@ def test_defaults_are_the_papers_and_help_shows_every_field(capsys, monkeypatch)
         10_000,
         5,
     )
+    assert (cfg.max_episode_steps, cfg.goals, cfg.eval_protocol) == (150, "fixed", "care")
+    paper = TrainConfig(experiment="paper").resolved(bcmdp.get_suite("MT10"))
+    assert (paper.reward_version, paper.normalize_reward, paper.descriptions, paper.embedding_model) == (
+        "v1",
+        True,
+        "mtrl",
+        "mtrl-roberta",
+    )
+    assert paper.deviations() == {} and cfg.deviations() == {}
+    mixed = TrainConfig(experiment="paper", descriptions="bcmdp").resolved(bcmdp.get_suite("MT10"))
+    assert mixed.deviations() == {"descriptions": ("mtrl", "bcmdp")}
     monkeypatch.setenv("COLUMNS", "400")  # one help line per flag
     with pytest.raises(SystemExit) as exit_:
         main(["--help"])
