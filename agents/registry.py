@@ -55,6 +55,8 @@ _MTRL_CARE = {
     "encoder_tau": 0.05,
     "init": "xavier_uniform",
     "log_std_bounding": "tanh",
+    "batch_sampling": "uniform",  # mtrl.replay_buffer: one buffer, batches drawn over all of it
+    "warmup_update_burst": True,  # experiment/multitask.py: init_steps updates when learning starts
 }
 
 PRESETS: dict[str, SACConfig] = {

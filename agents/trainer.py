@@ -441,8 +441,10 @@ class Trainer:
             ep_return += reward
             ep_success |= np.asarray(info.get("success", np.zeros(self.n_envs))) > 0
             if self.step >= cfg.init_steps:
-                for _ in range(cfg.updates_per_step):
-                    metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_per_task))
+                burst = cfg.warmup_update_burst and self.step == cfg.init_steps
+                stratified = cfg.batch_sampling == "per_task"
+                for _ in range(cfg.init_steps if burst else cfg.updates_per_step):
+                    metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_per_task, stratified))
                     n_updates += 1
                     for k, v in metrics.items():
                         sums[k] = sums.get(k, 0.0) + v

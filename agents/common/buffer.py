@@ -149,15 +149,25 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return int(self.size.sum())
 
-    def sample(self, rng: np.random.Generator, batch_per_task: int) -> Batch:
-        """Draw ``batch_per_task`` transitions uniformly (with replacement) from every task that has
-        data, i.e. ``batch_per_task * len(tasks_present)`` rows, as tensors on the buffer's device."""
+    def sample(self, rng: np.random.Generator, batch_per_task: int, stratified: bool = True) -> Batch:
+        """``batch_per_task * len(tasks_present)`` transitions drawn with replacement, as tensors on the
+        buffer's device. ``stratified``: ``batch_per_task`` from every task that has data, uniformly
+        within its ring (bcmdp, the paper's "128 per task"); otherwise uniformly from all stored
+        transitions, whatever their task (the released code's single buffer)."""
         tasks = self.tasks_present
         if tasks.size == 0:
             raise ValueError("the replay buffer is empty")
-        u = rng.random((tasks.size, batch_per_task))
-        t_idx = np.repeat(tasks, batch_per_task)
-        i_idx = (u * self.size[tasks, None]).astype(np.int64).reshape(-1)
+        if stratified:
+            u = rng.random((tasks.size, batch_per_task))
+            t_idx = np.repeat(tasks, batch_per_task)
+            i_idx = (u * self.size[tasks, None]).astype(np.int64).reshape(-1)
+        else:
+            sizes = self.size[tasks]
+            ends = np.cumsum(sizes)
+            flat = (rng.random(tasks.size * batch_per_task) * ends[-1]).astype(np.int64)
+            ring = np.searchsorted(ends, flat, side="right")
+            t_idx = tasks[ring]
+            i_idx = flat - (ends[ring] - sizes[ring])
         dev = self.device
 
         def to(x: np.ndarray) -> torch.Tensor:

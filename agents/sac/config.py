@@ -8,6 +8,7 @@ from agents.common.config import Config
 
 LOG_STD_BOUNDING = ("clamp", "tanh")
 INITS = ("orthogonal", "xavier_uniform")
+BATCH_SAMPLING = ("per_task", "uniform")
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,13 @@ class SACConfig(Config):
     """Vector-env steps of uniformly random actions before learning starts (paper: 1500)."""
     updates_per_step: int = 1
     """Gradient updates per vector-env step (paper: 1 env step / 1 training step)."""
+    warmup_update_burst: bool = False
+    """At the first learning step, make ``init_steps`` updates at once, then ``updates_per_step`` per step
+    (the released code's training loop; bcmdp and the paper: ``updates_per_step`` from the start)."""
+    batch_sampling: str = "per_task"
+    """``per_task``: every update draws ``batch_per_task`` transitions from each task (bcmdp; the paper's
+    "batch size 128 x number of tasks"); ``uniform``: the same number drawn uniformly from all stored
+    transitions whatever their task (the released code's single replay buffer)."""
     buffer_capacity: int = 1_000_000
     """Replay capacity in transitions, split evenly over the task ids (ref: 1M)."""
     discount: float = 0.99
@@ -91,6 +99,8 @@ class SACConfig(Config):
             raise ValueError("log_std_min must be below log_std_max")
         if self.log_std_bounding not in LOG_STD_BOUNDING:
             raise ValueError(f"log_std_bounding must be in {LOG_STD_BOUNDING}, not {self.log_std_bounding!r}")
+        if self.batch_sampling not in BATCH_SAMPLING:
+            raise ValueError(f"batch_sampling must be in {BATCH_SAMPLING}, not {self.batch_sampling!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         for f in ("batch_per_task", "hidden_dim", "actor_update_freq", "critic_target_update_freq"):

@@ -86,3 +86,41 @@ def test_care_mtrl_builds_the_released_codes_encoder(small_spaces) -> None:
     obs = {"observation": torch.randn(4, 6), "embedding": torch.as_tensor(table)}
     enc.parts(obs)["z_enc"].sum().backward()
     assert enc.context[0].weight.grad is not None and enc.context[0].weight.grad.abs().sum() > 0
+
+
+def test_batch_sampling_per_task_or_uniform_over_the_buffer(small_spaces, fill) -> None:
+    buf = ReplayBuffer(*small_spaces, 4000)
+    rng = np.random.default_rng(0)
+    fill(buf, rng, 300, tasks=[0, 1])  # tasks 0 and 1: 300 transitions each
+    fill(buf, rng, 900, tasks=[2])  # task 2: 900, task 3: none
+    strat = buf.sample(np.random.default_rng(1), 50).task_id.numpy()
+    assert np.bincount(strat, minlength=4).tolist() == [50, 50, 50, 0]
+    draws = [buf.sample(np.random.default_rng(s), 50, stratified=False).task_id.numpy() for s in range(40)]
+    uni = np.concatenate(draws)
+    share = np.bincount(uni, minlength=4) / uni.size
+    np.testing.assert_allclose(share, [0.2, 0.2, 0.6, 0.0], atol=0.02)  # in proportion to what is stored
+    with pytest.raises(ValueError, match="batch_sampling"):
+        SACConfig(batch_sampling="stratified")
+
+
+def test_warmup_update_burst_makes_init_steps_updates_when_learning_starts(tmp_path) -> None:
+    from agents.trainer import TrainConfig, Trainer
+
+    counts: dict[int, int] = {}
+
+    def on_update(step: int, metrics: dict[str, float]) -> None:
+        counts[step] = counts.get(step, 0) + 1
+
+    overrides = ("hidden_dim=16", "hidden_layers=1", "batch_per_task=4", "init_steps=30", "n_experts=2")
+    for burst in (False, True):
+        counts.clear()
+        cfg = TrainConfig(
+            env_id="bcmdp/Toy-v0", agent="care-toy", steps_per_task=50, eval_every=0, eval_episodes=1,
+            run_dir=str(tmp_path / str(burst)), interpret=False, tensorboard=False, progress=False,
+            agent_overrides=(*overrides, f"warmup_update_burst={str(burst).lower()}"),
+        )  # fmt: skip
+        trainer = Trainer(cfg, quiet=True, on_update=on_update)
+        trainer.run()
+        trainer.close()
+        assert min(counts) == 30 and counts[31] == 1
+        assert counts[30] == (30 if burst else 1)
