@@ -52,3 +52,21 @@ def test_context_figures_and_tables_are_current():
         text=True,
     )
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_fidelity_table_names_only_switches_that_exist():
+    import dataclasses
+
+    from agents.care.config import CAREConfig
+    from agents.trainer import TrainConfig
+
+    text = (ROOT / "docs" / "fidelity.md").read_text()
+    agent_fields = {f.name for f in dataclasses.fields(CAREConfig)}
+    train_flags = {"--" + f.name.replace("_", "-") for f in dataclasses.fields(TrainConfig)}
+    named = re.findall(r"--set ([a-z_]+)=", text)
+    flags = set(re.findall(r"`(--[a-z-]+)", text)) - {"--set", "--agent"}
+    assert len(named) >= 12 and len(flags) >= 8
+    assert set(named) <= agent_fields, set(named) - agent_fields
+    assert flags <= train_flags, flags - train_flags
+    rows = [line for line in text.splitlines() if re.match(r"\| \d+ \|", line)]
+    assert len(rows) == 27 and [int(r.split("|")[1]) for r in rows] == list(range(1, 28))
