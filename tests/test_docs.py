@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -42,3 +44,45 @@ def test_generated_pages_are_current():
         text=True,
     )
     assert result.returncode == 0, result.stderr
+
+
+def _load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gallery_is_current():
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "make_gallery.py"), "--check"], capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.slow
+def test_gallery_frames_match_a_new_rendering():
+    """Re-renders all 50 Meta-World frames (about 40 s)."""
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "make_gallery.py"), "--check", "--render"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stderr
+
+
+def test_gallery_check_finds_stale_frames(tmp_path, monkeypatch):
+    gallery = _load_script("make_gallery")
+    frames = tmp_path / "gallery"
+    shutil.copytree(gallery.FRAMES, frames)
+    (frames / "reach.png").unlink()
+    toy = frames / "mirror-green.png"
+    toy.write_bytes(gallery.encode(255 - gallery.decode(toy)))
+    page = tmp_path / "gallery.md"
+    page.write_text(gallery.PAGE.read_text().replace("Pick up the puck", "Pick up the block"))
+    monkeypatch.setattr(gallery, "FRAMES", frames)
+    monkeypatch.setattr(gallery, "PAGE", page)
+    problems = "\n".join(gallery.check(rerender=False))
+    assert "gallery.md differs" in problems
+    assert "frames missing: ['reach.png']" in problems
+    assert "mirror-green.png is not the toy's rendering" in problems
