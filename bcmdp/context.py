@@ -9,6 +9,7 @@ from __future__ import annotations
 import string
 from collections.abc import Iterable, Mapping, Sequence
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -112,14 +113,16 @@ class TaskContexts:
             if key == "task_id":
                 out[key] = spaces.Discrete(n)
             elif key == "embedding":
-                out[key] = spaces.Box(-1.0, 1.0, shape=(self.embedding_dim,), dtype=np.float32)
+                assert self.embeddings is not None  # computed in __init__ whenever "embedding" is a key
+                out[key] = spaces.Box(-1.0, 1.0, shape=self.embeddings.shape[1:], dtype=np.float32)
             elif key == "one_hot":
                 out[key] = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
             elif key == "text":
                 out[key] = spaces.Text(max_length=TEXT_MAX_LENGTH, charset="".join(sorted(TEXT_CHARSET)))
         return out
 
-    def observation_space(self, state_space: spaces.Box) -> spaces.Dict:
+    # gym.spaces, not spaces: inside the class, ``spaces`` names the method above.
+    def observation_space(self, state_space: gym.spaces.Box) -> gym.spaces.Dict:
         return spaces.Dict({"observation": state_space, **self.spaces()})
 
     def _task_values(self, task_id: int) -> dict[str, object]:
@@ -128,6 +131,7 @@ class TaskContexts:
             if key == "task_id":
                 values[key] = np.int64(task_id)
             elif key == "embedding":
+                assert self.embeddings is not None
                 values[key] = np.clip(self.embeddings[task_id], -1.0, 1.0)
             elif key == "one_hot":
                 values[key] = np.eye(self.suite.n_tasks, dtype=np.float32)[task_id]

@@ -51,7 +51,7 @@ class _Splits(Mapping[str, tuple[str, ...]]):
     def __repr__(self) -> str:
         return repr(self._data)
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[type[_Splits], tuple[dict[str, tuple[str, ...]]]]:
         return (_Splits, (self._data,))
 
 

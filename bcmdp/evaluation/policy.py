@@ -132,9 +132,10 @@ class OraclePolicy:
         import bcmdp
 
         self.tasks = tuple(tasks)
-        self.suite = bcmdp.registration.all_ids().get(env_id)
-        if self.suite is None:
+        suite = bcmdp.registration.all_ids().get(env_id)
+        if suite is None:
             raise PolicyLoadError(f"the oracle policy does not know the env id {env_id!r}")
+        self.suite: str = suite
         self.toy = bcmdp.get_suite(self.suite).family == "toy" if self.suite != "MT1" else False
 
     def __call__(self, obs: Observation) -> np.ndarray:
@@ -316,6 +317,8 @@ def _import_attribute(spec: str) -> Any:
                 raise PolicyLoadError(f"policy file {module_name!r} does not exist; check the path")
             mod_name = f"_bcmdp_policy_{abs(hash(file.resolve()))}"
             module_spec = importlib.util.spec_from_file_location(mod_name, file)
+            if module_spec is None or module_spec.loader is None:
+                raise PolicyLoadError(f"cannot import {module_name!r} as a Python file; check the path")
             module = importlib.util.module_from_spec(module_spec)
             sys.modules[mod_name] = module
             module_spec.loader.exec_module(module)

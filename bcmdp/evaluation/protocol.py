@@ -251,7 +251,7 @@ def evaluate(
 
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
     try:
-        sub_tasks = tuple(envs.tasks)
+        sub_tasks = tuple(envs.tasks)  # type: ignore[attr-defined]  # bcmdp's vector envs carry .tasks
         context = PolicyContext(
             observation_space=envs.single_observation_space,
             action_space=envs.single_action_space,
@@ -347,7 +347,7 @@ def _object_name(obj: Any) -> str:
     return f"{module}:{name}"
 
 
-def _progress_bar(progress: Any, total: int) -> tuple[Callable[[int], None], Callable[[], None]]:
+def _progress_bar(progress: Any, total: int) -> tuple[Callable[[int], object], Callable[[], object]]:
     """``(advance(n), close())`` for ``progress`` (False, True for tqdm, or a callable)."""
     if callable(progress) and progress is not True:
         done = [0]
@@ -383,13 +383,15 @@ def _run(
 ) -> dict[str, Any]:
     n_tasks = len(tasks)
     n = envs.num_envs
-    sub_tasks = tuple(envs.tasks)
+    sub_tasks = tuple(envs.tasks)  # type: ignore[attr-defined]
     if n != n_tasks * copies or any(sub_tasks[i * copies] != t for i, t in enumerate(tasks)):
         raise RuntimeError(f"the vector env's sub-envs {sub_tasks} do not match the split's tasks {tasks}")
     row = np.repeat(np.arange(n_tasks), copies)  # sub-env -> task row
     copy = np.tile(np.arange(copies), n_tasks)  # sub-env -> copy index
     schedule = variation_schedule(task_ids, episodes, seed, goals)
     action_space = envs.single_action_space
+    if not isinstance(action_space, gym.spaces.Box):
+        raise TypeError(f"the evaluation needs a Box action space; {envs.spec} has {action_space}")
     shape = (n, *action_space.shape)
     low, high = action_space.low, action_space.high
 

@@ -32,7 +32,8 @@ class MethodRow:
     method: str
     records: list[Mapping[str, Any]]
     figures: dict[str, Any] = field(default_factory=dict)
-    scores: np.ndarray | None = None
+    scores: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    """``(seeds x tasks)`` final success rates (``stats.score_matrix``)."""
     tasks: list[str] = field(default_factory=list)
     iqm: float = math.nan
     iqm_ci: tuple[float, float] = (math.nan, math.nan)
@@ -175,7 +176,7 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
 # -- plots ---------------------------------------------------------------------------------------------
 
 
-def _pyplot():
+def _pyplot() -> Any:
     import matplotlib
 
     if os.environ.get("MPLBACKEND") is None:
@@ -214,8 +215,8 @@ def plot_task_success(comp: Comparison, path: Path) -> Path:
 
 def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     """Mean success over seeds against env steps per task, with a standard-error band; None without data."""
-    curves = [(row, stats.learning_curves(row.records)) for row in comp.rows]
-    curves = [(row, c) for row, c in curves if c is not None]
+    found = [(row, stats.learning_curves(row.records)) for row in comp.rows]
+    curves = [(row, c) for row, c in found if c is not None]
     if not curves:
         return None
     plt = _pyplot()

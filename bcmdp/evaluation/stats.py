@@ -21,11 +21,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 SIGNIFICANCE_LEVEL = 0.05
 
 
-def mean_stderr(values: Sequence[float]) -> tuple[float, float]:
+def mean_stderr(values: ArrayLike) -> tuple[float, float]:
     """``(mean, standard error)``; the standard error uses ``ddof=1`` and is NaN for a single value."""
     x = np.asarray(values, dtype=np.float64).reshape(-1)
     if x.size == 0:
@@ -164,7 +165,7 @@ def _beta_fraction(a: float, b: float, x: float) -> float:
     return h
 
 
-def performance_profile(scores: Any, taus: Sequence[float]) -> np.ndarray:
+def performance_profile(scores: ArrayLike, taus: ArrayLike) -> np.ndarray:
     """Fraction of all (run, task) scores strictly above each threshold ``tau`` (Agarwal et al.'s score
     distribution)."""
     x = np.asarray(scores, dtype=np.float64).reshape(-1)
@@ -172,12 +173,12 @@ def performance_profile(scores: Any, taus: Sequence[float]) -> np.ndarray:
 
 
 def performance_profile_ci(
-    scores: Any, taus: Sequence[float], reps: int = 1000, confidence: float = 0.95, seed: int = 0
+    scores: ArrayLike, taus: ArrayLike, reps: int = 1000, confidence: float = 0.95, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pointwise stratified-bootstrap confidence band of :func:`performance_profile`."""
-    taus = np.asarray(taus, dtype=np.float64)
+    thresholds = np.asarray(taus, dtype=np.float64)
     values = stratified_bootstrap(
-        scores, lambda s: (s[:, :, None] > taus[None, None, :]).mean(axis=1), reps, seed
+        scores, lambda s: (s[:, :, None] > thresholds[None, None, :]).mean(axis=1), reps, seed
     )
     alpha = (1.0 - confidence) / 2.0
     return np.quantile(values, alpha, axis=0), np.quantile(values, 1.0 - alpha, axis=0)
@@ -204,9 +205,9 @@ def score_matrix(records: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, list
 def learning_curves(records: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray] | None:
     """``(steps, success[runs, points])`` on the evaluation points every record's time series shares, or
     None when a record has no time series (or they share no point)."""
-    series = [r.get("time_series") for r in records]
-    if not series or any(s is None for s in series):
+    if not records or any(r.get("time_series") is None for r in records):
         return None
+    series = [r["time_series"] for r in records]
     common = sorted(set.intersection(*(set(s["steps_per_task"]) for s in series)))
     if not common:
         return None
