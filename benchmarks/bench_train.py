@@ -8,8 +8,11 @@ Two phases of the same run, one sub-env per task, 150-step episodes:
 Prints env steps/s (all tasks together), vector steps/s (= env steps per task per second) and updates/s
 of each phase, plus the thread count and precision, so figures from different machines compare.
 
-    python benchmarks/bench_train.py                         # CARE, bf16, 1 thread
-    python benchmarks/bench_train.py --fp32 --threads 2
+    python benchmarks/bench_train.py                         # CARE, 1 thread, bf16 automatic
+    python benchmarks/bench_train.py --bf16 false --threads 2
+
+``--bf16 auto`` (the default) is the agent's own choice: bf16 autocast on a CPU with AMX or a bf16 GPU,
+fp32 elsewhere. The header names the CPU, whether it has AMX and the precision used.
 """
 
 from __future__ import annotations
@@ -17,12 +20,16 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import sys
 import tempfile
 import time
+from pathlib import Path
 
-import torch
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
-from agents.train import TrainConfig, Trainer
+from _learning import precision_line  # noqa: E402
+
+from agents.train import TrainConfig, Trainer  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -31,10 +38,12 @@ def main(argv=None) -> int:
     p.add_argument("--agent", default="care")
     p.add_argument("--episodes", type=int, default=2, help="learning-phase episodes to time (150 steps each)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--fp32", action="store_true")
+    p.add_argument("--bf16", choices=("auto", "true", "false"), default="auto", help="bf16 autocast")
     args = p.parse_args(argv)
     horizon = 150
-    overrides = [f"init_steps={horizon}", f"num_threads={args.threads}", f"bf16={str(not args.fp32).lower()}"]
+    overrides = [f"init_steps={horizon}", f"num_threads={args.threads}"]
+    if args.bf16 != "auto":
+        overrides.append(f"bf16={args.bf16}")
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(
             env_id=args.env_id,
@@ -60,9 +69,10 @@ def main(argv=None) -> int:
     print(
         f"{args.env_id}, {trainer.preset}, {n} sub-envs (sync), "
         f"batch {trainer.agent_config.batch_per_task} x {n}, "
-        f"{'fp32' if args.fp32 else 'bf16 autocast'}, torch threads {torch.get_num_threads()}, "
+        f"bf16 {args.bf16}, "
         f"device {trainer.device}, os.cpu_count() {os.cpu_count()}; build {build:.1f} s"
     )
+    print(precision_line(trainer.agent, trainer.device))
     print(f"{'phase':28s} {'env steps/s':>12s} {'vector steps/s':>15s} {'updates/s':>10s}")
     random_phase, learning = rows[0], rows[1:]
     for label, sel in (

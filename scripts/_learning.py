@@ -1,10 +1,35 @@
-"""Shared printing for the learning scripts: the learning curve and per-task success of a run folder."""
+"""Shared printing for the learning scripts: the machine and precision of a run, and the learning curve
+and per-task success of a run folder."""
 
 from __future__ import annotations
 
 import csv
 import json
 from pathlib import Path
+
+import torch
+
+from agents.common import fast_bf16
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux ``/proc/cpuinfo``), or "unknown CPU"."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
+def precision_line(agent, device: torch.device) -> str:
+    """Which dtype the updates use and the CPU they ran on, so a figure can say what produced it."""
+    amx = "with AMX" if fast_bf16(torch.device("cpu")) else "without AMX"
+    dtype = "bf16 autocast" if agent.bf16 else "fp32"
+    return (
+        f"updates in {dtype} on {device}; CPU: {cpu_name()} ({amx}), torch threads {torch.get_num_threads()}"
+    )
 
 
 def learning_curve(run_dir: str | Path, split: str) -> list[tuple[int, float]]:

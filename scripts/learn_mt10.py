@@ -8,8 +8,11 @@ evaluation on 5 episodes per task). Run it with, e.g.::
     python scripts/learn_mt10.py --steps-per-task 20000 --eval-every 2500 --run-dir runs/mt10-care-s0
     python scripts/learn_mt10.py --resume runs/mt10-care-s0      # continue an interrupted run
 
-Extra ``--set FIELD=VALUE`` arguments change the agent preset (the default adds ``bf16=true`` and
-``num_threads=1``, the fastest setting measured on these CPUs; pass ``--fp32`` to drop bf16).
+Extra ``--set FIELD=VALUE`` arguments change the agent preset. The script adds ``num_threads=1`` (the
+faster setting on a 2-core machine whose other core steps the envs) and leaves bf16 to the agent's
+automatic choice: bf16 autocast where the device has fast bf16 matmuls (a CPU with AMX, a bf16 GPU),
+fp32 elsewhere (without AMX, bf16 made CARE updates 2.6x slower); ``--set bf16=true`` or ``false``
+forces it. The precision and the CPU are printed at the start.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _learning import print_run  # noqa: E402
+from _learning import precision_line, print_run  # noqa: E402
 
 from agents.train import TrainConfig, Trainer  # noqa: E402
 
@@ -33,12 +36,11 @@ def main(argv=None) -> int:
     p.add_argument("--eval-every", type=int, default=2_500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-dir", default="runs/mt10-care-s0")
-    p.add_argument("--fp32", action="store_true", help="train in float32 (default: bf16 autocast)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    overrides = ["num_threads=1"] + ([] if args.fp32 else ["bf16=true"]) + args.overrides
+    overrides = ["num_threads=1", *args.overrides]
     cfg = TrainConfig(
         env_id=args.env_id,
         agent=args.agent,
@@ -51,6 +53,7 @@ def main(argv=None) -> int:
         agent_overrides=tuple(overrides),
     )
     trainer = Trainer(cfg, resume=args.resume)
+    print(precision_line(trainer.agent, trainer.device))
     try:
         trainer.run()
     finally:

@@ -3,6 +3,9 @@ easy task such as ``reach`` in some thousands of steps. Prints the learning curv
 
     python scripts/learn_single_task.py --task reach --steps 10000
     python scripts/learn_single_task.py --task push --agent care --steps 50000 --run-dir runs/push
+
+One torch thread (``num_threads=1``); bf16 is the agent's automatic choice (``--set bf16=true`` or
+``false`` forces it); the precision and the CPU are printed at the start.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _learning import print_run  # noqa: E402
+from _learning import precision_line, print_run  # noqa: E402
 
 from agents.train import TrainConfig, Trainer  # noqa: E402
 
@@ -26,11 +29,10 @@ def main(argv=None) -> int:
     p.add_argument("--eval-every", type=int, default=1_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-dir", default=None)
-    p.add_argument("--fp32", action="store_true", help="train in float32 (default: bf16 autocast)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    overrides = ["num_threads=1"] + ([] if args.fp32 else ["bf16=true"]) + args.overrides
+    overrides = ["num_threads=1", *args.overrides]
     cfg = TrainConfig(
         env_id="bcmdp/MT1-v0",
         task=args.task,
@@ -46,6 +48,7 @@ def main(argv=None) -> int:
         agent_overrides=tuple(overrides),
     )
     trainer = Trainer(cfg)
+    print(precision_line(trainer.agent, trainer.device))
     try:
         trainer.run()
     finally:
