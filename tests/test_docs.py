@@ -1,12 +1,25 @@
-"""README and docs examples run; generated pages are up to date."""
+"""README and docs examples run; generated pages are up to date.
+
+Every ```python block runs (in order, one namespace per page). Every command of every ```bash block runs
+too, in order, one temporary folder per page, with repository paths (``scripts/...``, ``tests/...``)
+resolved against the checkout. A trailing comment on a command may mark it:
+
+- ``# slow: DURATION``: not in the default run; run in full with ``-m slow``;
+- ``# long: DURATION``: not in the default run; with ``-m slow`` it is started and, if still running
+  without error after ``LONG_WINDOW_S``, interrupted with Ctrl-C (SIGINT);
+- ``# untested: REASON``: never run (installs packages, needs the network, or runs this suite itself).
+"""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -14,6 +27,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 BLOCK = re.compile(r"```python\n(.*?)```", re.S)
+BASH_BLOCK = re.compile(r"```bash\n(.*?)```", re.S)
+MARK = re.compile(r"\b(slow|long|untested): *(.*)$")
+DURATION = re.compile(r"\d[\d.,]* *(s|min|minutes|h|hours|days)\b|\bdays\b")
+REPO_PATH = re.compile(r"(?<![\w./-])((?:scripts|benchmarks|tests|examples)/[\w./-]*)")
+DEFAULT_TIMEOUT_S = 150
+"""A command of the default run that takes longer fails: mark it slow with its duration."""
+SLOW_TIMEOUT_S = 1200
+LONG_WINDOW_S = 60
 
 
 def python_blocks(path: Path) -> list[str]:
@@ -44,6 +65,125 @@ def test_generated_pages_are_current():
         text=True,
     )
     assert result.returncode == 0, result.stderr
+
+
+@dataclass(frozen=True)
+class Command:
+    page: str
+    text: str
+    """The command as a reader pastes it (continuation lines joined), its comment included."""
+    mark: str | None
+    """``"slow"``, ``"long"``, ``"untested"`` or None (the default run)."""
+    note: str
+    """What follows the mark: a duration, or the reason it is not run."""
+
+
+def _comment(line: str) -> str:
+    """The trailing comment of a shell line: the text after the first ``#`` outside quotes."""
+    quote = None
+    for i, ch in enumerate(line):
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch == "#" and (i == 0 or line[i - 1].isspace()):
+            return line[i + 1 :].strip()
+    return ""
+
+
+def bash_commands(path: Path) -> list[Command]:
+    commands = []
+    for block in BASH_BLOCK.findall(path.read_text()):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            mark = MARK.search(_comment(line))
+            commands.append(
+                Command(path.name, line, mark and mark.group(1), mark.group(2).strip() if mark else "")
+            )
+    return commands
+
+
+def _resolved(command: str) -> str:
+    """The command with its repository paths made absolute (it runs in a temporary folder)."""
+
+    def absolute(match: re.Match) -> str:
+        path = ROOT / match.group(1)
+        return str(path) if path.exists() else match.group(1)
+
+    return REPO_PATH.sub(absolute, command)
+
+
+def _run_command(command: Command, cwd: Path, timeout: float, interrupt_after: float | None = None) -> None:
+    """Run one command with bash in ``cwd``; fail with its output unless it exits 0. With
+    ``interrupt_after``, a command still running then (without having failed) is sent Ctrl-C and passes."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env["BCMDP_CACHE_DIR"] = str(cwd / ".bcmdp-cache")
+    env["MPLBACKEND"] = "Agg"
+    proc = subprocess.Popen(
+        ["bash", "-o", "pipefail", "-c", _resolved(command.text)],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        output, _ = proc.communicate(timeout=interrupt_after or timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGINT if interrupt_after else signal.SIGKILL)
+        try:
+            output, _ = proc.communicate(timeout=300)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            output, _ = proc.communicate()
+        if interrupt_after:
+            return
+        pytest.fail(
+            f"{command.page}: `{command.text}` ran past {timeout:.0f} s: give it a smaller budget, or mark "
+            f"it `# slow: DURATION`\n{output[-3000:]}"
+        )
+    assert proc.returncode == 0, (
+        f"{command.page}: `{command.text}` exited {proc.returncode}:\n{output[-3000:]}"
+    )
+
+
+BASH_PAGES = [p for p in PAGES if bash_commands(p)]
+
+
+def test_every_marked_command_says_why_or_how_long():
+    commands = [c for page in BASH_PAGES for c in bash_commands(page)]
+    for c in commands:
+        if c.mark in ("slow", "long"):
+            assert DURATION.search(c.note), f"{c.page}: `{c.text}` is marked {c.mark} without a duration"
+        elif c.mark == "untested":
+            assert len(c.note) > 5, f"{c.page}: `{c.text}` is marked untested without a reason"
+    default_run = [c for c in commands if c.mark is None]
+    assert len(default_run) >= 10 and {c.page for c in default_run} >= {"README.md", "training.md"}
+
+
+@pytest.mark.parametrize(
+    "page", [p for p in BASH_PAGES if any(c.mark is None for c in bash_commands(p))], ids=lambda p: p.name
+)
+def test_page_commands_run(page, tmp_path):
+    """The page's unmarked commands, in order, in one folder."""
+    for command in bash_commands(page):
+        if command.mark is None:
+            _run_command(command, tmp_path, DEFAULT_TIMEOUT_S)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", BASH_PAGES, ids=lambda p: p.name)
+def test_page_commands_run_in_full(page, tmp_path):
+    """Every command of the page but the untested ones, in order: slow ones in full, long ones for
+    ``LONG_WINDOW_S`` and then interrupted."""
+    for command in bash_commands(page):
+        if command.mark != "untested":
+            window = LONG_WINDOW_S if command.mark == "long" else None
+            _run_command(command, tmp_path, SLOW_TIMEOUT_S, interrupt_after=window)
 
 
 def _load_script(name: str):
@@ -86,3 +226,10 @@ def test_gallery_check_finds_stale_frames(tmp_path, monkeypatch):
     assert "gallery.md differs" in problems
     assert "frames missing: ['reach.png']" in problems
     assert "mirror-green.png is not the toy's rendering" in problems
+
+
+def test_example_agent_file_is_the_documented_one():
+    """examples/my_agents.py holds the class that docs/evaluation.md shows (the commands use the file)."""
+    documented = python_blocks(ROOT / "docs" / "evaluation.md")[0]
+    shown = documented[documented.index("class MyAgent") : documented.index("\n\n\nresult =")]
+    assert shown in (ROOT / "examples" / "my_agents.py").read_text()
