@@ -35,6 +35,8 @@ DEFAULT_TIMEOUT_S = 150
 """A command of the default run that takes longer fails: mark it slow with its duration."""
 SLOW_TIMEOUT_S = 1200
 LONG_WINDOW_S = 60
+INTERRUPT_GRACE_S = 120
+"""After Ctrl-C (or a timeout), how long a command may take to stop before it is killed."""
 
 
 def python_blocks(path: Path) -> list[str]:
@@ -136,7 +138,7 @@ def _run_command(command: Command, cwd: Path, timeout: float, interrupt_after: f
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGINT if interrupt_after else signal.SIGKILL)
         try:
-            output, _ = proc.communicate(timeout=300)
+            output, _ = proc.communicate(timeout=INTERRUPT_GRACE_S)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             output, _ = proc.communicate()
