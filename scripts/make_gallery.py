@@ -21,7 +21,6 @@ import gymnasium as gym
 import numpy as np
 from PIL import Image
 
-import bcmdp
 from bcmdp.envs.toy import render_state
 from bcmdp.io import atomic_write
 from bcmdp.suites import SUITES
@@ -95,7 +94,7 @@ def cell(text: str) -> str:
 
 def page() -> str:
     versions = ", ".join(
-        f"{pkg} {importlib.metadata.version(pkg)}" for pkg in ("metaworld", "mujoco", "gymnasium")
+        f"{pkg} {importlib.metadata.version(pkg)}" for pkg in ("metaworld", "mujoco")
     )
     lines = [
         "# Task gallery",
@@ -107,7 +106,7 @@ def page() -> str:
         "`bcmdp/MT1-v0` takes any Meta-World task.",
         "",
         f"Meta-World frames: Meta-World's fixed `{CAMERA}` camera (turned upright), {SIZE} x {SIZE} px,",
-        f"rendered offscreen by bcmdp {bcmdp.__version__} with {versions}.",
+        f"rendered offscreen with {versions} (both pinned by bcmdp's `metaworld` extra).",
         "Toy frames: the toy's own renderer (`bcmdp.envs.toy.render_state`): coloured discs are the",
         "four markers, the black ring is the goal, the dark grey disc is the agent; the task's target is",
         "not drawn.",
