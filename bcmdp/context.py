@@ -11,6 +11,7 @@ import string
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -180,15 +181,17 @@ class TaskContexts:
             if key == "task_id":
                 out[key] = spaces.Discrete(n)
             elif key == "embedding":
+                assert self.embeddings is not None  # computed in __init__ whenever "embedding" is a key
                 bound = self.embedding_bound
-                out[key] = spaces.Box(-bound, bound, shape=(self.embedding_dim,), dtype=np.float32)
+                out[key] = spaces.Box(-bound, bound, shape=self.embeddings.shape[1:], dtype=np.float32)
             elif key == "one_hot":
                 out[key] = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
             elif key == "text":
                 out[key] = spaces.Text(max_length=TEXT_MAX_LENGTH, charset="".join(sorted(TEXT_CHARSET)))
         return out
 
-    def observation_space(self, state_space: spaces.Box) -> spaces.Dict:
+    # gym.spaces, not spaces: inside the class, ``spaces`` names the method above.
+    def observation_space(self, state_space: gym.spaces.Box) -> gym.spaces.Dict:
         return spaces.Dict({"observation": state_space, **self.spaces()})
 
     def _task_values(self, task_id: int) -> dict[str, object]:
@@ -197,6 +200,7 @@ class TaskContexts:
             if key == "task_id":
                 values[key] = np.int64(task_id)
             elif key == "embedding":
+                assert self.embeddings is not None
                 values[key] = self.embeddings[task_id].copy()
             elif key == "one_hot":
                 values[key] = np.eye(self.suite.n_tasks, dtype=np.float32)[task_id]

@@ -662,7 +662,7 @@ def _model_info(model: str | os.PathLike[str] | None) -> dict[str, Any]:
             **_how_made(man),
         }
     m = _resolve(model)
-    weights, files = _weights_hash(m.folder)
-    info = _entry_manifest(m, weights, files, _folder_dim(m.folder))
+    weights, weight_files = _weights_hash(m.folder)
+    info = _entry_manifest(m, weights, weight_files, _folder_dim(m.folder))
     info.pop("format")
     return info
