@@ -4,16 +4,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import time
+import traceback
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from bcmdp.embeddings import DEFAULT_MODEL, EmbeddingError, embed_tasks, embedding_dim
-from bcmdp.evaluation import evaluate, save_result
+from bcmdp.evaluation import DEFAULT_PROTOCOL, PolicyFailure, evaluate, policy_defaults, save_result
 from bcmdp.evaluation.report import write_report
+from bcmdp.io import check_writable, remove_temp_files
 from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import get_suite
 from bcmdp.tasks import all_tasks
@@ -90,6 +96,46 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(f"success rate {succeeded.mean():.2f}; {args.steps * len(envs.tasks) / elapsed:.0f} env steps/s")
 
 
+def _run_settings(args: argparse.Namespace) -> tuple[dict[str, Any], str | None]:
+    """The protocol settings of ``bcmdp evaluate``: the preset and the options given, or, without
+    ``--protocol``, the saved run's own settings (from its policy loader's ``defaults``) under the
+    options given. Returns them and a note saying where they came from (None when from the preset)."""
+    settings: dict[str, Any] = {
+        "protocol": args.protocol or DEFAULT_PROTOCOL,
+        "episodes_per_task": args.episodes,
+        "max_episode_steps": args.steps,
+        "goals": args.goals,
+        "seed": 0 if args.seed is None else args.seed,
+        "env_kwargs": {},
+    }
+    found = policy_defaults(args.policy) if args.protocol is None else None
+    if not found:
+        return settings, None
+    loader, run = found
+    given = {"episodes_per_task": args.episodes, "max_episode_steps": args.steps, "goals": args.goals}
+    given["seed"] = args.seed
+    for key, value in run.items():
+        if key == "env_kwargs" or given.get(key) is None:
+            settings[key] = value
+    goals = settings["goals"]
+    which = (
+        "its training goals (the one goal per task its seed fixed)"
+        if goals == "fixed"
+        else "freshly drawn goals, as in its training evaluations"
+    )
+    shown = ", ".join(
+        f"{k.replace('_', ' ')} {settings[k]}"
+        for k in ("protocol", "episodes_per_task", "max_episode_steps", "goals", "seed")
+        if settings.get(k) is not None
+    )
+    note = (
+        f"no --protocol given: using the run's own evaluation settings ({shown}; from the {loader!r} "
+        f"policy loader), so this scores it on {which}. Pass --protocol metaworld to score it on new goals "
+        "(each task's 50 goal variations)."
+    )
+    return settings, note
+
+
 def cmd_evaluate(args: argparse.Namespace) -> None:
     env_kwargs = {}
     if args.env_kwargs:
@@ -105,27 +151,33 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             )
     if args.task:
         env_kwargs["task"] = args.task
+    out = check_writable(args.out)  # before the evaluation, not after it
+    remove_temp_files(out.parent, out.name)  # left by an earlier run that was killed while writing
+    settings, note = _run_settings(args)
+    if note:
+        print(f"bcmdp evaluate: {note}", file=sys.stderr)
     try:
         result = evaluate(
             args.policy,
             args.env,
             split=args.split,
-            episodes_per_task=args.episodes,
-            seed=args.seed,
-            protocol=args.protocol,
-            max_episode_steps=args.steps,
-            goals=args.goals,
+            episodes_per_task=settings["episodes_per_task"],
+            seed=settings["seed"],
+            protocol=settings["protocol"],
+            max_episode_steps=settings["max_episode_steps"],
+            goals=settings["goals"],
             envs_per_task=args.envs_per_task,
             vector_strategy=args.vector_strategy,
-            env_kwargs=env_kwargs,
+            env_kwargs={**settings["env_kwargs"], **env_kwargs},
             out_of_range=args.out_of_range,
             method=args.method,
             progress=not args.no_progress,
+            trust_pickle=args.trust_pickle,
         )
     except KeyboardInterrupt:
         print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
         raise SystemExit(130) from None
-    path = save_result(result, args.out)
+    path = save_result(result, out)
     p = result["protocol"]
     print(
         f"{result['method']} on {result['env_id']} ({result['split']}), protocol {p['name']} "
@@ -152,13 +204,18 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bcmdp", description="Block contextual MDPs on Meta-World.")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="on an error, show the full Python traceback")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("list", help="environment ids, splits and (with --tasks) every task")
+    def command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[common], **kwargs)
+
+    p = command("list", help="environment ids, splits and (with --tasks) every task")
     p.add_argument("--tasks", action="store_true", help="also list every task with its description")
     p.set_defaults(func=cmd_list)
 
-    p = sub.add_parser(
+    p = command(
         "describe", help="the tasks of an id: descriptions, skills, objects, observation slots"
     )
     p.add_argument("env_id", help="e.g. bcmdp/MT10-ZS-v0 (the bcmdp/ prefix may be left out)")
@@ -166,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="embedding model (default: the shipped all-MiniLM-L6-v2)")
     p.set_defaults(func=cmd_describe)
 
-    p = sub.add_parser("embed", help="compute and cache the embedding table of a model")
+    p = command("embed", help="compute and cache the embedding table of a model")
     p.add_argument("--model", required=True, help="a Hugging Face model id or a local model folder")
     p.add_argument("--suite", default=None, help="only this suite's tasks (default: every task)")
     p.add_argument(
@@ -174,13 +231,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_embed)
 
-    p = sub.add_parser("demo", help="step a Meta-World id with Meta-World's scripted policies")
-    p.add_argument("env_id", nargs="?", default="bcmdp/MT10-v0")
-    p.add_argument("--steps", type=int, default=150)
-    p.add_argument("--seed", type=int, default=0)
+    p = command("demo", help="step a Meta-World id with Meta-World's scripted policies")
+    p.add_argument("env_id", nargs="?", default="bcmdp/MT10-v0", help="env id (default: bcmdp/MT10-v0)")
+    p.add_argument("--steps", type=int, default=150, help="steps of the one episode per task (default: 150)")
+    p.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser(
+    p = command(
         "evaluate",
         help="evaluate a policy on every task of a split under a fixed protocol; writes a JSON result",
         description="Evaluate a policy on every task of an id's split (goal variations covered without "
@@ -190,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         required=True,
         help="'module:attribute' or 'file.py:attribute' (a policy or a factory), a saved model "
-        "(Stable-Baselines3 .zip), or 'random', 'zeros', 'oracle'",
+        "(a run folder of an installed policy loader, a Stable-Baselines3 .zip), or 'random', 'zeros', "
+        "'oracle'",
     )
     p.add_argument(
         "--env", required=True, help="env id, e.g. bcmdp/MT10-ZS-v0 (the bcmdp/ prefix may be left out)"
@@ -198,11 +256,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--split", default=None, help="split to evaluate (default: the id's default, 'train' for -ZS ids)"
     )
-    p.add_argument("--protocol", default="metaworld", help="preset: 'metaworld' (default) or 'care'")
+    p.add_argument(
+        "--protocol",
+        default=None,
+        help="preset: 'metaworld' or 'care'. Not given: a saved run's own evaluation settings where its "
+        "loader records them (said on stderr), else 'metaworld'",
+    )
     p.add_argument("--episodes", type=int, default=None, help="episodes per task (overrides the preset)")
     p.add_argument("--steps", type=int, default=None, help="max episode steps (overrides the preset)")
     p.add_argument("--goals", default=None, help="'resample' or 'fixed' (overrides the preset)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed", type=int, default=None, help="evaluation seed (default: a saved run's own seed, else 0)"
+    )
     p.add_argument("--task", default=None, help="the task, for bcmdp/MT1-v0")
     p.add_argument("--method", default=None, help="label for reports (default: the --policy value)")
     p.add_argument(
@@ -217,15 +282,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="actions outside the action space: 'clip' (default, with a warning and a count) or 'raise'",
     )
     p.add_argument("--env-kwargs", default=None, help="more make_vec keywords as a JSON object")
+    p.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="let the policy file be unpickled (Stable-Baselines3's own loader), which runs any code the "
+        "file holds: only for files you trust. Without it an SB3 .zip is loaded from its weights and the "
+        "env's spaces",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="result file to write (JSON, written atomically)")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser(
+    p = command(
         "report",
         help="Markdown table, IQM with CIs and plots from result files",
         description="Compare result files (one per method and seed): a Markdown table (success mean ± "
-        "stderr, Welch's t-test mark, IQM with 95%% bootstrap CI) and PNG plots.",
+        "stderr, Welch's t-test mark, IQM with 95% bootstrap CI) and PNG plots.",
     )
     p.add_argument("results", nargs="+", help="result files written by `bcmdp evaluate`")
     p.add_argument("--out", required=True, help="folder for report.md and the plots")
@@ -235,11 +307,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _policy_frames(err: BaseException, limit: int = 6) -> str:
+    """The traceback of a policy's exception without bcmdp's own frames: where in the user's code."""
+    package = str(Path(__file__).resolve().parent)
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if not f.filename.startswith(package)]
+    return "".join(traceback.format_list(frames[-limit:])).rstrip()
+
+
+def _stdout_gone() -> int:
+    """The reader of stdout has gone (``bcmdp describe ... | head``): stop quietly, as Unix tools do."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())  # Python's flush at exit must not fail again
+    return 128 + signal.SIGPIPE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return _stdout_gone()
+    except PolicyFailure as err:
+        if args.debug:
+            raise
+        print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)
+        if err.__cause__ is not None:
+            print("in the policy (most recent call last):", file=sys.stderr)
+            print(_policy_frames(err.__cause__), file=sys.stderr)
+        print("(--debug shows the full traceback)", file=sys.stderr)
+        return 2
     except (ValueError, TypeError, OSError, EmbeddingError) as err:
+        if args.debug:
+            raise
         print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

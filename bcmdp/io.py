@@ -9,6 +9,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
+TEMP_SUFFIX = ".tmp"
+"""The temporary file of ``atomic_write(path)`` is ``.<path name>.<random>.tmp`` beside ``path``."""
+
 
 @contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]:
@@ -26,7 +29,7 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -37,3 +40,39 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def remove_temp_files(folder: str | os.PathLike[str], name: str | None = None) -> list[Path]:
+    """Delete the temporary files that interrupted :func:`atomic_write` calls left in ``folder`` (only
+    those of the file ``name`` when given); returns what was deleted.
+
+    An atomic write that is killed (SIGKILL, power loss) between creating its temporary file and renaming
+    it leaves that file behind; the target itself is intact. Call this when a program that owns the
+    folder starts (a trainer on its run folder), not while another process may be writing there.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    pattern = f".{name if name is not None else '*'}.*{TEMP_SUFFIX}"
+    removed = []
+    for tmp in folder.glob(pattern):
+        if tmp.is_file():
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
+def check_writable(path: str | os.PathLike[str]) -> Path:
+    """``path`` if a file can be written there (its folder exists or can be made, and takes a file), else
+    an ``OSError`` that says why; checked before a long computation whose result goes there."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder; give a file name, e.g. {path / 'result.json'}")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as err:
+        raise OSError(f"cannot write {path}: {err.strerror or err}") from None
+    return path

@@ -3,8 +3,10 @@ sub-env layout and the per-task vector env that Meta-World's ids return."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from typing import Any
+import functools
+import inspect
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, SyncVectorEnv
@@ -29,6 +31,48 @@ RESET_OPTIONS = ("task", "variation", "goal_seed")
 """What ``reset(options=...)`` of a single env accepts (a vector env also takes ``reset_mask``)."""
 
 _FIXED_GOAL_SALT = 0x5EED
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def keyword_names(*functions: Callable[..., Any], private: bool = False) -> list[str]:
+    """The keyword parameters of ``functions`` (``self`` and ``**kwargs`` left out; ``_private`` ones
+    only with ``private=True``)."""
+    names: list[str] = []
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    for fn in functions:
+        for name, p in inspect.signature(fn).parameters.items():
+            if p.kind not in kinds or name == "self" or name in names:
+                continue
+            if private or not name.startswith("_"):
+                names.append(name)
+    return names
+
+
+def checked_keywords(*more: Callable[..., Any], name: str | None = None) -> Callable[[_F], _F]:
+    """Decorator: a keyword argument that neither the function nor ``more`` takes is a ``TypeError`` that
+    names the closest valid one (``gym.make(id, splt="test")``: did you mean 'split'?).
+
+    Gymnasium's ``make`` and ``make_vec`` pass every keyword through to the entry point, and a vector
+    entry point hands most of them on to its sub-envs, where Python's own error would come late (in a
+    worker process) or name no alternative.
+    """
+
+    def decorate(fn: _F) -> _F:
+        accepted = set(keyword_names(fn, *more, private=True))
+        public = keyword_names(fn, *more)
+        kind = f"{name or fn.__qualname__.removesuffix('.__init__')} keyword"
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            for key in kwargs:
+                if key not in accepted:
+                    raise TypeError(str(unknown(kind, key, public)))
+            return fn(*args, **kwargs)
+
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
 
 
 def fixed_variation(goal_seed: int, task_id: int) -> int:
@@ -140,6 +184,27 @@ def check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> di
     return options
 
 
+def reset_mask_of(options: Mapping[str, Any], n: int, first: bool) -> np.ndarray:
+    """The sub-envs a vector reset resets: ``options["reset_mask"]`` (a bool array of shape ``(n,)``), or
+    all of them. The first reset of a vector env must reset every sub-env: one left out would step from
+    an all-zero state it never had."""
+    mask = options.get("reset_mask")
+    if mask is None:
+        return np.ones(n, dtype=bool)
+    mask = np.asarray(mask)
+    if mask.shape != (n,) or mask.dtype != np.bool_:
+        raise ValueError(
+            f"options['reset_mask'] must be a bool array of shape ({n},), got {mask.dtype} {mask.shape}"
+        )
+    if first and not mask.all():
+        raise ValueError(
+            f"options['reset_mask'] leaves sub-envs {np.flatnonzero(~mask).tolist()} out of the first reset; "
+            "they have never been reset and have no state to continue from. Reset every sub-env first "
+            "(no reset_mask), then reset some of them with a mask"
+        )
+    return mask
+
+
 def requested_variation(options: Mapping[str, Any], task: str) -> int | None:
     """The goal variation ``options["variation"]`` asks for ``task``: an int, the ``task`` entry of a
     ``{task: int}`` mapping (one vector reset serving every sub-env), or None."""
@@ -173,11 +238,15 @@ class _PerTaskVectorEnv:
     def _setup_tasks(self, tasks: Sequence[str], task_ids: Sequence[int]) -> None:
         self.tasks = tuple(tasks)
         self.task_ids = np.asarray(task_ids, dtype=np.int64)
+        self._was_reset = False
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None):
+        reset_mask_of(options or {}, len(self.tasks), first=not self._was_reset)
         if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
             options = {"goal_seed": int(seed), **(options or {})}
-        return super().reset(seed=seed, options=options)  # type: ignore[misc]
+        out = super().reset(seed=seed, options=options)  # type: ignore[misc]
+        self._was_reset = True
+        return out
 
     def step(self, actions: Any):
         actions = check_vector_actions(actions, (self.num_envs, *self.single_action_space.shape))  # type: ignore[attr-defined]

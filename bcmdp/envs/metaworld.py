@@ -38,6 +38,7 @@ from bcmdp.envs.common import (
     check_goals,
     check_options,
     check_vector_strategy,
+    checked_keywords,
     env_tasks,
     fixed_variation,
     goal_seed_after_reset,
@@ -122,6 +123,7 @@ class MetaWorldBCMDP(gym.Env):
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
 
+    @checked_keywords()
     def __init__(
         self,
         suite: str = "MT10",
@@ -296,6 +298,7 @@ class MetaWorldBCMDP(gym.Env):
         self._sims.clear()
 
 
+@checked_keywords(MetaWorldBCMDP, name="make_vec")
 def make_vector_env(
     suite: str = "MT10",
     split: str | None = None,

@@ -54,13 +54,17 @@ from bcmdp.context import TaskContexts
 from bcmdp.envs.common import (
     RESET_OPTIONS,
     TaskSampler,
+    check_action,
     check_goals,
     check_options,
+    check_vector_actions,
     check_vector_strategy,
+    checked_keywords,
     env_tasks,
     fixed_variation,
     goal_seed_after_reset,
     requested_variation,
+    reset_mask_of,
     sub_env_tasks,
     task_in_suite,
 )
@@ -203,6 +207,7 @@ class ToyBCMDP(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
+    @checked_keywords()
     def __init__(
         self,
         suite: str = "Toy",
@@ -304,9 +309,7 @@ class ToyBCMDP(gym.Env):
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         if self._state is None:
             raise RuntimeError("ToyBCMDP.step() called before reset()")
-        action = np.asarray(action, dtype=np.float64).reshape(2)
-        if not np.isfinite(action).all():
-            raise ValueError(f"action must be finite, got {action}")
+        action = check_action(action, self.action_space.shape).astype(np.float64)
         agent = self._state[0:2] + STEP_SIZE * np.clip(action, -1.0, 1.0)
         self._state[0:2] = np.clip(agent, -ARENA, ARENA)
         distance = float(_distance(self._state[0:2] - self._target))
@@ -344,6 +347,7 @@ class ToyVectorEnv(VectorEnv):
     ``SAME_STEP`` or ``DISABLED``).
     """
 
+    @checked_keywords()
     def __init__(
         self,
         suite: str = "Toy",
@@ -468,13 +472,7 @@ class ToyVectorEnv(VectorEnv):
                 raise ValueError(
                     f"seed must be an int or a list of num_envs={n} seeds, got length {len(seeds)}"
                 )
-        mask = options.get("reset_mask")
-        if mask is None:
-            mask = self._all
-        else:
-            mask = np.asarray(mask)
-            if mask.shape != (n,) or mask.dtype != np.bool_:
-                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
+        mask = reset_mask_of(options, n, first=self._needs_reset)
         variations = [requested_variation(options, self.tasks[i]) for i in range(n)]
         for i in np.flatnonzero(mask):
             if seeds[i] is not None or self._rngs[i] is None:
@@ -494,9 +492,7 @@ class ToyVectorEnv(VectorEnv):
         if self._needs_reset:
             raise RuntimeError("ToyVectorEnv.step() called before reset()")
         n = self.num_envs
-        actions = np.asarray(actions, dtype=np.float64).reshape(n, 2)
-        if not np.isfinite(actions).all():
-            raise ValueError("actions must be finite")
+        actions = check_vector_actions(actions, (n, *self.single_action_space.shape)).astype(np.float64)
         autoreset = self._autoreset
         if self.autoreset_mode == AutoresetMode.DISABLED and autoreset.any():
             raise RuntimeError(
@@ -601,6 +597,7 @@ class ToyVectorEnv(VectorEnv):
         }
 
 
+@checked_keywords(ToyVectorEnv, name="make_vec")
 def make_vector_env(
     suite: str = "Toy",
     split: str | None = None,

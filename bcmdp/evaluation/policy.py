@@ -15,7 +15,8 @@ a plain function ``obs -> actions`` is a policy.
   (and have no other required one), is a *factory*: it is called with those it names and must return a
   policy. Any other callable (e.g. ``def act(obs): ...``) is the policy itself;
 - a path to a saved model: anything a policy loader claims (see below), or a Stable-Baselines3
-  ``.zip`` (the algorithm is read from the file).
+  ``.zip`` (the algorithm is read from the file). An SB3 archive is loaded without unpickling
+  anything from it (see :func:`load_sb3_model`) unless ``trust_pickle=True`` asks for SB3's own loader.
 
 Policy loaders make other packages' saved runs evaluable. A package declares one in the
 ``bcmdp.policy_loaders`` entry-point group (in its ``pyproject.toml``)::
@@ -24,7 +25,9 @@ Policy loaders make other packages' saved runs evaluable. A package declares one
     my_package = "my_package.eval:LOADER"
 
 where ``LOADER`` has ``claims(spec: str) -> bool`` (cheap, and decided by the file's content, not its
-name) and ``load(spec: str, context: PolicyContext) -> policy``; bcmdp's own agents declare
+name) and ``load(spec: str, context: PolicyContext) -> policy``, and optionally ``defaults(spec) ->
+dict``: the evaluation settings the run was trained and evaluated with (see :func:`policy_defaults`),
+which ``bcmdp evaluate`` uses when no ``--protocol`` is given. bcmdp's own agents declare
 ``agents.policy:RUN_LOADER`` this way. :func:`register_policy_loader` does the same at run time.
 bcmdp imports no agent package by name.
 
@@ -39,11 +42,12 @@ import importlib.metadata
 import importlib.util
 import inspect
 import json
+import re
 import sys
 import warnings
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -85,6 +89,11 @@ class PolicyContext:
     tasks: tuple[str, ...]
     """The task of each sub-env, in order (one row of the batch each)."""
     seed: int
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """The keywords the evaluation's vector env was made with (``split``, ``goals``, ``max_episode_steps``,
+    ``embedding_model``, ``context``, ...), for loaders that check a saved run against the env."""
+    trust_pickle: bool = False
+    """Whether the user allowed unpickling the file (which can run code from it): ``--trust-pickle``."""
 
     def kwargs_for(self, fn: Callable) -> dict[str, Any]:
         names = _parameter_names(fn)
@@ -294,7 +303,13 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
                     raise PolicyLoadError(f"the {name!r} policy loader failed on {spec}: {first}") from err
                 return as_policy(loaded, spec)
     if path.suffix == ".zip" or (path.is_file() and zipfile.is_zipfile(path)):
-        return SB3Policy(load_sb3_model(path))
+        if context is None:
+            return SB3Policy(load_sb3_model(path, trust_pickle=False))
+        return SB3Policy(
+            load_sb3_model(
+                path, context.observation_space, context.action_space, trust_pickle=context.trust_pickle
+            )
+        )
     if ":" in spec and not path.exists():
         return _instantiate(_import_attribute(spec), context, spec)
     if path.exists():
@@ -303,10 +318,48 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
             "'module:attribute' name, or register a loader with "
             "bcmdp.evaluation.register_policy_loader(predicate, loader)"
         )
+    if not any(c in spec for c in "/\\.:"):  # a bare word: most likely a misspelled built-in
+        raise PolicyLoadError(
+            str(unknown("policy", spec, BUILTIN))
+            + "; or pass a saved model path, 'package.module:attribute' or 'file.py:attribute'"
+        )
     raise PolicyLoadError(
         f"policy {spec!r} is neither a file nor 'module:attribute': pass a saved model path, "
         "'package.module:attribute', 'file.py:attribute', or one of " + ", ".join(repr(b) for b in BUILTIN)
     )
+
+
+DEFAULT_KEYS = ("protocol", "episodes_per_task", "max_episode_steps", "goals", "seed", "env_kwargs")
+"""What a loader's ``defaults(spec)`` may return."""
+
+
+def policy_defaults(spec: Any) -> tuple[str, dict[str, Any]] | None:
+    """``(loader name, settings)`` of a saved run whose loader offers them, else None.
+
+    An entry-point loader may have ``defaults(spec) -> dict`` with any of :data:`DEFAULT_KEYS`: the
+    ``protocol`` preset its run was evaluated with during training, ``episodes_per_task``,
+    ``max_episode_steps``, ``goals``, ``seed`` (with ``goals="fixed"`` the seed picks the goals) and
+    ``env_kwargs``. ``bcmdp evaluate`` applies them when no ``--protocol`` is given, so a run is scored
+    by default the way it was scored while training (on its training goals) and the command says so.
+    """
+    if not isinstance(spec, str | Path) or not Path(spec).exists():
+        return None
+    spec = str(spec)
+    for name, plugin in entry_point_loaders():
+        if not plugin.claims(spec):
+            continue
+        defaults = getattr(plugin, "defaults", None)
+        if not callable(defaults):
+            return None
+        settings = dict(defaults(spec) or {})
+        extra = sorted(set(settings) - set(DEFAULT_KEYS))
+        if extra:
+            raise PolicyLoadError(
+                f"the {name!r} policy loader's defaults() returned {extra}; it may return only "
+                f"{', '.join(DEFAULT_KEYS)}"
+            )
+        return name, settings
+    return None
 
 
 def _parameter_names(fn: Callable) -> set[str]:
@@ -385,23 +438,73 @@ _SB3_ALGOS = {
     "tqc": "sb3_contrib:TQC",
     "trpo": "sb3_contrib:TRPO",
     "ppo_mask": "sb3_contrib:MaskablePPO",
+    "maskable": "sb3_contrib:MaskablePPO",
     "ppo_recurrent": "sb3_contrib:RecurrentPPO",
+    "recurrent": "sb3_contrib:RecurrentPPO",
 }
 
+SB3_REPLACED = {
+    # what the env gives
+    "observation_space": "the env's observation space",
+    "action_space": "the env's action space",
+    # chosen by name from the algorithm's own policies
+    "policy_class": "the algorithm's policy of the same name",
+    # training state and schedules, not used by predict(): neutral values
+    "lr_schedule": "rebuilt from learning_rate",
+    "learning_rate": "a constant",
+    "clip_range": "a constant",
+    "clip_range_vf": "None",
+    "exploration_schedule": "rebuilt from the exploration settings",
+    "train_freq": "1 step",
+    "action_noise": "None",
+    "replay_buffer_class": "the default buffer",
+    "rollout_buffer_class": "the default buffer",
+    "_last_obs": "None",
+    "_last_original_obs": "None",
+    "_last_episode_starts": "None",
+    "_last_lstm_states": "None",
+    "ep_info_buffer": "None",
+    "ep_success_buffer": "None",
+}
+"""Every entry of an SB3 archive's ``data`` that SB3 would unpickle and bcmdp replaces instead (with what).
+Any other pickled entry (e.g. ``policy_kwargs`` holding classes) is refused unless ``trust_pickle``."""
 
-def sb3_algorithm_of(path: str | Path) -> str:
-    """``"package:Class"`` of the SB3 algorithm that saved ``path`` (read from its ``policy_class``)."""
+
+def _sb3_data(path: str | Path) -> dict[str, Any]:
+    """The JSON ``data`` entry of an SB3 archive, parsed (nothing is unpickled)."""
     try:
         with zipfile.ZipFile(path) as archive:
             data = json.loads(archive.read("data"))
-    except (OSError, zipfile.BadZipFile, KeyError, json.JSONDecodeError) as err:
+    except (OSError, zipfile.BadZipFile, KeyError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise PolicyLoadError(
             f"{path} is not a Stable-Baselines3 model file ({type(err).__name__}: {err}); save one with "
             "model.save(path)"
         ) from err
-    module = str(data.get("policy_class", {}).get("__module__", ""))
-    # e.g. "stable_baselines3.sac.policies" or "sb3_contrib.tqc.policies"
+    if not isinstance(data, dict) or not isinstance(data.get("policy_class"), dict):
+        raise PolicyLoadError(
+            f"{path} is not a Stable-Baselines3 model file (its 'data' entry names no policy_class); save "
+            "one with model.save(path)"
+        )
+    return data
+
+
+def _is_pickled(entry: Any) -> bool:
+    return isinstance(entry, dict) and ":serialized:" in entry
+
+
+def sb3_algorithm_of(path: str | Path, data: Mapping[str, Any] | None = None) -> str:
+    """``"package:Class"`` of the SB3 algorithm that saved ``path``, read from the plain-text parts of its
+    ``data`` entry (the policy's module, and the settings only PPO or TRPO have); nothing is unpickled."""
+    data = _sb3_data(path) if data is None else data
+    module = str(data["policy_class"].get("__module__", ""))
+    # e.g. "stable_baselines3.sac.policies", "sb3_contrib.tqc.policies", "sb3_contrib.common.maskable..."
     parts = module.split(".")
+    if module == "stable_baselines3.common.policies":  # A2C, PPO and TRPO share the actor-critic policies
+        if "cg_max_steps" in data:
+            return _SB3_ALGOS["trpo"]
+        return _SB3_ALGOS["ppo"] if "clip_range" in data else _SB3_ALGOS["a2c"]
+    if len(parts) >= 3 and parts[0] == "sb3_contrib" and parts[1] == "common" and parts[2] in _SB3_ALGOS:
+        return _SB3_ALGOS[parts[2]]
     if len(parts) >= 2 and parts[1] in _SB3_ALGOS:
         return _SB3_ALGOS[parts[1]]
     raise PolicyLoadError(
@@ -410,16 +513,196 @@ def sb3_algorithm_of(path: str | Path) -> str:
     )
 
 
-def load_sb3_model(path: str | Path) -> Any:
-    """Load a Stable-Baselines3 ``.zip`` on the CPU with the algorithm that saved it."""
-    path = Path(path)
-    if not path.is_file():
-        raise PolicyLoadError(f"policy file {str(path)!r} does not exist; check the path")
-    package, _, cls_name = sb3_algorithm_of(path).partition(":")
+def _sb3_class(path: Path, algorithm: str) -> Any:
+    package, _, cls_name = algorithm.partition(":")
     try:
-        cls = getattr(importlib.import_module(package), cls_name)
+        return getattr(importlib.import_module(package), cls_name)
     except ImportError as err:
         raise PolicyLoadError(
             f"{path} was saved by {package}.{cls_name}, which is not installed: pip install {package}"
         ) from err
-    return cls.load(str(path), device="cpu")
+
+
+def _sb3_policy_class(path: Path, algo: Any, entry: Mapping[str, Any]) -> Any:
+    """The algorithm's policy class that the archive names (by the qualified name of its ``__init__``)."""
+    match = re.match(r"<function (\w+)\.__init__", str(entry.get("__init__", "")))
+    name = match.group(1) if match else None
+    for cls in algo.policy_aliases.values():
+        if cls.__name__ == name:
+            return cls
+    raise PolicyLoadError(
+        f"{path} uses the policy class {name or entry.get(':type:')!r} from {entry.get('__module__')!r}, "
+        f"which is not one of {algo.__name__}'s own policies ({', '.join(algo.policy_aliases)}); a custom "
+        "class can only be restored by unpickling it, which runs code from the file. If you trust the "
+        "file, pass --trust-pickle (trust_pickle=True)"
+    )
+
+
+_SHAPE = re.compile(r"\((\d+(?:, ?\d+)*),?\)")
+
+
+def _stored_spaces(entry: Any) -> dict[str, str]:
+    """``{key: repr}`` of the sub-spaces of a pickled Dict space, read from its plain-text ``spaces``."""
+    text = entry.get("spaces", "") if isinstance(entry, dict) else ""
+    keys = re.findall(r"'([^']+)': ", str(text))
+    parts = re.split(r"'[^']+': ", str(text))[1:]
+    return {k: v.strip().rstrip(",}").strip() for k, v in zip(keys, parts)}
+
+
+def _size(space_repr: str) -> str | None:
+    """The shape (Box) or size (Discrete) a space's repr shows, as text to compare."""
+    if space_repr.startswith("Discrete("):
+        return space_repr.split("(", 1)[1].split(")")[0].split(",")[0].strip()
+    shape = _SHAPE.search(space_repr)
+    return shape.group(1).replace(" ", "") if shape else None
+
+
+def _space_size(space: spaces.Space) -> str | None:
+    if isinstance(space, spaces.Discrete):
+        return str(int(space.n))
+    return ",".join(str(d) for d in space.shape) if space.shape is not None else None
+
+
+def _brief(space: spaces.Space | None) -> str:
+    """A one-line description of a space (a Box's bounds can fill a screen)."""
+    if space is None or isinstance(space, spaces.Discrete):
+        return repr(space)
+    return f"{type(space).__name__} of shape {space.shape}"
+
+
+def _sb3_spaces(
+    path: Path, data: Mapping[str, Any], observation_space: spaces.Space, action_space: spaces.Space
+) -> tuple[spaces.Space, spaces.Space]:
+    """The env's spaces, restricted to the observation keys the model was trained on; a key the env
+    lacks or a size that differs is an error before anything is loaded."""
+    stored = _stored_spaces(data.get("observation_space"))
+    if stored and isinstance(observation_space, spaces.Dict):
+        missing = [k for k in stored if k not in observation_space.spaces]
+        if missing:
+            context = json.dumps({"context": [k for k in stored if k != "observation"]})
+            raise PolicyLoadError(
+                f"{path} was trained on observations with keys {sorted(stored)}, but the env gives "
+                f"{sorted(observation_space.spaces)} (missing {missing}): build the env with the same "
+                f"context, e.g. --env-kwargs '{context}'"
+            )
+        observation_space = spaces.Dict({k: observation_space.spaces[k] for k in stored})
+        for key, text in stored.items():
+            want, got = _size(text), _space_size(observation_space.spaces[key])
+            if want is not None and got is not None and want != got:
+                raise PolicyLoadError(
+                    f"{path} was trained on obs[{key!r}] of size {want} ({text.split(',')[0]}...), but this "
+                    f"env gives {_brief(observation_space.spaces[key])}: the model's input size does not fit "
+                    "this env; evaluate it on the env (and context, embedding model) it was trained on"
+                )
+    stored_action = data.get("action_space")
+    shape = stored_action.get("_shape") if isinstance(stored_action, dict) else None
+    if isinstance(shape, list) and tuple(shape) != tuple(getattr(action_space, "shape", ()) or ()):
+        raise PolicyLoadError(
+            f"{path} acts in a space of shape {tuple(shape)}, but this env's actions have shape "
+            f"{action_space.shape}: evaluate it on the env it was trained on"
+        )
+    return observation_space, action_space
+
+
+def _schedule_value(entry: Any) -> float:
+    """The constant a pickled SB3 schedule shows in its plain text (``ConstantSchedule(val=0.2)``), or 0."""
+    match = re.search(r"val=([-+0-9.eE]+)", json.dumps(entry))
+    return float(match.group(1)) if match else 0.0
+
+
+def _sb3_replacements(
+    path: Path,
+    algo: Any,
+    data: Mapping[str, Any],
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+) -> dict[str, Any]:
+    """``custom_objects`` for SB3's loader that cover every pickled entry of ``data`` (so SB3 unpickles
+    none of them); an entry not in :data:`SB3_REPLACED` is refused."""
+    refused = sorted(k for k, v in data.items() if _is_pickled(v) and k not in SB3_REPLACED)
+    if refused:
+        kinds = ", ".join(f"{k} ({data[k].get(':type:', '?')})" for k in refused)
+        raise PolicyLoadError(
+            f"{path} holds pickled objects bcmdp will not unpickle ({kinds}): unpickling runs code from the "
+            "file. bcmdp loads SB3 archives from their weights and the env's spaces only; a model saved with "
+            "custom classes (e.g. in policy_kwargs) needs SB3's own loader: pass --trust-pickle "
+            "(trust_pickle=True) if you trust the file and whoever made it"
+        )
+    obs_space, act_space = _sb3_spaces(path, data, observation_space, action_space)
+    replaced: dict[str, Any] = {
+        "observation_space": obs_space,
+        "action_space": act_space,
+        "policy_class": _sb3_policy_class(path, algo, data["policy_class"]),
+        "buffer_size": 1,  # prediction needs no replay buffer
+    }
+    for key in SB3_REPLACED:
+        if key in replaced or not _is_pickled(data.get(key)):
+            continue
+        if key in ("learning_rate", "clip_range"):
+            replaced[key] = _schedule_value(data[key])
+        elif key == "train_freq":
+            replaced[key] = 1
+        else:
+            replaced[key] = None
+    return replaced
+
+
+def load_sb3_model(
+    path: str | Path,
+    observation_space: spaces.Space | None = None,
+    action_space: spaces.Space | None = None,
+    *,
+    trust_pickle: bool = False,
+) -> Any:
+    """Load a Stable-Baselines3 ``.zip`` on the CPU, for prediction, with the algorithm that saved it.
+
+    By default nothing in the file is unpickled, so loading it cannot run code: the spaces are the env's
+    (``observation_space``, ``action_space``: required), the policy class is the algorithm's own of the
+    name the file records, the weights are read with ``torch.load(weights_only=True)``, and every other
+    pickled entry is replaced by a neutral value (:data:`SB3_REPLACED`) or refused. A model whose input
+    sizes do not fit the spaces is refused before loading. ``trust_pickle=True`` uses SB3's own loader,
+    which unpickles the file's objects: only for files you trust.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyLoadError(f"policy file {str(path)!r} does not exist; check the path")
+    data = _sb3_data(path)
+    algo = _sb3_class(path, sb3_algorithm_of(path, data))
+    if trust_pickle:
+        model = algo.load(str(path), device="cpu", custom_objects={"buffer_size": 1})
+        if observation_space is not None and action_space is not None:
+            _check_sb3_fits(path, model, observation_space, action_space)
+        return model
+    if observation_space is None or action_space is None:
+        raise PolicyLoadError(
+            f"loading {path} without unpickling needs the env's observation_space and action_space; pass "
+            "them, or trust_pickle=True if you trust the file"
+        )
+    custom = _sb3_replacements(path, algo, data, observation_space, action_space)
+    try:
+        return algo.load(str(path), device="cpu", custom_objects=custom)
+    except (RuntimeError, ValueError, KeyError) as err:
+        first = str(err).strip().splitlines()[0][:300] if str(err).strip() else type(err).__name__
+        raise PolicyLoadError(
+            f"{path}: the saved weights do not fit this env's observation and action spaces ({first}); "
+            "evaluate it on the env (and context, embedding model) it was trained on"
+        ) from err
+
+
+def _check_sb3_fits(
+    path: Path, model: Any, observation_space: spaces.Space, action_space: spaces.Space
+) -> None:
+    """A model loaded with its own spaces must take this env's inputs (same keys and sizes)."""
+    theirs = model.observation_space
+    if isinstance(theirs, spaces.Dict) and isinstance(observation_space, spaces.Dict):
+        for key, space in theirs.spaces.items():
+            mine = observation_space.spaces.get(key)
+            if mine is None or _space_size(mine) != _space_size(space):
+                raise PolicyLoadError(
+                    f"{path} was trained on obs[{key!r}] = {_brief(space)}, but this env gives "
+                    f"{_brief(mine)}: the model's input size does not fit this env"
+                )
+    if tuple(model.action_space.shape or ()) != tuple(action_space.shape or ()):
+        raise PolicyLoadError(
+            f"{path} acts in a space of shape {model.action_space.shape}, this env in {action_space.shape}"
+        )

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from bcmdp._errors import unknown
-from bcmdp.envs.common import N_VARIATIONS, check_goals, fixed_variation
+from bcmdp.envs.common import N_VARIATIONS, check_goals, check_vector_strategy, fixed_variation
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import EvaluationResult, build_record
 from bcmdp.registration import TOY_EPISODE_STEPS, resolve_id, suite_of
@@ -72,6 +72,11 @@ class PolicyError(ValueError):
     """A policy that returned something the env cannot take; the message names the task and the step."""
 
 
+class PolicyFailure(RuntimeError):
+    """The policy itself raised an exception; the message names the step, the episode and the sub-envs'
+    tasks, and ``__cause__`` is the policy's own exception (with its traceback)."""
+
+
 class ActionClippedWarning(UserWarning):
     """Actions outside the action space were clipped into it (``out_of_range="clip"``)."""
 
@@ -82,6 +87,39 @@ def get_protocol(name: str | EvaluationProtocol) -> EvaluationProtocol:
     if name not in PROTOCOLS:
         raise unknown("evaluation protocol", name, PROTOCOLS)
     return PROTOCOLS[name]
+
+
+def check_settings(
+    *,
+    protocol: str | EvaluationProtocol = DEFAULT_PROTOCOL,
+    episodes_per_task: int | None = None,
+    max_episode_steps: int | None = None,
+    goals: str | None = None,
+    envs_per_task: int = 1,
+    vector_strategy: str | None = None,
+    out_of_range: str = "clip",
+) -> EvaluationProtocol:
+    """Check evaluation settings before anything is built (the trainer checks its own with this before
+    its first step); returns the protocol preset. Every error names the valid values."""
+    preset = get_protocol(protocol)
+    if out_of_range not in OUT_OF_RANGE:
+        raise unknown("out_of_range", out_of_range, OUT_OF_RANGE)
+    if goals is not None:
+        check_goals(goals)
+    if vector_strategy is not None:
+        check_vector_strategy(vector_strategy)
+    for name, value in (
+        ("episodes_per_task", episodes_per_task),
+        ("max_episode_steps", max_episode_steps),
+        ("envs_per_task", envs_per_task),
+    ):
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise TypeError(f"{name} must be an int, got {value!r}")
+        if value < 1:
+            raise ValueError(f"{name} must be at least 1, got {value}")
+    return preset
 
 
 def variation_schedule(
@@ -128,6 +166,7 @@ def evaluate(
     out_of_range: str = "clip",
     method: str | None = None,
     progress: bool | Callable[[int, int], None] = False,
+    trust_pickle: bool = False,
 ) -> EvaluationResult:
     """Evaluate ``policy`` on every task of ``env_id``'s ``split`` under a protocol; returns the record.
 
@@ -147,11 +186,22 @@ def evaluate(
             or ``"raise"`` (a :class:`PolicyError`).
         method: the label reports use for this policy (default: the policy's name).
         progress: ``True`` for a tqdm bar on stderr, or a callable ``(episodes done, total)``.
+        trust_pickle: let a saved policy file be unpickled (SB3's own loader), which can run code from the
+            file; by default an SB3 archive is loaded from its weights and the env's spaces only.
+
+    An exception the policy itself raises becomes a :class:`PolicyFailure` naming the step and episode,
+    with the policy's exception (and its traceback) as ``__cause__``.
     """
     env_id = resolve_id(env_id)
-    preset = get_protocol(protocol)
-    if out_of_range not in OUT_OF_RANGE:
-        raise unknown("out_of_range", out_of_range, OUT_OF_RANGE)
+    preset = check_settings(
+        protocol=protocol,
+        episodes_per_task=episodes_per_task,
+        max_episode_steps=max_episode_steps,
+        goals=goals,
+        envs_per_task=envs_per_task,
+        vector_strategy=vector_strategy,
+        out_of_range=out_of_range,
+    )
     env_kwargs = dict(env_kwargs or {})
     for key in ("split", "max_episode_steps", "goals", "num_envs", "vector_strategy", "autoreset_mode"):
         if key in env_kwargs:
@@ -208,6 +258,8 @@ def evaluate(
             env_id=env_id,
             tasks=sub_tasks,
             seed=int(seed),
+            env_kwargs=dict(make_kwargs),
+            trust_pickle=bool(trust_pickle),
         )
         policy_name = policy if isinstance(policy, str) else _object_name(policy)
         policy = load_policy(policy, context)
@@ -341,12 +393,13 @@ def _run(
                             f"{got[mask].tolist()}"
                         )
             if hasattr(policy, "reset"):
-                policy.reset(np.ones(n, dtype=bool))
+                _call_policy(policy.reset, np.ones(n, dtype=bool), "reset(mask)", 0, r, copies, sub_tasks)
             ret = np.zeros(n)
             hit = np.zeros(n, dtype=bool)
             length = np.zeros(n, dtype=np.int64)
             for t in range(steps):
-                actions = _check_actions(policy(obs), shape, sub_tasks, t, r, copies)
+                raw = _call_policy(policy, obs, "__call__(obs)", t, r, copies, sub_tasks)
+                actions = _check_actions(raw, shape, sub_tasks, t, r, copies)
                 outside = (actions < low) | (actions > high)
                 if outside.any():
                     bad = outside.reshape(n, -1).any(axis=1)
@@ -395,6 +448,25 @@ def _run(
         "env_steps": env_steps,
         "wall_s": time.perf_counter() - start,
     }
+
+
+def _call_policy(
+    fn: Callable[[Any], Any], arg: Any, what: str, step: int, round_: int, copies: int, tasks: tuple[str, ...]
+) -> Any:
+    """``fn(arg)``; an exception from the policy's own code becomes a :class:`PolicyFailure` that says when
+    it happened (the original, with its traceback, is the ``__cause__``)."""
+    try:
+        return fn(arg)
+    except (KeyboardInterrupt, PolicyFailure):
+        raise
+    except Exception as err:
+        shown = ", ".join(repr(t) for t in tasks[:4]) + (", ..." if len(tasks) > 4 else "")
+        first = round_ * copies
+        episodes = f"episode {first}" if copies == 1 else f"episodes {first}-{first + copies - 1}"
+        raise PolicyFailure(
+            f"the policy raised {type(err).__name__} in {what} at step {step} of {episodes} (one call for "
+            f"the {len(tasks)} sub-envs, tasks {shown}): {err}"
+        ) from err
 
 
 def _check_actions(
