@@ -3,6 +3,7 @@ vector env it trains on (all through bcmdp's public API)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -40,6 +41,23 @@ def env_kwargs(suite: Suite) -> dict[str, Any]:
     """Keywords the training env and the evaluations share besides split, length and goals: the one task
     of ``bcmdp/MT1-v0``, nothing elsewhere."""
     return {"task": suite.tasks[0]} if suite.name == "MT1" else {}
+
+
+def evaluation_settings(train: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``bcmdp.evaluation.evaluate`` settings of a run's periodic evaluations, from its TrainConfig
+    (as a dict): the protocol preset, episodes, the training episode length, the training goal mode, the
+    run's seed (with ``goals="fixed"`` the seed picks the goals, so these are its training goals) and
+    the env keywords. One home for what the trainer runs and what ``bcmdp evaluate --policy RUN_DIR``
+    uses by default."""
+    suite = train_suite(train["env_id"], train.get("task"))
+    return {
+        "protocol": train["eval_protocol"],
+        "episodes_per_task": int(train["eval_episodes"]),
+        "max_episode_steps": episode_steps(suite, train["env_id"], train.get("max_episode_steps")),
+        "goals": train["goals"],
+        "seed": int(train["seed"]),
+        "env_kwargs": env_kwargs(suite),
+    }
 
 
 def make_train_envs(

@@ -28,6 +28,7 @@ from agents.checkpoint import CheckpointError, checkpoint_path, to_numpy
 from agents.envs import train_suite
 from agents.policy import load_agent
 from bcmdp.embeddings import embed_tasks
+from bcmdp.io import atomic_write
 
 MAX_STATES = 256
 """States per task averaged over for the attention map."""
@@ -90,17 +91,24 @@ def interpret(
     return out
 
 
+LABELLED_CELLS = 150
+"""Heatmaps with at most this many cells print each cell's value."""
+
+
 def _heatmap(
     ax: Any, matrix: np.ndarray, rows: Sequence[str], cols: Sequence[str], title: str, **kw: Any
 ) -> Any:
     im = ax.imshow(matrix, aspect="auto", **kw)
-    ax.set_xticks(range(len(cols)), cols, rotation=60, ha="right", fontsize=7)
-    ax.set_yticks(range(len(rows)), rows, fontsize=7)
-    ax.set_title(title, fontsize=9)
-    if len(rows) * len(cols) <= 150:
+    ax.set_xticks(range(len(cols)), cols, rotation=60, ha="right", fontsize=8)
+    ax.set_yticks(range(len(rows)), rows, fontsize=8)
+    ax.set_title(title, fontsize=10)
+    if len(rows) * len(cols) <= LABELLED_CELLS:
+        size = 8 if max(len(rows), len(cols)) <= 12 else 6.5
         for i in range(matrix.shape[0]):
             for j in range(matrix.shape[1]):
-                ax.text(j, i, f"{matrix[i, j]:.2f}", ha="center", va="center", fontsize=5, color="w")
+                r, g, b, _ = im.cmap(im.norm(matrix[i, j]))
+                ink = "black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "white"  # legible on any cell
+                ax.text(j, i, f"{matrix[i, j]:.2f}", ha="center", va="center", fontsize=size, color=ink)
     return im
 
 
@@ -111,7 +119,8 @@ def write_figures(
     states: dict[int, np.ndarray] | None = None,
     embedding_model: str | None = None,
 ) -> list[Path]:
-    """Write ``attention.png`` (CARE only), ``similarity.png`` and ``interpret.json`` to ``out_dir``."""
+    """Write ``interpret.json`` and, for an agent with a context encoder (CARE), ``attention.png`` and
+    (with two or more tasks) ``similarity.png`` to ``out_dir``; returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -122,27 +131,32 @@ def write_figures(
     data = interpret(agent, suite, states, embedding_model)
     tasks = data["tasks"]
     written = []
-    (out_dir / "interpret.json").write_text(json.dumps(data, indent=1))
+    with atomic_write(out_dir / "interpret.json", "w") as fh:
+        fh.write(json.dumps(data, indent=1))
     written.append(out_dir / "interpret.json")
 
-    panels = [("pretrained task embeddings", data["pretrained_similarity"])]
-    if "context_similarity" in data:
-        panels.append(("learned context representations z_context", data["context_similarity"]))
-    size = max(4.0, 0.35 * len(tasks) + 2)
-    fig, axes = plt.subplots(1, len(panels), figsize=(size * len(panels), size), squeeze=False)
-    for ax, (title, m) in zip(axes[0], panels):
-        im = _heatmap(
-            ax, np.asarray(m), tasks, tasks, f"cosine similarity: {title}", vmin=-1, vmax=1, cmap="RdBu_r"
-        )
-    fig.subplots_adjust(wspace=0.45)  # room for the second panel's task labels
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
-    fig.savefig(out_dir / "similarity.png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    written.append(out_dir / "similarity.png")
+    # The similarity figure compares the pretrained embeddings with what the agent learned from them;
+    # an agent without a context encoder (SAC and its id baselines), or a single task, has nothing to show.
+    if "context_similarity" in data and len(tasks) > 1:
+        panels = [
+            ("pretrained task embeddings", data["pretrained_similarity"]),
+            ("learned context representations z_context", data["context_similarity"]),
+        ]
+        size = max(4.5, 0.45 * len(tasks) + 2)
+        fig, axes = plt.subplots(1, len(panels), figsize=(size * len(panels), size), squeeze=False)
+        for ax, (title, m) in zip(axes[0], panels):
+            im = _heatmap(
+                ax, np.asarray(m), tasks, tasks, f"cosine similarity: {title}", vmin=-1, vmax=1, cmap="RdBu_r"
+            )
+        fig.subplots_adjust(wspace=0.45)  # room for the second panel's task labels
+        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+        fig.savefig(out_dir / "similarity.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        written.append(out_dir / "similarity.png")
 
     if "attention" in data:
         att = np.asarray(data["attention"])
-        fig, ax = plt.subplots(figsize=(0.5 * att.shape[1] + 3, 0.3 * len(tasks) + 1.5))
+        fig, ax = plt.subplots(figsize=(0.7 * att.shape[1] + 3, 0.35 * len(tasks) + 1.5))
         im = _heatmap(
             ax,
             att,

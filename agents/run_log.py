@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import math
+import time
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from agents.common.config import field_docs
+from bcmdp.io import atomic_write
 
 
 def hparam_rows(sections: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:
@@ -46,17 +49,53 @@ def hparam_table(sections: Mapping[str, Any], docs: bool = True) -> str:
 
 class CSVLog:
     """An append-only CSV file whose header grows when a row brings a new column (the file is rewritten
-    once then). Reopening an existing file continues it."""
+    once then, atomically). Reopening an existing file continues it.
+
+    A log is only a record of the run, the checkpoint is the run, so a damaged log never stops a resume:
+    a partial last line (a kill mid-append) and rows that do not parse (a wrong number of cells, or a
+    first column, the step, that is not a number) are dropped with a warning, and a file that cannot be
+    read at all is kept aside as ``<name>.corrupt-<time>`` and started afresh.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.columns: list[str] = []
         self.rows: list[dict[str, str]] = []
         if self.path.exists():
-            with self.path.open(newline="") as fh:
-                reader = csv.DictReader(fh)
-                self.columns = list(reader.fieldnames or [])
-                self.rows = list(reader)
+            self._read()
+
+    def _read(self) -> None:
+        try:
+            text = self.path.read_text(encoding="utf-8")
+            lines = text.splitlines(keepends=True)
+            partial = bool(lines) and not lines[-1].endswith("\n")
+            if partial:  # the last append was cut off mid-line
+                lines = lines[:-1]
+            reader = csv.reader(io.StringIO("".join(lines)))
+            header = next(reader, [])
+            if not header or len(set(header)) != len(header) or any(not c for c in header):
+                raise ValueError(f"no usable header ({header[:4]!r})")
+            rows, dropped = [], int(partial)
+            for cells in reader:
+                if len(cells) != len(header) or not _number(cells[0]):
+                    dropped += 1
+                    continue
+                rows.append(dict(zip(header, cells)))
+        except (OSError, UnicodeDecodeError, ValueError, csv.Error) as err:
+            aside = self.path.with_name(f"{self.path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
+            self.path.replace(aside)
+            warnings.warn(
+                f"{self.path} could not be read ({err}); kept it as {aside.name}, starting afresh",
+                stacklevel=3,
+            )
+            return
+        self.columns, self.rows = header, rows
+        if dropped:
+            warnings.warn(
+                f"{self.path}: dropped {dropped} damaged row(s) (a kill mid-write leaves a partial line)",
+                stacklevel=3,
+            )
+            self._rewrite()
 
     def write(self, row: Mapping[str, Any]) -> None:
         row = {k: _cell(v) for k, v in row.items()}
@@ -67,12 +106,12 @@ class CSVLog:
             self._rewrite()
         else:
             with self.path.open("a", newline="") as fh:
-                csv.DictWriter(fh, self.columns).writerow(row)
+                csv.DictWriter(fh, self.columns, lineterminator="\n").writerow(row)
 
     def truncate_after(self, column: str, value: float) -> int:
         """Drop rows whose ``column`` exceeds ``value`` (rows a killed run wrote after its last
         checkpoint, which the resumed run writes again); returns how many were dropped."""
-        keep = [r for r in self.rows if r.get(column, "") == "" or float(r[column]) <= value]
+        keep = [r for r in self.rows if not _number(r.get(column, "")) or float(r[column]) <= value]
         dropped = len(self.rows) - len(keep)
         if dropped:
             self.rows = keep
@@ -80,12 +119,18 @@ class CSVLog:
         return dropped
 
     def _rewrite(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with tmp.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, self.columns)
+        with atomic_write(self.path, "w") as fh:
+            writer = csv.DictWriter(fh, self.columns, lineterminator="\n")
             writer.writeheader()
             writer.writerows(self.rows)
-        tmp.replace(self.path)
+
+
+def _number(text: Any) -> bool:
+    try:
+        float(text)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def _cell(value: Any) -> str:

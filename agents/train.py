@@ -9,8 +9,9 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
-its budget, 2 for a usage or input error, 128 + the signal number when Ctrl-C (130) or SIGTERM (143)
-stopped it early with a checkpoint.
+its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
+checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
+checkpoint.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import tyro
 
 from agents.checkpoint import CheckpointError, load_checkpoint
 from agents.registry import PRESETS
-from agents.trainer import RESUMABLE_CHANGES, TrainConfig, Trainer
+from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
 
 PROG = "python -m agents.train"
 
@@ -127,6 +128,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         summary = trainer.run()
+    except NonFiniteTransition as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     finally:
         trainer.close()
     if summary["stopped_early"]:

@@ -44,13 +44,13 @@ from agents.common.buffer import ReplayBuffer
 from agents.common.config import Config, apply_overrides
 from agents.common.device import resolve_device
 from agents.common.seeding import training_rng
-from agents.envs import env_kwargs, episode_steps, make_train_envs, train_suite
+from agents.envs import env_kwargs, episode_steps, evaluation_settings, make_train_envs, train_suite
 from agents.interpret import buffer_states, write_figures
-from agents.policy import AgentPolicy, spaces_payload
+from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
 from agents.run_log import RunLogger, hparam_table
-from bcmdp.evaluation import evaluate, save_result, training_record
-from bcmdp.io import atomic_write
+from bcmdp.evaluation import check_settings, evaluate, save_result, training_record
+from bcmdp.io import atomic_write, remove_temp_files
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,45 @@ class TrainConfig(Config):
     ] = ()
     """``FIELD=VALUE`` changes to the agent preset, typed by the field (repeatable: ``--set
     batch_per_task=64 --set n_experts=4``)."""
+
+
+def check_config(cfg: TrainConfig) -> None:
+    """Check every setting of ``cfg`` before anything is built or written: the env id, split and task,
+    step counts and intervals, the evaluation protocol and its settings, the vector strategies and the
+    device. Errors name the option and its valid values (a setting that failed only at the first
+    evaluation or checkpoint would waste the training before it)."""
+    suite = train_suite(cfg.env_id, cfg.task)
+    suite.split(cfg.split or suite.default_split)  # an unknown split names the closest
+    for name, value, least in (
+        ("steps_per_task", cfg.steps_per_task, 1),
+        ("seed", cfg.seed, 0),
+        ("eval_every", cfg.eval_every, 0),
+        ("eval_episodes", cfg.eval_episodes, 1),
+        ("checkpoint_every", cfg.checkpoint_every, 1),
+        ("max_episode_steps", cfg.max_episode_steps, 1),
+    ):
+        if value is None and name == "max_episode_steps":
+            continue
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{flag} must be an integer, got {value!r}")
+        if value < least:
+            what = "0 (only at the end) or more" if name == "eval_every" else f"at least {least}"
+            raise ValueError(f"{flag} must be {what}, got {value}")
+    check_settings(
+        protocol=cfg.eval_protocol,
+        episodes_per_task=cfg.eval_episodes,
+        goals=cfg.goals,
+        vector_strategy=cfg.vector_strategy,
+    )
+    if cfg.eval_vector_strategy is not None:
+        check_settings(vector_strategy=cfg.eval_vector_strategy)
+    resolve_device(cfg.device)
+
+
+class NonFiniteTransition(FloatingPointError):
+    """A NaN or inf in an action, reward or observation: the transition is not stored; the message says
+    where, and that the last checkpoint is intact."""
 
 
 RESUMABLE_CHANGES = ("run_dir", "steps_per_task", "progress", "interpret", "tensorboard")
@@ -195,8 +234,7 @@ class Trainer:
             if cfg.steps_per_task <= 0:  # not given: keep the saved budget
                 changes["steps_per_task"] = saved.steps_per_task
             cfg = dataclasses.replace(saved, **changes)
-        if cfg.steps_per_task <= 0:
-            raise ValueError(f"steps_per_task must be positive, got {cfg.steps_per_task}")
+        check_config(cfg)
         self.cfg = cfg
         self.suite = train_suite(cfg.env_id, cfg.task)
         self.split = cfg.split or self.suite.default_split
@@ -217,6 +255,7 @@ class Trainer:
         if state is None:
             _claim_run_dir(run_dir, overwrite)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        remove_temp_files(self.run_dir)  # left by atomic writes of an earlier process that was killed
 
         self.device = resolve_device(cfg.device)
         self.horizon = episode_steps(self.suite, cfg.env_id, cfg.max_episode_steps)
@@ -240,6 +279,7 @@ class Trainer:
         self.episode = 0
         self.next_eval = 0
         self.next_checkpoint = cfg.checkpoint_every
+        self.saved_step: int | None = None
         self.evaluations: dict[str, list[tuple[int, dict[str, Any]]]] = {}
         self.latest_success: float | None = None
         self.resumed_from: int | None = None
@@ -280,10 +320,19 @@ class Trainer:
             "tasks": list(self.tasks),
             "env_id": self.cfg.env_id,
             "split": self.split,
+            "context": context_payload(
+                self.suite.tasks,
+                self.envs.single_observation_space,
+                self.buffer.embedding_table,
+                self.buffer.embedding_known,
+                embedding_model=env_kwargs(self.suite).get("embedding_model"),
+            ),
         }
 
     def save(self) -> Path:
-        return save_checkpoint(self.run_dir / CHECKPOINT_NAME, self._checkpoint_payload())
+        path = save_checkpoint(self.run_dir / CHECKPOINT_NAME, self._checkpoint_payload())
+        self.saved_step = self.step
+        return path
 
     def _restore(self, state: dict[str, Any]) -> None:
         if list(state.get("tasks", [])) != list(self.tasks):
@@ -310,6 +359,7 @@ class Trainer:
         if self.evaluations.get(self.split):
             self.latest_success = self.evaluations[self.split][-1][1]["overall"]["success_rate"]
         self.resumed_from = self.step
+        self.saved_step = self.step
 
     # -- evaluation ----------------------------------------------------------------------------------
     def evaluate(self) -> None:
@@ -322,14 +372,9 @@ class Trainer:
                 policy,
                 self.cfg.env_id,
                 split=split,
-                episodes_per_task=self.cfg.eval_episodes,
-                seed=self.cfg.seed,
-                protocol=self.cfg.eval_protocol,
-                max_episode_steps=self.horizon,
-                goals=self.cfg.goals,
                 vector_strategy=self.cfg.eval_vector_strategy,
-                env_kwargs=env_kwargs(self.suite),
                 method=f"{self.preset} (agents.train)",
+                **evaluation_settings(self.cfg.to_dict()),
             )
             self.evaluations.setdefault(split, []).append((self.step, dict(record)))
             prefix = "eval" if split == self.split else f"eval_{split}"
@@ -375,7 +420,10 @@ class Trainer:
         t0 = time.perf_counter()
         for _ in range(self.horizon):
             action = self._act(obs)
+            self._check_finite("action", action)
             next_obs, reward, terminated, truncated, info = self.envs.step(action)
+            self._check_finite("reward", reward)
+            self._check_finite("observation", next_obs["observation"])
             self.buffer.add(obs, action, reward, next_obs, terminated)
             ep_return += reward
             ep_success |= np.asarray(info.get("success", np.zeros(self.n_envs))) > 0
@@ -407,6 +455,30 @@ class Trainer:
         row.update({k: v / n_updates for k, v in sums.items()} if n_updates else {})
         row["alpha_mean"] = float(np.mean(self.agent.temperatures()[self.envs.task_ids]))
         return row
+
+    def _check_finite(self, what: str, values: np.ndarray) -> None:
+        """Refuse a NaN/inf before it reaches the env or the replay buffer (where it would poison every
+        later update)."""
+        rows = np.asarray(values, dtype=np.float64).reshape(self.n_envs, -1)
+        bad = ~np.isfinite(rows).all(axis=1)
+        if not bad.any():
+            return
+        i = int(np.flatnonzero(bad)[0])
+        source = (
+            "the agent's networks have diverged (NaN or inf weights or losses)"
+            if what == "action"
+            else "the environment produced it"
+        )
+        kept = (
+            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
+            f"--resume {self.run_dir} after changing what diverged (e.g. a lower learning rate)"
+            if self.saved_step is not None
+            else "no checkpoint was written yet"
+        )
+        raise NonFiniteTransition(
+            f"non-finite {what} {rows[i].tolist()[:6]} for task {self.tasks[i]!r} at step {self.step:,} per "
+            f"task: {source}. Nothing of this step was stored; {kept}"
+        )
 
     def run(self) -> dict[str, Any]:
         """Train to ``steps_per_task`` (or until interrupted); returns a summary dict."""
@@ -444,6 +516,8 @@ class Trainer:
                 evals = self.evaluations.get(self.split) or [(-1, None)]
                 periodic = cfg.eval_every > 0 and self.step >= self.next_eval
                 if periodic or (done and evals[-1][0] != self.step):  # always one at the end
+                    if done:
+                        self.save()  # the training is safe before anything else can fail
                     self.evaluate()
                     while cfg.eval_every > 0 and self.next_eval <= self.step:
                         self.next_eval += cfg.eval_every
@@ -489,6 +563,7 @@ class Trainer:
         }
         if self.held_out and self.evaluations.get(self.held_out):
             summary["held_out_success"] = self.evaluations[self.held_out][-1][1]["overall"]["success_rate"]
+        summary["success_goals"] = "training goals" if cfg.goals == "fixed" else "new goals"
         if stopped:
             self.say(
                 f"stopped at step {self.step:,} per task; continue with: "
@@ -506,7 +581,37 @@ class Trainer:
             except ImportError as err:  # matplotlib is optional
                 self.say(f"interpretability figures skipped: {err}")
         self.say(json.dumps(summary, indent=1))
+        self.say(self.success_sentence(summary))
         return summary
+
+    def success_sentence(self, summary: dict[str, Any]) -> str:
+        """What the summary's success figures are, in words: on the training goals or on new goals, and
+        the command that gives the other number."""
+        if summary.get("success") is None:
+            return "no evaluation yet"
+        cfg = self.cfg
+        settings = evaluation_settings(cfg.to_dict())
+        how = (
+            f"protocol {settings['protocol']}, {settings['episodes_per_task']} episodes per task of "
+            f"{settings['max_episode_steps']} steps, seed {settings['seed']}"
+        )
+        if cfg.goals == "fixed":
+            lines = [
+                f"success {summary['success']:.3f} on its training goals (the one goal per task that seed "
+                f"{cfg.seed} fixes; {how})"
+            ]
+        else:
+            lines = [f"success {summary['success']:.3f} on new goals drawn each episode ({how})"]
+        if "held_out_success" in summary:
+            lines.append(f"success {summary['held_out_success']:.3f} on the held-out {self.held_out} tasks")
+        if cfg.goals == "fixed":
+            lines.append(
+                "on new goals (each task's 50 goal variations, Meta-World's benchmark setting): bcmdp "
+                f"evaluate --policy {self.run_dir} --env {cfg.env_id} --protocol metaworld --out "
+                f"{self.run_dir / 'eval-new-goals.json'}"
+                + (f" (add --split {self.held_out} for the held-out tasks)" if self.held_out else "")
+            )
+        return "\n".join(lines)
 
     def close(self) -> None:
         self.envs.close()

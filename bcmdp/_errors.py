@@ -13,7 +13,13 @@ def unknown(kind: str, name: object, valid: Iterable[str]) -> ValueError:
     "unknown split 'tset'; did you mean 'test'? Valid values: 'train', 'test'"
     """
     valid = list(valid)
-    close = difflib.get_close_matches(str(name), valid, n=1, cutoff=0.5)
-    hint = f"; did you mean {close[0]!r}?" if close else "."
+    close = closest(name, valid)
+    hint = f"; did you mean {close!r}?" if close is not None else "."
     shown = ", ".join(repr(v) for v in valid[:12]) + (", ..." if len(valid) > 12 else "")
     return ValueError(f"unknown {kind} {name!r}{hint} Valid values: {shown}")
+
+
+def closest(name: object, valid: Iterable[str]) -> str | None:
+    """The valid value closest to ``name`` (``difflib``), or None when none is close."""
+    close = difflib.get_close_matches(str(name), list(valid), n=1, cutoff=0.5)
+    return close[0] if close else None

@@ -99,7 +99,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
 def _run_settings(args: argparse.Namespace) -> tuple[dict[str, Any], str | None]:
     """The protocol settings of ``bcmdp evaluate``: the preset and the options given, or, without
     ``--protocol``, the saved run's own settings (from its policy loader's ``defaults``) under the
-    options given. Returns them and a note saying where they came from (None when from the preset)."""
+    options given; a run's env keywords (e.g. the task of an MT1 run) apply either way. Returns them and
+    a note saying where they came from (None when nothing came from the run)."""
     settings: dict[str, Any] = {
         "protocol": args.protocol or DEFAULT_PROTOCOL,
         "episodes_per_task": args.episodes,
@@ -108,19 +109,21 @@ def _run_settings(args: argparse.Namespace) -> tuple[dict[str, Any], str | None]
         "seed": 0 if args.seed is None else args.seed,
         "env_kwargs": {},
     }
-    found = policy_defaults(args.policy) if args.protocol is None else None
+    found = policy_defaults(args.policy)
     if not found:
         return settings, None
     loader, run = found
+    settings["env_kwargs"] = dict(run.get("env_kwargs") or {})
+    if args.protocol is not None:
+        return settings, None
     given = {"episodes_per_task": args.episodes, "max_episode_steps": args.steps, "goals": args.goals}
     given["seed"] = args.seed
     for key, value in run.items():
-        if key == "env_kwargs" or given.get(key) is None:
+        if key != "env_kwargs" and given.get(key) is None:
             settings[key] = value
-    goals = settings["goals"]
     which = (
-        "its training goals (the one goal per task its seed fixed)"
-        if goals == "fixed"
+        "its training goals (the one goal per task its seed fixes)"
+        if settings["goals"] == "fixed"
         else "freshly drawn goals, as in its training evaluations"
     )
     shown = ", ".join(
@@ -151,6 +154,12 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             )
     if args.task:
         env_kwargs["task"] = args.task
+    policy_options = {}
+    for item in args.policy_option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--policy-option expects KEY=VALUE, got {item!r}")
+        policy_options[key] = value
     out = check_writable(args.out)  # before the evaluation, not after it
     remove_temp_files(out.parent, out.name)  # left by an earlier run that was killed while writing
     settings, note = _run_settings(args)
@@ -173,6 +182,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             method=args.method,
             progress=not args.no_progress,
             trust_pickle=args.trust_pickle,
+            policy_options=policy_options,
         )
     except KeyboardInterrupt:
         print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
@@ -288,6 +298,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="let the policy file be unpickled (Stable-Baselines3's own loader), which runs any code the "
         "file holds: only for files you trust. Without it an SB3 .zip is loaded from its weights and the "
         "env's spaces",
+    )
+    p.add_argument(
+        "--policy-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an option for the policy loader, recorded in the result (repeatable), e.g. the bundled "
+        "agents' allow_new_embeddings=true",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="result file to write (JSON, written atomically)")

@@ -54,7 +54,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from gymnasium import spaces
 
-from bcmdp._errors import unknown
+from bcmdp._errors import closest, unknown
 from bcmdp.envs.toy import oracle_action
 from bcmdp.registration import suite_of
 
@@ -94,6 +94,8 @@ class PolicyContext:
     ``embedding_model``, ``context``, ...), for loaders that check a saved run against the env."""
     trust_pickle: bool = False
     """Whether the user allowed unpickling the file (which can run code from it): ``--trust-pickle``."""
+    options: Mapping[str, str] = field(default_factory=dict)
+    """Options for the policy loader (``--policy-option KEY=VALUE``), recorded in the result."""
 
     def kwargs_for(self, fn: Callable) -> dict[str, Any]:
         names = _parameter_names(fn)
@@ -318,14 +320,12 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
             "'module:attribute' name, or register a loader with "
             "bcmdp.evaluation.register_policy_loader(predicate, loader)"
         )
-    if not any(c in spec for c in "/\\.:"):  # a bare word: most likely a misspelled built-in
-        raise PolicyLoadError(
-            str(unknown("policy", spec, BUILTIN))
-            + "; or pass a saved model path, 'package.module:attribute' or 'file.py:attribute'"
-        )
+    close = closest(spec, BUILTIN) if not any(c in spec for c in "/\\.:") else None
     raise PolicyLoadError(
-        f"policy {spec!r} is neither a file nor 'module:attribute': pass a saved model path, "
-        "'package.module:attribute', 'file.py:attribute', or one of " + ", ".join(repr(b) for b in BUILTIN)
+        f"policy {spec!r} is neither a file nor 'module:attribute'"
+        + (f"; did you mean {close!r}? Or" if close else ":")
+        + " pass a saved model path, 'package.module:attribute', 'file.py:attribute', or one of "
+        + ", ".join(repr(b) for b in BUILTIN)
     )
 
 

@@ -167,6 +167,7 @@ def evaluate(
     method: str | None = None,
     progress: bool | Callable[[int, int], None] = False,
     trust_pickle: bool = False,
+    policy_options: Mapping[str, str] | None = None,
 ) -> EvaluationResult:
     """Evaluate ``policy`` on every task of ``env_id``'s ``split`` under a protocol; returns the record.
 
@@ -188,6 +189,8 @@ def evaluate(
         progress: ``True`` for a tqdm bar on stderr, or a callable ``(episodes done, total)``.
         trust_pickle: let a saved policy file be unpickled (SB3's own loader), which can run code from the
             file; by default an SB3 archive is loaded from its weights and the env's spaces only.
+        policy_options: options for the policy loader (e.g. the bundled agents'
+            ``allow_new_embeddings``), recorded in the result's ``policy_options``.
 
     An exception the policy itself raises becomes a :class:`PolicyFailure` naming the step and episode,
     with the policy's exception (and its traceback) as ``__cause__``.
@@ -260,6 +263,7 @@ def evaluate(
             seed=int(seed),
             env_kwargs=dict(make_kwargs),
             trust_pickle=bool(trust_pickle),
+            options={str(k): str(v) for k, v in (policy_options or {}).items()},
         )
         policy_name = policy if isinstance(policy, str) else _object_name(policy)
         policy = load_policy(policy, context)
@@ -304,6 +308,7 @@ def evaluate(
         tasks=tasks,
         task_ids=task_ids,
         outcome=run,
+        policy_options=context.options,
     )
 
 

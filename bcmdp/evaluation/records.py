@@ -27,6 +27,7 @@ import numpy as np
 import bcmdp
 from bcmdp.embeddings import model_info
 from bcmdp.io import atomic_write
+from bcmdp.registration import suite_of
 
 SCHEMA = "bcmdp.evaluation.result"
 SCHEMA_VERSION = 1
@@ -137,11 +138,68 @@ def validate_record(record: Any) -> None:
                 raise ValueError(f"{where}[{key!r}] has {len(task[key])} entries for {n} episodes")
         if not 0.0 <= task["success_rate"] <= 1.0:
             raise ValueError(f"{where}['success_rate'] = {task['success_rate']} is outside [0, 1]")
+        _check_episodes(task, where)
     if "success_rate" not in record["overall"]:
         raise ValueError("record['overall'] has no 'success_rate'")
+    _check_tasks(record)
+    overall = record["overall"]["success_rate"]
+    mean = sum(t["success_rate"] for t in record["tasks"]) / len(record["tasks"])
+    if not isinstance(overall, int | float) or isinstance(overall, bool) or abs(overall - mean) > _TOLERANCE:
+        raise ValueError(
+            f"record['overall']['success_rate'] = {overall} is not the mean of its tasks' success rates "
+            f"({mean:.6g}); the record was edited or is corrupt"
+        )
     series = record.get("time_series")
     if series is not None:
         check_time_series(series, [t["task"] for t in record["tasks"]])
+
+
+_TOLERANCE = 1e-6
+"""How far a stored mean may be from the mean of the values it summarises (rounding in the JSON)."""
+
+
+def _check_episodes(task: Mapping[str, Any], where: str) -> None:
+    """Per-episode values in range, and the task's success rate the mean of its episodes."""
+    successes, returns = task["successes"], task["returns"]
+    if task["episodes"] < 1:
+        raise ValueError(f"{where}['episodes'] = {task['episodes']}; a task needs at least one episode")
+    if any(s not in (0, 1) or isinstance(s, float) and s not in (0.0, 1.0) for s in successes):
+        raise ValueError(f"{where}['successes'] must hold 0 or 1 per episode, got {successes[:8]}")
+    if any(isinstance(r, bool) or not isinstance(r, int | float) or not math.isfinite(r) for r in returns):
+        raise ValueError(f"{where}['returns'] must be finite numbers")
+    mean = sum(successes) / len(successes)
+    if abs(task["success_rate"] - mean) > _TOLERANCE:
+        raise ValueError(
+            f"{where}['success_rate'] = {task['success_rate']} is not the mean of its episodes' successes "
+            f"({mean:.6g}); the record was edited or is corrupt"
+        )
+
+
+def _check_tasks(record: Mapping[str, Any]) -> None:
+    """The record's tasks are exactly its env id's split, each once, under its own task id."""
+    names = [t["task"] for t in record["tasks"]]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"record['tasks'] lists {repeated} more than once")
+    try:
+        suite = suite_of(record["env_id"], task=(record.get("env_kwargs") or {}).get("task"))
+        split = suite.split(record["split"])
+    except (ValueError, KeyError) as err:
+        raise ValueError(f"record names an env id and split bcmdp does not know: {err}") from None
+    foreign = [n for n in names if n not in split]
+    missing = [n for n in split if n not in names]
+    if foreign or missing:
+        raise ValueError(
+            f"record['tasks'] do not match split {record['split']!r} of {record['env_id']}"
+            + (f": not in the split {foreign}" if foreign else "")
+            + (f"; missing {missing}" if missing else "")
+        )
+    for task in record["tasks"]:
+        if task["task_id"] != suite.task_id(task["task"]):
+            raise ValueError(
+                f"record's task {task['task']!r} has task_id {task['task_id']}; in {record['env_id']} it is "
+                f"{suite.task_id(task['task'])}"
+            )
 
 
 def check_time_series(series: Any, tasks: Sequence[str] | None = None) -> None:
@@ -306,6 +364,7 @@ def build_record(
     tasks: Sequence[str],
     task_ids: Sequence[int],
     outcome: Mapping[str, Any],
+    policy_options: Mapping[str, str] | None = None,
 ) -> EvaluationResult:
     """The validated record of one evaluation from what it ran (``outcome``: per task and episode
     ``successes``, ``returns``, ``lengths``, ``variations``; per task ``clipped``; ``env_steps`` and
@@ -335,6 +394,7 @@ def build_record(
         "schema_version": SCHEMA_VERSION,
         "method": method,
         "policy": policy,
+        "policy_options": dict(policy_options or {}),
         "env_id": env_id,
         "split": split,
         "seed": int(seed),

@@ -1,8 +1,10 @@
 """``bcmdp report``: tables and plots from result records (one record per method and seed).
 
-Records are grouped into *comparisons*: the same env id, split and protocol (name, episodes per task,
-episode length, goals). Records that differ in any of those are never put in one table, since their
-numbers are not comparable. Within a comparison, records are grouped by ``method``; each record is one
+Records are grouped into *comparisons*: the same env id, split, task list (an MT1 record's one task
+included) and protocol (name, episodes per task, episode length, goals). Records that differ in any of
+those are never put in one table, since their numbers are not comparable. Every record is checked on
+the way in (:func:`bcmdp.evaluation.validate_record`: rates consistent with the episodes, the split's
+tasks exactly once). Within a comparison, records are grouped by ``method``; each record is one
 seed. The Markdown table has the paper's shape (method, success mean +- standard error, significance
 mark) plus the IQM with its 95% stratified-bootstrap interval and, when time series are present, the
 best mean over training, labelled as such.
@@ -19,12 +21,15 @@ from typing import Any
 
 import numpy as np
 
+from bcmdp._errors import unknown
 from bcmdp.evaluation import stats
 from bcmdp.evaluation.records import load_result
 from bcmdp.io import atomic_write
 
 BOOTSTRAP_REPS = 2000
 _LINESTYLES = ("-", "--", "-.", ":")
+_Y_LOW = -0.04
+"""Plots of rates start a little below 0, so a bar top, curve or profile at 0 is not hidden by the axis."""
 
 
 @dataclass
@@ -49,18 +54,21 @@ class Comparison:
     protocol: dict[str, Any]
     rows: list[MethodRow]
     reference: str | None = None
+    tasks: tuple[str, ...] = ()
 
     @property
     def title(self) -> str:
         p = self.protocol
+        task = f" (task {self.tasks[0]})" if len(self.tasks) == 1 else ""
         return (
-            f"{self.env_id}, split {self.split!r}: protocol {p['name']!r} ({p['episodes_per_task']} episodes "
-            f"per task, {p['max_episode_steps']} steps, goals {p['goals']})"
+            f"{self.env_id}{task}, split {self.split!r}: protocol {p['name']!r} ({p['episodes_per_task']} "
+            f"episodes per task, {p['max_episode_steps']} steps, goals {p['goals']})"
         )
 
     @property
     def slug(self) -> str:
-        name = f"{self.env_id.removeprefix('bcmdp/')}_{self.split}_{self.protocol['name']}"
+        task = f"_{self.tasks[0]}" if len(self.tasks) == 1 else ""
+        name = f"{self.env_id.removeprefix('bcmdp/')}{task}_{self.split}_{self.protocol['name']}"
         return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
 
 
@@ -73,6 +81,7 @@ def _protocol_key(record: Mapping[str, Any]) -> tuple:
         p["episodes_per_task"],
         p["max_episode_steps"],
         p["goals"],
+        tuple(sorted(t["task"] for t in record["tasks"])),
     )
 
 
@@ -83,6 +92,9 @@ def compare(
     groups: dict[tuple, dict[str, list[Mapping[str, Any]]]] = {}
     for rec in records:
         groups.setdefault(_protocol_key(rec), {}).setdefault(rec["method"], []).append(rec)
+    methods_seen = sorted({rec["method"] for rec in records})
+    if reference is not None and reference not in methods_seen:
+        raise unknown("reference method", reference, methods_seen)
     out = []
     for key, methods in groups.items():
         first = next(iter(methods.values()))[0]
@@ -111,8 +123,22 @@ def compare(
             if len(a) >= 2 and len(b) >= 2:
                 test = stats.welch_ttest(a, b)
                 row.pvalue, row.significant = test.pvalue, test.significant()
-        out.append(Comparison(key[0], key[1], dict(first["protocol"]), rows, ref))
+        tasks = tuple(t["task"] for t in first["tasks"])
+        out.append(Comparison(key[0], key[1], dict(first["protocol"]), rows, ref, tasks))
     return out
+
+
+_MARKDOWN_SPECIAL = "\\`*_[]<>|~"
+"""Characters that would format or break a table cell (emphasis, code, links, HTML, the cell bar)."""
+
+
+def _md(text: str) -> str:
+    """``text`` as literal Markdown (a method named ``a|b`` or ``**x**`` must not break the table)."""
+    return "".join("\\" + c if c in _MARKDOWN_SPECIAL else c for c in str(text))
+
+
+def _seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
 def _pm(mean: float, se: float) -> str:
@@ -147,7 +173,7 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
             else:
                 mark = "*" if row.significant else ""
                 pval = f"{row.pvalue:.3g}" if row.pvalue is not None else "n/a (< 2 seeds)"
-            cells = [row.method, str(final["n_seeds"]), _pm(final["mean"], final["stderr"]), mark, pval]
+            cells = [_md(row.method), str(final["n_seeds"]), _pm(final["mean"], final["stderr"]), mark, pval]
             if has_best:
                 best = row.figures["best"]
                 cells.append(
@@ -198,9 +224,14 @@ def plot_task_success(comp: Comparison, path: Path) -> Path:
         scores = row.scores[:, cols]
         mean = scores.mean(axis=0)
         se = scores.std(axis=0, ddof=1) / np.sqrt(len(scores)) if len(scores) > 1 else None
-        ax.bar(x + (k - (n_methods - 1) / 2) * width, mean, width, yerr=se, capsize=2, label=row.method)
+        pos = x + (k - (n_methods - 1) / 2) * width
+        bars = ax.bar(pos, mean, width, yerr=se, capsize=2, label=f"{row.method} ({_seeds(len(scores))})")
+        # a line on each bar's top, so a success of 0 shows as a bar of no height rather than nothing
+        colour = bars.patches[0].get_facecolor()
+        ax.hlines(mean, pos - width / 2, pos + width / 2, colors=colour, linewidth=2.5)
+    ax.axhline(0.0, color="0.5", linewidth=0.8)
     ax.set_xticks(x, tasks, rotation=45, ha="right")
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(_Y_LOW, 1.05)
     ax.set_xlabel("task")
     ax.set_ylabel("success rate (mean over seeds ± stderr)")
     ax.set_title(f"Per-task success: {comp.env_id} ({comp.split}, {comp.protocol['name']})")
@@ -223,12 +254,12 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     for k, (row, (steps, success)) in enumerate(curves):
         mean = success.mean(axis=0)
         style = _LINESTYLES[k % len(_LINESTYLES)]
-        label = f"{row.method} ({len(success)} seeds)"
+        label = f"{row.method} ({_seeds(len(success))})"
         line = ax.plot(steps, mean, style, marker="o", markersize=3, linewidth=1.8, label=label)[0]
         if len(success) > 1:
             se = success.std(axis=0, ddof=1) / np.sqrt(len(success))
             ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.2)
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(_Y_LOW, 1.05)  # a curve at 0 stays above the axis
     ax.set_xlabel("environment steps per task")
     ax.set_ylabel("mean success rate (± stderr over seeds)")
     ax.set_title(f"Learning curves: {comp.env_id} ({comp.split})")
@@ -249,11 +280,12 @@ def plot_performance_profile(comp: Comparison, path: Path, seed: int = 0) -> Pat
         profile = stats.performance_profile(row.scores, taus)
         style = _LINESTYLES[k % len(_LINESTYLES)]
         width = 2.6 - 0.5 * (k % 3)  # overlapping curves stay visible
-        line = ax.plot(taus, profile, style, label=row.method, drawstyle="steps-post", linewidth=width)[0]
+        label = f"{row.method} ({_seeds(len(row.scores))})"
+        line = ax.plot(taus, profile, style, label=label, drawstyle="steps-post", linewidth=width)[0]
         low, high = stats.performance_profile_ci(row.scores, taus, seed=seed)
         ax.fill_between(taus, low, high, color=line.get_color(), alpha=0.2, step="post")
     ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(_Y_LOW, 1.05)
     ax.set_xlabel("success-rate threshold τ")
     ax.set_ylabel("fraction of (seed, task) runs with success > τ")
     ax.set_title(f"Performance profile: {comp.env_id} ({comp.split})")
