@@ -118,6 +118,20 @@ def _weights_hash(folder: Path) -> tuple[str, list[str]]:
     return hashlib.sha256(lines.encode()).hexdigest(), [p.name for p in files]
 
 
+NORM_ATOL = 1e-3
+"""How far from 1 an L2-normalised row's norm may be (float32 rounding is far smaller)."""
+
+
+def _row_problem(row: np.ndarray, unit: bool) -> str | None:
+    """What is wrong with an embedding row (non-finite values; not unit norm where ``unit``), or None."""
+    if not np.isfinite(row).all():
+        return f"holds non-finite values ({int((~np.isfinite(row)).sum())} NaN/inf)"
+    norm = float(np.linalg.norm(row.astype(np.float64)))
+    if unit and abs(norm - 1.0) > NORM_ATOL:
+        return f"has norm {norm:.4g}, not 1 (rows are L2-normalised)"
+    return None
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     with atomic_write(path) as f:
         f.write(data)
@@ -177,12 +191,22 @@ def _load_table(table_dir: Path = TABLE_DIR, name: str = DEFAULT_MODEL) -> _Tabl
     try:
         manifest = json.loads(man_path.read_text(encoding="utf-8"))
         vectors = np.load(npy, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file
         raise EmbeddingError(
-            f"the embedding table {str(npy)!r} / {str(man_path)!r} could not be read ({exc}); "
+            f"the embedding table {str(npy)!r} / {str(man_path)!r} could not be read ({exc or 'empty'}); "
             "regenerate it with `python scripts/make_embedding_table.py`"
         ) from exc
-    dim, rows = int(manifest["dim"]), manifest["rows"]
+    rows = manifest.get("rows") if isinstance(manifest, dict) else None
+    if (
+        not isinstance(manifest.get("dim") if isinstance(manifest, dict) else None, int)
+        or not isinstance(rows, list)
+        or not all(isinstance(r, dict) and isinstance(r.get("text"), str) and "sha256" in r for r in rows)
+    ):
+        raise EmbeddingError(
+            f"the embedding table manifest {str(man_path)!r} is malformed (it needs 'dim' and 'rows' with a "
+            "'text' and 'sha256' each); regenerate it with `python scripts/make_embedding_table.py`"
+        )
+    dim = int(manifest["dim"])
     if "array_sha256" in manifest and _file_sha256(npy) != manifest["array_sha256"]:
         raise EmbeddingError(
             f"the embedding table {str(npy)!r} does not match the array_sha256 in {str(man_path)!r} (the two "
@@ -199,6 +223,13 @@ def _load_table(table_dir: Path = TABLE_DIR, name: str = DEFAULT_MODEL) -> _Tabl
             f"the embedding table {str(npy)!r} has {vectors.shape[0]} rows but its manifest lists "
             f"{len(rows)} texts; regenerate it with `python scripts/make_embedding_table.py`"
         )
+    for i, vec in enumerate(vectors):
+        problem = _row_problem(vec, unit=manifest.get("normalisation") == "l2")
+        if problem:
+            raise EmbeddingError(
+                f"row {i} of the embedding table {str(npy)!r} {problem}; regenerate it with "
+                "`python scripts/make_embedding_table.py`"
+            )
     index = {}
     for i, row in enumerate(rows):
         if text_sha256(row["text"]) != row["sha256"]:
@@ -402,6 +433,11 @@ def _cached_embed(m: _Model, texts: list[str], root: Path) -> np.ndarray:
             raise CacheError(
                 f"unreadable cache manifest {str(man_path)!r} ({exc}); delete the folder {str(entry)!r}"
             ) from exc
+        if not isinstance(found, dict):
+            raise CacheError(
+                f"malformed cache manifest {str(man_path)!r} (a JSON {type(found).__name__}, not an object); "
+                f"delete the folder {str(entry)!r} and it will be recomputed"
+            )
         bad = [k for k in _CHECKED_KEYS if found.get(k) != expected[k]]
         if bad:
             raise CacheError(
@@ -420,13 +456,16 @@ def _cached_embed(m: _Model, texts: list[str], root: Path) -> np.ndarray:
             continue
         try:
             vec = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise CacheError(f"unreadable cache file {str(path)!r} ({exc}); delete it") from exc
+        except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file
+            raise CacheError(f"unreadable cache file {str(path)!r} ({exc or 'empty'}); delete it") from exc
         if vec.dtype != np.float32 or vec.shape != (dim,):
             raise CacheError(
                 f"cache file {str(path)!r} holds a {vec.dtype} vector of shape {vec.shape}, but the model "
                 f"has dim {dim}; delete it (or the folder {str(entry)!r})"
             )
+        problem = _row_problem(vec, unit=NORMALISATION == "l2")
+        if problem:
+            raise CacheError(f"cache file {str(path)!r} {problem}; delete it and it will be recomputed")
         rows[h] = vec
     if missing:
         computed = _compute(m.folder, missing)  # nothing is written unless this succeeds
@@ -435,6 +474,10 @@ def _cached_embed(m: _Model, texts: list[str], root: Path) -> np.ndarray:
                 f"model {m.name!r} gave embeddings of shape {computed.shape}, "
                 f"expected ({len(missing)}, {dim})"
             )
+        for t, vec in zip(missing, computed, strict=True):  # nothing non-finite is ever cached
+            problem = _row_problem(vec, unit=NORMALISATION == "l2")
+            if problem:
+                raise EmbeddingError(f"model {m.name!r} gave an embedding of {t!r} that {problem}")
         if not man_path.exists():
             _atomic_write_bytes(man_path, _json_bytes(expected))
         for t, vec in zip(missing, computed, strict=True):

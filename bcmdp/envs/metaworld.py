@@ -8,6 +8,7 @@ task's MuJoCo model the first time the task is used. :func:`make_vector_env` bui
 
 from __future__ import annotations
 
+import atexit
 import copy
 import ctypes.util
 import functools
@@ -15,6 +16,7 @@ import os
 import pickle
 import sys
 import warnings
+import weakref
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -94,6 +96,29 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
     low = np.concatenate([block_low, block_low, goal_low])
     high = np.concatenate([block_high, block_high, goal_high])
     return spaces.Box(low, high, dtype=np.float64)
+
+
+_RENDERING: weakref.WeakSet[MetaWorldBCMDP] = weakref.WeakSet()
+"""Envs that have rendered and not been closed."""
+_exit_hook = False
+
+
+def _close_renderers() -> None:
+    """Close every renderer still open when Python exits: left to garbage collection at interpreter
+    teardown, MuJoCo's EGL and OSMesa contexts print tracebacks (their modules are already gone)."""
+    for env in list(_RENDERING):
+        env.close()
+
+
+def _track_renderer(env: MetaWorldBCMDP) -> None:
+    """Remember a rendering env for :func:`_close_renderers`, registered at exit after the first render:
+    MuJoCo's EGL backend registers its own ``eglTerminate`` when it makes its first context, and exit
+    handlers run last-registered first, so the renderers close while the display is still there."""
+    global _exit_hook
+    if not _exit_hook:
+        atexit.register(_close_renderers)
+        _exit_hook = True
+    _RENDERING.add(env)
 
 
 def _choose_offscreen_backend() -> None:
@@ -234,7 +259,9 @@ class MetaWorldBCMDP(gym.Env):
             return None
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before render()")
-        return self._sims[self.task].render()
+        frame = self._sims[self.task].render()
+        _track_renderer(self)
+        return frame
 
     # -- exact resume without pickle: every random state as plain, JSON-serialisable data --------------
     def get_rng_state(self) -> dict[str, Any]:
@@ -296,6 +323,7 @@ class MetaWorldBCMDP(gym.Env):
         for sim in self._sims.values():
             sim.close()
         self._sims.clear()
+        _RENDERING.discard(self)
 
 
 @checked_keywords(MetaWorldBCMDP, name="make_vec")
