@@ -150,7 +150,8 @@ def write_figures(
             )
         fig.subplots_adjust(wspace=0.45)  # room for the second panel's task labels
         fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
-        fig.savefig(out_dir / "similarity.png", dpi=120, bbox_inches="tight")
+        with atomic_write(out_dir / "similarity.png") as fh:
+            fig.savefig(fh, format="png", dpi=120, bbox_inches="tight")
         plt.close(fig)
         written.append(out_dir / "similarity.png")
 
@@ -167,7 +168,8 @@ def write_figures(
             vmax=1,
         )
         fig.colorbar(im, ax=ax)
-        fig.savefig(out_dir / "attention.png", dpi=120, bbox_inches="tight")
+        with atomic_write(out_dir / "attention.png") as fh:
+            fig.savefig(fh, format="png", dpi=120, bbox_inches="tight")
         plt.close(fig)
         written.append(out_dir / "attention.png")
     return written

@@ -200,6 +200,19 @@ def check_fits(state: Mapping[str, Any], context: Any, allow_new_embeddings: boo
             f"the agent reads obs keys {needed}, this env's observation lacks {missing}: evaluate with the "
             "context the run trained with (bcmdp's default: task_id and embedding)"
         )
+    trained_model = fits.get("embedding_model")
+    if "embedding" in needed and trained_model is not None and not allow_new_embeddings:
+        here_model = model_info(env_kwargs.get("embedding_model"))
+        if (here_model.get("model"), here_model.get("weights_sha256")) != (
+            trained_model,
+            fits.get("embedding_weights_sha256"),
+        ):
+            hint = json.dumps({"embedding_model": trained_model})
+            raise ContextMismatch(
+                f"the agent was trained on embeddings of {trained_model}, this env embeds the tasks with "
+                f"{here_model.get('model')}: pass --env-kwargs '{hint}', or the policy option "
+                "allow_new_embeddings=true to evaluate it on the other model on purpose"
+            )
     sizes = {
         "observation": (int(p["state_dim"]), int(obs["observation"].shape[-1])),
         "task_id": (int(p["n_tasks"]), int(getattr(obs["task_id"], "n", -1))),
@@ -217,19 +230,6 @@ def check_fits(state: Mapping[str, Any], context: Any, allow_new_embeddings: boo
         raise ContextMismatch(
             f"the agent acts in {low.shape[0]} dimensions, this env in {context.action_space.shape}"
         )
-    trained_model = fits.get("embedding_model")
-    if "embedding" in needed and trained_model is not None and not allow_new_embeddings:
-        here_model = model_info(env_kwargs.get("embedding_model"))
-        if (here_model.get("model"), here_model.get("weights_sha256")) != (
-            trained_model,
-            fits.get("embedding_weights_sha256"),
-        ):
-            hint = json.dumps({"embedding_model": trained_model})
-            raise ContextMismatch(
-                f"the agent was trained on embeddings of {trained_model}, this env embeds the tasks with "
-                f"{here_model.get('model')}: pass --env-kwargs '{hint}', or the policy option "
-                "allow_new_embeddings=true to evaluate it on the other model on purpose"
-            )
 
 
 def _short(names: Sequence[str]) -> str:

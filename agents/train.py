@@ -93,7 +93,9 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
         changes["steps_per_task"] = -1  # the trainer keeps the saved budget
     step, total = int(state["counters"]["step"]), int(state["counters"]["total_steps"])
     budget = cfg.steps_per_task if "steps_per_task" in given else total
-    if step >= budget:
+    evaluations = json.loads(state.get("evaluations") or "{}").get(state.get("split"), [])
+    evaluated = bool(evaluations) and int(evaluations[-1][0]) == step  # else its final evaluation failed
+    if step >= budget and evaluated:
         raise RunFinished(
             f"{run_dir} is finished: it trained {step:,} steps per task (its budget). To train it further, "
             f"give a larger budget: {PROG} --resume {run_dir} --steps-per-task {2 * step}"

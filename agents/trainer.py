@@ -413,6 +413,7 @@ class Trainer:
         cfg = self.agent_config
         # the first reset seeds the envs; its seed is also the goal seed of fixed goals
         obs, _ = self.envs.reset(seed=self.cfg.seed if self.episode == 0 else None)
+        self._check_finite("observation", obs["observation"])
         ep_return = np.zeros(self.n_envs)
         ep_success = np.zeros(self.n_envs, dtype=bool)
         sums: dict[str, float] = {}

@@ -76,9 +76,16 @@ def cmd_embed(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
+    env_id = resolve_id(args.env_id)  # a typo names the closest id
+    if suite_of(env_id, task=args.task).family != "metaworld":
+        raise ValueError(
+            f"demo steps Meta-World ids with Meta-World's scripted policies; for {env_id} run "
+            f"`bcmdp evaluate --policy oracle --env {env_id} --out oracle.json`"
+        )
     from bcmdp.envs.metaworld import scripted_action
 
-    envs = gym.make_vec(args.env_id, max_episode_steps=args.steps)
+    extra = {"task": args.task} if args.task else {}
+    envs = gym.make_vec(env_id, max_episode_steps=args.steps, **extra)
     obs, _ = envs.reset(seed=args.seed)
     succeeded = np.zeros(envs.num_envs, dtype=bool)
     returns = np.zeros(envs.num_envs)
@@ -90,7 +97,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         succeeded |= info["success"] > 0
     elapsed = time.perf_counter() - start
     envs.close()
-    print(f"{args.env_id}: one episode per task with Meta-World's scripted policies, seed {args.seed}")
+    print(f"{env_id}: one episode per task with Meta-World's scripted policies, seed {args.seed}")
     for task, ok, ret in zip(envs.tasks, succeeded, returns):
         print(f"  {task:24s} success={int(ok)}  return={ret:8.1f}")
     print(f"success rate {succeeded.mean():.2f}; {args.steps * len(envs.tasks) / elapsed:.0f} env steps/s")
@@ -245,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("env_id", nargs="?", default="bcmdp/MT10-v0", help="env id (default: bcmdp/MT10-v0)")
     p.add_argument("--steps", type=int, default=150, help="steps of the one episode per task (default: 150)")
     p.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
+    p.add_argument("--task", default=None, help="the task, for bcmdp/MT1-v0")
     p.set_defaults(func=cmd_demo)
 
     p = command(

@@ -67,3 +67,83 @@ def test_demo_runs_the_scripted_policies(env_id):
     assert out.returncode == 0, out.stderr
     rate = float(out.stdout.split("success rate ")[1].split(";")[0])
     assert rate >= 0.9, out.stdout
+
+
+def test_help_shows_each_default_once_and_percent_signs_as_written():
+    from bcmdp.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if a.dest == "command"]
+    for name, command in sub.choices.items():
+        text = command.format_help()
+        assert "(default: None)" not in text and "%%" not in text, name
+        for action in command._actions:
+            assert action.help, f"bcmdp {name} {action.option_strings or action.dest} has no help"
+    assert "95% bootstrap CI" in " ".join(sub.choices["report"].format_help().split())
+
+
+@pytest.mark.parametrize("argv", [["describe", "bcmdp/MT50-v0"], ["list", "--tasks"]], ids=" ".join)
+def test_output_into_a_closed_pipe_ends_quietly(argv):
+    exe = shutil.which("bcmdp")
+    cmd = " ".join([exe or f"{sys.executable} -m bcmdp.cli", *argv]) + " | head -n 1"
+    out = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True, timeout=120)
+    assert out.stdout.count("\n") == 1
+    assert out.stderr == "", out.stderr  # no BrokenPipeError traceback
+    assert out.returncode in (0, 141)  # 141 = 128 + SIGPIPE, as `yes | head` gives
+
+
+def test_an_error_inside_the_policy_shows_where_it_came_from(tmp_path):
+    policy = tmp_path / "my_agent.py"
+    policy.write_text(
+        "import numpy as np\n"
+        "\n"
+        "def features(obs):\n"
+        "    return np.ones((3, 5)) @ obs['observation']  # a shape mistake in the user's code\n"
+        "\n"
+        "def act(obs):\n"
+        "    return features(obs)\n"
+    )
+    argv = ["evaluate", "--policy", f"{policy}:act", "--env", "Toy-ZS-v0", "--split", "test"]
+    argv += ["--no-progress", "--out", str(tmp_path / "r.json")]
+    out = bcmdp(*argv)
+    assert out.returncode == 2
+    err = out.stderr
+    assert "the policy raised ValueError in __call__(obs) at step 0 of episode 0" in err
+    assert "tasks 'reach-yellow', 'halfway-blue', 'mirror-green'" in err
+    assert f'File "{policy}", line 7, in act' in err and f'File "{policy}", line 4, in features' in err
+    assert "bcmdp/evaluation" not in err and "--debug shows the full traceback" in err
+    full = bcmdp(*argv, "--debug")
+    assert full.returncode == 1 and "Traceback (most recent call last)" in full.stderr
+    assert "bcmdp/evaluation/protocol.py" in full.stderr and "PolicyFailure" in full.stderr
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_a_key_error_in_the_policy_is_reported_like_any_other(tmp_path):
+    policy = tmp_path / "keys.py"
+    policy.write_text("def act(obs):\n    return obs['one_hot']\n")
+    out = bcmdp("evaluate", "--policy", f"{policy}:act", "--env", "Toy-v0", "--no-progress", "--out",
+                str(tmp_path / "r.json"))  # fmt: skip
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "the policy raised KeyError in __call__(obs) at step 0" in out.stderr
+    assert f'File "{policy}", line 2, in act' in out.stderr
+
+
+def test_a_rendering_env_left_open_exits_without_a_teardown_traceback():
+    import ctypes.util
+
+    code = (
+        "import gymnasium as gym, bcmdp\n"
+        "env = gym.make('bcmdp/MT1-v0', task='reach', render_mode='rgb_array', width=32, height=32)\n"
+        "env.reset(seed=0)\n"
+        "print(env.render().shape)\n"  # and no env.close(): Python's exit must tidy up
+    )
+    backends = [b for b, lib in (("osmesa", "OSMesa"), ("egl", "EGL")) if ctypes.util.find_library(lib)]
+    assert backends, "neither OSMesa nor EGL is installed (CI installs libosmesa6)"
+    for backend in backends:
+        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+        cmd = [sys.executable, "-c", code]
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+        if out.returncode != 0 and backend == "egl" and "(32, 32, 3)" not in out.stdout:
+            continue  # no usable EGL display on this machine
+        assert out.stdout.strip() == "(32, 32, 3)", out.stderr
+        assert "Traceback" not in out.stderr and "Exception ignored" not in out.stderr, (backend, out.stderr)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 from bcmdp.cli import main
@@ -158,3 +159,21 @@ def test_interrupted_evaluate_writes_nothing(tmp_path) -> None:
     assert f"interrupted; {out} was not written" in proc.stderr
     assert out.read_text() == "an older result"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "stopper.py"]
+
+
+def test_report_plots_show_a_zero_and_count_seeds_in_words(tmp_path, saved_figures) -> None:
+    files = [tmp_path / "zeros.json", tmp_path / "oracle_0.json", tmp_path / "oracle_1.json"]
+    for path, policy, seed in zip(files, ("zeros", "oracle", "oracle"), (0, 0, 1)):
+        argv = ["evaluate", "--policy", policy, *ENV, "--episodes", "2", "--seed", str(seed)]
+        assert run(*argv, "--no-progress", "--out", str(path)) == 0
+    assert run("report", *map(str, files), "--out", str(tmp_path / "r")) == 0
+    (bars,) = [f.axes[0] for f in saved_figures if f.axes[0].get_title().startswith("Per-task success")]
+    (profile,) = [f.axes[0] for f in saved_figures if f.axes[0].get_title().startswith("Performance")]
+    legend = [t.get_text() for t in bars.get_legend().get_texts()]
+    assert legend == ["oracle (2 seeds)", "zeros (1 seed)"]
+    assert [t.get_text() for t in profile.get_legend().get_texts()] == legend
+    # the zero bars show: a line at 0 in the method's colour, above the bottom of the axes
+    zeros_colour = bars.patches[-1].get_facecolor()
+    tops = [c for c in bars.collections if np.allclose(c.get_colors()[0], zeros_colour)]
+    assert tops and all(seg[0][1] == 0.0 for seg in tops[0].get_segments())
+    assert bars.get_ylim()[0] < 0 and profile.get_ylim()[0] < 0

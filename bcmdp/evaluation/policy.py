@@ -287,13 +287,12 @@ BUILTIN = {"random": RandomPolicy, "zeros": ZeroPolicy, "oracle": OraclePolicy}
 def load_policy(spec: str | Any, context: PolicyContext) -> Any:
     """A policy (with ``reset``) from a command-line name or an object; see the module docstring."""
     if not isinstance(spec, str | Path):
+        _no_options(context, repr(spec))
         return _instantiate(spec, context, repr(spec))
     spec = str(spec)
     for predicate, loader in _LOADERS:
         if predicate(spec):
             return as_policy(loader(spec, context), spec)
-    if spec in BUILTIN:
-        return _instantiate(BUILTIN[spec], context, spec)
     path = Path(spec)
     if path.exists():
         for name, plugin in entry_point_loaders():
@@ -304,6 +303,9 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
                     first = str(err).splitlines()[0] if str(err) else type(err).__name__
                     raise PolicyLoadError(f"the {name!r} policy loader failed on {spec}: {first}") from err
                 return as_policy(loaded, spec)
+    _no_options(context, spec)  # only a loader reads them: never ignore them silently
+    if spec in BUILTIN:
+        return _instantiate(BUILTIN[spec], context, spec)
     if path.suffix == ".zip" or (path.is_file() and zipfile.is_zipfile(path)):
         if context is None:
             return SB3Policy(load_sb3_model(path, trust_pickle=False))
@@ -327,6 +329,15 @@ def load_policy(spec: str | Any, context: PolicyContext) -> Any:
         + " pass a saved model path, 'package.module:attribute', 'file.py:attribute', or one of "
         + ", ".join(repr(b) for b in BUILTIN)
     )
+
+
+def _no_options(context: PolicyContext | None, name: str) -> None:
+    options = dict(getattr(context, "options", None) or {})
+    if options:
+        raise PolicyLoadError(
+            f"policy options {sorted(options)} were given, but {name} is not loaded by a policy loader that "
+            "reads them (options are for saved runs, e.g. the bundled agents' allow_new_embeddings)"
+        )
 
 
 DEFAULT_KEYS = ("protocol", "episodes_per_task", "max_episode_steps", "goals", "seed", "env_kwargs")
@@ -681,11 +692,12 @@ def load_sb3_model(
     custom = _sb3_replacements(path, algo, data, observation_space, action_space)
     try:
         return algo.load(str(path), device="cpu", custom_objects=custom)
-    except (RuntimeError, ValueError, KeyError) as err:
+    except Exception as err:  # e.g. weights of other sizes, or a weights file that is not weights only
         first = str(err).strip().splitlines()[0][:300] if str(err).strip() else type(err).__name__
         raise PolicyLoadError(
-            f"{path}: the saved weights do not fit this env's observation and action spaces ({first}); "
-            "evaluate it on the env (and context, embedding model) it was trained on"
+            f"{path}: its weights could not be loaded for this env's observation and action spaces "
+            f"({type(err).__name__}: {first}); evaluate it on the env (and context, embedding model) it was "
+            "trained on"
         ) from err
 
 

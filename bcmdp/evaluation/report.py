@@ -211,6 +211,13 @@ def _pyplot():
     return plt
 
 
+def _save(plt: Any, fig: Any, path: Path) -> None:
+    """Write the figure as a PNG atomically (a killed report leaves the old plot or the new one)."""
+    with atomic_write(path) as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+
+
 def plot_task_success(comp: Comparison, path: Path) -> Path:
     """Grouped bars: per-task success (mean over seeds, standard-error whiskers), one colour per method."""
     plt = _pyplot()
@@ -238,8 +245,7 @@ def plot_task_success(comp: Comparison, path: Path) -> Path:
     ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
     return path
 
 
@@ -266,8 +272,7 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
     return path
 
 
@@ -292,8 +297,7 @@ def plot_performance_profile(comp: Comparison, path: Path, seed: int = 0) -> Pat
     ax.legend(title="method (95% CI band)", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
     return path
 
 

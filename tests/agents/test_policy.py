@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import gymnasium as gym
+import matplotlib.colors
 import numpy as np
 import pytest
 
@@ -38,6 +39,7 @@ def trained(tmp_path_factory):
         eval_every=0,
         eval_episodes=1,
         run_dir=str(run),
+        seed=3,
         interpret=False,
         tensorboard=False,
         progress=False,
@@ -114,9 +116,22 @@ def test_agent_policy_refuses_observations_it_cannot_read(trained):
         policy({**obs, "task_id": obs["task_id"] + 100})
 
 
-def test_interpret_cli_writes_the_figures_from_a_checkpoint(trained, tmp_path, capsys):
+def test_interpret_cli_writes_the_figures_from_a_checkpoint(trained, tmp_path, capsys, saved_figures):
     run, trainer = trained
     assert interpret.main([str(run), "--out", str(tmp_path)]) == 0
+    labelled = 0
+    for fig in saved_figures:  # every cell label is legible: big enough, and dark on light or light on dark
+        for ax in fig.axes:
+            if not ax.get_images():
+                continue  # a colour bar
+            image = ax.get_images()[0]
+            for text in ax.texts:
+                col, row = (round(v) for v in text.get_position())
+                cell = image.cmap(image.norm(image.get_array()[row, col]))
+                contrast = abs(_luminance(cell) - _luminance(matplotlib.colors.to_rgba(text.get_color())))
+                assert contrast > 0.4 and text.get_fontsize() >= 6.5, (text.get_text(), text.get_color())
+                labelled += 1
+    assert labelled == 12 * 3 + 2 * 12 * 12  # attention (12 tasks x 3 encoders) and both similarity panels
     for name in ("attention.png", "similarity.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     data = json.loads((tmp_path / "interpret.json").read_text())
@@ -132,3 +147,32 @@ def test_interpret_cli_writes_the_figures_from_a_checkpoint(trained, tmp_path, c
     np.testing.assert_allclose(
         np.asarray(data["context_similarity"]), interpret.cosine_similarity(z), atol=1e-6
     )
+
+
+def _luminance(rgba) -> float:
+    r, g, b = rgba[:3]
+    return 0.299 * r + 0.587 * g + 0.114 * b
+
+
+def test_bcmdp_evaluate_of_a_run_uses_its_own_settings_unless_told_and_says_so(trained, tmp_path, capsys):
+    run, trainer = trained
+    base = ["evaluate", "--policy", str(run), "--env", "bcmdp/Toy-ZS-v0", "--no-progress"]
+    assert cli.main([*base, "--out", str(tmp_path / "own.json")]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert (
+        "no --protocol given: using the run's own evaluation settings (protocol care, episodes per task 1, "
+        "max episode steps 50, goals fixed, seed 3; from the 'agents' policy loader), so this scores it on "
+        "its training goals"
+    ) in err
+    assert "Pass --protocol metaworld to score it on new goals" in err
+    own = bcmdp.evaluation.load_result(tmp_path / "own.json")
+    assert (own["protocol"]["name"], own["protocol"]["goals"], own["seed"]) == ("care", "fixed", 3)
+    # the number the trainer reported for its training split, reproduced
+    assert own["tasks"] == trainer.evaluations["train"][-1][1]["tasks"]
+
+    argv = [*base, "--protocol", "metaworld", "--episodes", "2", "--out", str(tmp_path / "new.json")]
+    assert cli.main(argv) == 0
+    assert "run's own" not in capsys.readouterr().err
+    new = bcmdp.evaluation.load_result(tmp_path / "new.json")
+    assert (new["protocol"]["name"], new["protocol"]["goals"], new["seed"]) == ("metaworld", "resample", 0)
+    assert RUN_LOADER.defaults(str(run / "checkpoint.pt"))["seed"] == 3

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -14,6 +15,7 @@ import torch
 import bcmdp  # noqa: F401
 from agents.checkpoint import load_checkpoint
 from agents.trainer import TrainConfig, Trainer
+from tests._runs import tiny_config
 
 TINY = (
     "hidden_dim=32",
@@ -27,22 +29,8 @@ TINY = (
 
 
 def _config(run_dir, **kw) -> TrainConfig:
-    base = dict(
-        env_id="bcmdp/Toy-v0",
-        agent="care-toy",
-        steps_per_task=250,
-        eval_every=100,
-        eval_episodes=2,
-        checkpoint_every=100,
-        run_dir=str(run_dir),
-        seed=3,
-        interpret=False,
-        tensorboard=False,
-        progress=False,
-        agent_overrides=TINY,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    base = dict(steps_per_task=250, eval_every=100, eval_episodes=2, checkpoint_every=100, seed=3)
+    return tiny_config(run_dir, **{**base, "agent_overrides": TINY, **kw})
 
 
 def _train(cfg: TrainConfig, resume: bool = False, interrupt_at: int | None = None):
@@ -145,3 +133,27 @@ def test_toy_single_env_rng_state_round_trips_through_json():
         ob, ib = b.reset()
         assert ia["task"] == ib["task"]
         np.testing.assert_array_equal(oa["observation"], ob["observation"])
+
+
+def test_resume_cleans_crash_leftovers_and_survives_damaged_logs(tmp_path):
+    run = tmp_path / "r"
+    _train(_config(run, steps_per_task=100, eval_every=50))
+    # what a SIGKILL leaves: temporary files of atomic writes, half an appended line, a clobbered log
+    leftovers = [run / ".checkpoint.pt.k1ll3d.tmp", run / ".eval-all.json.x7y8z9.tmp"]
+    for tmp in leftovers:
+        tmp.write_bytes(b"half a file")
+    with (run / "train.csv").open("a") as fh:
+        fh.write("10")  # the start of a row "100,..." cut off by the kill
+    (run / "eval.csv").write_bytes(b"\xff\xfe\x00 not text at all")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _, resumed, summary = _train(_config(run, steps_per_task=150, eval_every=50), resume=True)
+    said = [str(w.message) for w in caught]
+    assert any("eval.csv could not be read" in m for m in said)
+    assert any("dropped 1 damaged row" in m for m in said)
+    assert not summary["stopped_early"] and resumed.step == 150
+    assert not any(tmp.exists() for tmp in leftovers)
+    steps = [line.split(",")[0] for line in (run / "train.csv").read_text().splitlines()[1:]]
+    assert steps == ["50", "100", "150"]
+    assert [line.split(",")[0] for line in (run / "eval.csv").read_text().splitlines()[1:]] == ["150"]
+    assert len(list(run.glob("eval.csv.corrupt-*"))) == 1  # kept aside, not deleted

@@ -17,6 +17,7 @@ from agents.registry import PRESETS, preset_for
 from agents.run_log import CSVLog, hparam_table
 from agents.train import main
 from agents.trainer import TrainConfig
+from tests._runs import tiny_config
 
 TINY = [
     "--set", "hidden_dim=32",
@@ -236,3 +237,78 @@ def test_cli_resume_extends_a_finished_run(tmp_path):
     assert data["counters"]["step"] == 100
     # the agent config came from the checkpoint, not from the preset's defaults
     assert json.loads(data["config"]["agent"])["hidden_dim"] == 32
+
+
+def test_a_non_finite_transition_is_never_stored(tmp_path):
+    from agents.trainer import NonFiniteTransition, Trainer
+
+    trainer = Trainer(tiny_config(tmp_path / "run"), quiet=True)
+    real_step = trainer.envs.step
+
+    def blows_up_at_step_60(actions):  # the simulator of task 2 returns a NaN reward once
+        obs, reward, terminated, truncated, info = real_step(actions)
+        if trainer.step == 60:
+            reward = reward.copy()
+            reward[2] = np.nan
+        return obs, reward, terminated, truncated, info
+
+    trainer.envs.step = blows_up_at_step_60
+    message = (
+        r"non-finite reward \[nan\] for task 'reach-blue' at step 60 per task: the environment produced "
+        r"it. Nothing of this step was stored; the last checkpoint \(step 50\) is intact"
+    )
+    with pytest.raises(NonFiniteTransition, match=message):
+        trainer.run()
+    trainer.close()
+    assert trainer.buffer.size.tolist() == [60] * 12 and np.isfinite(trainer.buffer.reward).all()
+    assert load_checkpoint(tmp_path / "run")["counters"]["step"] == 50
+
+
+def test_diverged_networks_stop_the_run_before_the_env_steps(tmp_path):
+    from agents.trainer import NonFiniteTransition, Trainer
+
+    trainer = Trainer(tiny_config(tmp_path / "run"), quiet=True)
+    with torch.no_grad():
+        for p in trainer.agent.actor.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(NonFiniteTransition, match="non-finite action .* networks have diverged"):
+        trainer.run()  # random actions for the 20 init steps, then the actor acts
+    trainer.close()
+    assert trainer.buffer.size.tolist() == [20] * 12
+
+
+def test_the_run_is_checkpointed_before_anything_after_training_can_fail(tmp_path):
+    from agents.trainer import Trainer
+
+    run = tmp_path / "run"
+    trainer = Trainer(tiny_config(run, steps_per_task=50, checkpoint_every=10**6), quiet=True)
+    (run / "eval-all.json").mkdir()  # the final evaluation's record cannot be written there
+    with pytest.raises(OSError):
+        trainer.run()
+    trainer.close()
+    assert load_checkpoint(run)["counters"]["step"] == 50  # the training is not lost
+    (run / "eval-all.json").rmdir()
+    assert main(["--resume", str(run)]) == 0  # a resume runs the missing final evaluation
+    assert json.loads((run / "eval-all.json").read_text())["time_series"]["steps_per_task"] == [50]
+
+
+def test_the_summary_names_what_its_success_is_measured_on(tmp_path, capsys):
+    argv = ["--env-id", "bcmdp/Toy-ZS-v0", "--agent", "care-toy", "--steps-per-task", "50"]
+    argv += ["--eval-every", "0", "--eval-episodes", "1", "--run-dir", str(tmp_path / "r"), "--no-progress"]
+    assert main([*argv, *TINY]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "on its training goals (the one goal per task that seed 0 fixes; protocol care" in out
+    assert "on the held-out test tasks" in out
+    assert f"bcmdp evaluate --policy {tmp_path / 'r'} --env bcmdp/Toy-ZS-v0 --protocol metaworld" in out
+    summary = json.loads(out[out.index("{") : out.index("}") + 1])
+    assert summary["success_goals"] == "training goals"
+
+
+def test_a_sac_run_writes_no_meaningless_similarity_figure(tmp_path):
+    run = tmp_path / "sac"
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "sac-toy", "--steps-per-task", "50", "--eval-every", "0"]
+    argv += ["--eval-episodes", "1", "--run-dir", str(run), "--no-progress", "--no-tensorboard"]
+    argv += ["--set", "hidden_dim=16", "--set", "init_steps=20", "--set", "batch_per_task=8"]
+    assert main([*argv, "--set", "num_threads=1", "--set", "buffer_capacity=2400"]) == 0
+    assert (run / "interpret.json").is_file()
+    assert not (run / "similarity.png").exists() and not (run / "attention.png").exists()

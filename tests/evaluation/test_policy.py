@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import base64
+import io
+import json
+import pickle
 import textwrap
+import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -95,12 +101,13 @@ def test_registered_loader_is_used(tmp_path) -> None:
         evaluate(str(ckpt), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2)
 
 
-def test_sb3_adapter_on_a_saved_model(tmp_path) -> None:
+@pytest.fixture(scope="module")
+def sac_toy(tmp_path_factory):
+    """A Stable-Baselines3 SAC saved after a few hundred toy steps: ``(model, path)``."""
+    import torch
     from stable_baselines3 import SAC
 
-    from bcmdp.evaluation import SB3Policy, load_policy
-    from bcmdp.evaluation.policy import PolicyContext
-
+    torch.set_num_threads(1)
     model = SAC(
         "MultiInputPolicy",
         gym.make("bcmdp/Toy-v0"),
@@ -112,8 +119,16 @@ def test_sb3_adapter_on_a_saved_model(tmp_path) -> None:
         device="cpu",
     )
     model.learn(total_timesteps=300)
-    path = tmp_path / "sac_toy.zip"
+    path = tmp_path_factory.mktemp("sb3") / "sac_toy.zip"
     model.save(path)
+    return model, path
+
+
+def test_sb3_adapter_on_a_saved_model(sac_toy) -> None:
+    from bcmdp.evaluation import SB3Policy, load_policy
+    from bcmdp.evaluation.policy import PolicyContext
+
+    model, path = sac_toy
 
     result = evaluate(str(path), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=3, seed=0)
     validate_record(result)
@@ -137,3 +152,104 @@ def test_sb3_adapter_on_a_saved_model(tmp_path) -> None:
         [t["returns"] for t in mem["tasks"]], [t["returns"] for t in result["tasks"]], atol=1e-4
     )
 
+
+
+class _RunsCode:
+    """What a crafted model file holds: an object whose unpickling writes a file (any code could run)."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (Path(self.marker), "code from the file ran"))
+
+
+def _craft(src: Path, dst: Path, marker: Path, extra_entry: bool = False, weights: bool = False) -> Path:
+    """A copy of an SB3 archive in which every pickled entry of ``data`` (and, with ``weights``, the
+    policy weights) would run code when unpickled; ``extra_entry`` adds a pickled entry SB3 does not use."""
+    evil = base64.b64encode(pickle.dumps(_RunsCode(marker))).decode()
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for name in zin.namelist():
+            content = zin.read(name)
+            if name == "data":
+                data = json.loads(content)
+                for entry in data.values():
+                    if isinstance(entry, dict) and ":serialized:" in entry:
+                        entry[":serialized:"] = evil
+                if extra_entry:
+                    data["payload"] = {":type:": "<class 'builtins.object'>", ":serialized:": evil}
+                content = json.dumps(data).encode()
+            if weights and name == "policy.pth":
+                import torch
+
+                buf = io.BytesIO()
+                torch.save({"weight": _RunsCode(marker)}, buf)
+                content = buf.getvalue()
+            zout.writestr(name, content)
+    return dst
+
+
+def test_no_code_runs_from_an_sb3_archive_unless_asked_by_name(sac_toy, tmp_path) -> None:
+    model, path = sac_toy
+    marker = tmp_path / "ran.txt"
+    # every pickled entry of the file would run code; named checkpoint.pt, as a torch file would be
+    crafted = _craft(path, tmp_path / "checkpoint.pt", marker)
+    record = evaluate(str(crafted), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2, seed=0)
+    original = evaluate(model, "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=2, seed=0)
+    assert not marker.exists()
+    # the same model: its weights, the env's spaces, the algorithm's own policy class
+    np.testing.assert_allclose(
+        [t["returns"] for t in record["tasks"]], [t["returns"] for t in original["tasks"]], atol=1e-4
+    )
+
+    extra = _craft(path, tmp_path / "extra.zip", marker, extra_entry=True)
+    with pytest.raises(PolicyLoadError, match=r"will not unpickle \(payload .*--trust-pickle"):
+        evaluate(str(extra), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
+    bad_weights = _craft(path, tmp_path / "weights.zip", marker, weights=True)
+    with pytest.raises(PolicyLoadError, match="its weights could not be loaded"):
+        evaluate(str(bad_weights), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
+    assert not marker.exists()
+
+    # asked for by name, SB3's own loader unpickles the file: the crafted objects are live
+    with pytest.raises(Exception):  # noqa: B017 - whatever the crafted objects break after running
+        evaluate(str(crafted), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1, trust_pickle=True)
+    assert marker.read_text() == "code from the file ran"
+
+
+def test_a_crafted_torch_file_with_the_agents_tag_is_refused_without_running(tmp_path) -> None:
+    import torch
+
+    from agents.checkpoint import FORMAT
+
+    marker = tmp_path / "ran.txt"
+    path = tmp_path / "model.pt"
+    torch.save({"format": FORMAT, "format_version": 1, "config": {}, "agent": _RunsCode(marker)}, path)
+    with pytest.raises(PolicyLoadError, match="'agents' policy loader failed.*not a readable checkpoint"):
+        evaluate(str(path), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
+    assert not marker.exists()
+
+
+def test_sb3_models_that_do_not_fit_the_env_say_so_before_stepping(sac_toy, tmp_path) -> None:
+    _, path = sac_toy
+    with pytest.raises(PolicyLoadError, match=r"obs\['observation'\] of size 12 .*Box of shape \(39,\)"):
+        evaluate(str(path), "bcmdp/MT1-v0", env_kwargs={"task": "reach"}, episodes_per_task=1)
+    with pytest.raises(PolicyLoadError, match=r"missing \['embedding'\].*--env-kwargs"):
+        evaluate(str(path), "bcmdp/Toy-v0", episodes_per_task=1, env_kwargs={"context": "task_id"})
+
+
+def test_ppo_archives_are_recognised(tmp_path) -> None:
+    import torch
+    from stable_baselines3 import PPO
+
+    from bcmdp.evaluation.policy import sb3_algorithm_of
+
+    torch.set_num_threads(1)
+    model = PPO("MultiInputPolicy", gym.make("bcmdp/Toy-v0"), n_steps=16, batch_size=16, device="cpu")
+    model.learn(16)
+    model.save(tmp_path / "ppo.zip")
+    assert sb3_algorithm_of(tmp_path / "ppo.zip") == "stable_baselines3:PPO"
+    record = evaluate(str(tmp_path / "ppo.zip"), "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
+    direct = evaluate(model, "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
+    np.testing.assert_allclose(
+        [t["returns"] for t in record["tasks"]], [t["returns"] for t in direct["tasks"]], atol=1e-4
+    )

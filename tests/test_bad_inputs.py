@@ -1,0 +1,529 @@
+"""Bad input on every surface of bcmdp gets a clear error that names the fix, before anything is lost.
+
+One parametrised table per surface: the env, the vector env, ``evaluate``, ``bcmdp report``, the
+trainer's command line, checkpoints and the embedding cache. Each row is an input a careless or hostile
+user gave once, and the words of the error that must tell them what to do. A new class of fault gets a
+row in the table of its surface.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import bcmdp  # noqa: F401  (registers the ids)
+from agents.train import main as train_main
+from bcmdp import embeddings as E
+from bcmdp.cli import main as cli_main
+from bcmdp.evaluation import PolicyLoadError, evaluate, save_result, validate_record
+from bcmdp.evaluation.report import write_report
+from tests._runs import tiny_config
+
+TOY_ZS_TEST = ("reach-yellow", "halfway-blue", "mirror-green")
+
+
+def _step(env_id: str, action, **kwargs):
+    env = gym.make(env_id, **kwargs)
+    try:
+        env.reset(seed=0)
+        env.step(action)
+    finally:
+        env.close()
+
+
+def _vec_step(env_id: str, make_actions, **kwargs):
+    envs = gym.make_vec(env_id, **kwargs)
+    try:
+        envs.reset(seed=0)
+        envs.step(make_actions(envs))
+    finally:
+        envs.close()
+
+
+def _vec_partial_first_reset(env_id: str, **kwargs):
+    envs = gym.make_vec(env_id, **kwargs)
+    try:
+        mask = np.zeros(envs.num_envs, dtype=bool)
+        mask[0] = True
+        envs.reset(seed=0, options={"reset_mask": mask})
+    finally:
+        envs.close()
+
+
+# -- the single env -------------------------------------------------------------------------------------
+
+ENV_CASES = {
+    "toy keyword typo": (lambda: gym.make("bcmdp/Toy-v0", splt="test"), TypeError, "did you mean 'split'"),
+    "metaworld keyword typo": (
+        lambda: gym.make("bcmdp/MT10-v0", goal="fixed"),
+        TypeError,
+        "did you mean 'goals'",
+    ),
+    "toy NaN action": (lambda: _step("bcmdp/Toy-v0", [np.nan, 0.0]), ValueError, "not finite"),
+    "toy action of the wrong shape": (
+        lambda: _step("bcmdp/Toy-v0", np.zeros((1, 2))),
+        ValueError,
+        r"action must have shape \(2,\)",
+    ),
+    "metaworld inf action": (
+        lambda: _step("bcmdp/MT1-v0", [np.inf, 0, 0, 0], task="reach"),
+        ValueError,
+        "not finite",
+    ),
+    "reset option typo": (
+        lambda: gym.make("bcmdp/Toy-v0").reset(options={"taks": "reach-red"}),
+        ValueError,
+        "did you mean 'task'",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", ENV_CASES, ids=list(ENV_CASES))
+def test_env(case):
+    make, error, message = ENV_CASES[case]
+    with pytest.raises(error, match=message):
+        make()
+
+
+# -- the vector env -------------------------------------------------------------------------------------
+
+VECTOR_CASES = {
+    "toy make_vec keyword typo": (
+        lambda: gym.make_vec("bcmdp/Toy-v0", splt="test"),
+        TypeError,
+        "unknown make_vec keyword 'splt'; did you mean 'split'",
+    ),
+    "async metaworld keyword typo, named before any worker starts": (
+        lambda: gym.make_vec("bcmdp/MT10-ZS-v0", split="test", vector_strategy="async", goal="fixed"),
+        TypeError,
+        "unknown make_vec keyword 'goal'; did you mean 'goals'",
+    ),
+    "toy transposed actions": (
+        lambda: _vec_step("bcmdp/Toy-v0", lambda e: np.zeros((2, e.num_envs))),
+        ValueError,
+        r"shape \(12, 2\).*got \(2, 12\) \(transposed\?\)",
+    ),
+    "toy flat actions": (
+        lambda: _vec_step("bcmdp/Toy-v0", lambda e: np.zeros(2 * e.num_envs)),
+        ValueError,
+        r"shape \(12, 2\) \(one row per sub-env\), got \(24,\)",
+    ),
+    "toy NaN in one sub-env": (
+        lambda: _vec_step("bcmdp/Toy-v0", lambda e: np.where(np.eye(e.num_envs, 2) > 0, np.nan, 0.0)),
+        ValueError,
+        "sub-env 0 is not finite",
+    ),
+    "metaworld transposed actions": (
+        lambda: _vec_step("bcmdp/MT10-ZS-v0", lambda e: np.zeros((4, 2)), split="test"),
+        ValueError,
+        r"\(transposed\?\)",
+    ),
+    "toy partial first reset_mask": (
+        lambda: _vec_partial_first_reset("bcmdp/Toy-v0"),
+        ValueError,
+        "out of the first reset",
+    ),
+    "metaworld partial first reset_mask": (
+        lambda: _vec_partial_first_reset("bcmdp/MT10-ZS-v0", split="test"),
+        ValueError,
+        "out of the first reset",
+    ),
+    "num_envs that does not fit the tasks": (
+        lambda: gym.make_vec("bcmdp/Toy-v0", num_envs=5),
+        ValueError,
+        "num_envs=5 does not fit the 12 tasks",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", VECTOR_CASES, ids=list(VECTOR_CASES))
+def test_vector_env(case):
+    make, error, message = VECTOR_CASES[case]
+    with pytest.raises(error, match=message):
+        make()
+
+
+def test_a_later_partial_reset_still_works():
+    envs = gym.make_vec("bcmdp/Toy-v0")
+    envs.reset(seed=0)
+    mask = np.zeros(envs.num_envs, dtype=bool)
+    mask[3] = True
+    before = envs.step(np.zeros((envs.num_envs, 2)))[0]["observation"]
+    obs, _ = envs.reset(options={"reset_mask": mask})
+    np.testing.assert_array_equal(obs["observation"][~mask], before[~mask])
+    assert not np.array_equal(obs["observation"][mask], before[mask])
+
+
+# -- evaluate ---------------------------------------------------------------------------------------------
+
+TOY = {"env_id": "bcmdp/Toy-ZS-v0", "split": "test"}
+
+EVALUATE_CASES = {
+    "built-in policy typo": (dict(policy="orcale"), PolicyLoadError, "did you mean 'oracle'"),
+    "protocol typo": (dict(protocol="cara"), ValueError, "did you mean 'care'"),
+    "no episodes": (dict(episodes_per_task=0), ValueError, "episodes_per_task must be at least 1"),
+    "episode length of the wrong type": (dict(max_episode_steps=2.5), TypeError, "must be an int"),
+    "goal mode typo": (dict(goals="fixd"), ValueError, "did you mean 'fixed'"),
+    "vector strategy typo": (dict(vector_strategy="asynch"), ValueError, "did you mean 'async'"),
+    "out_of_range typo": (dict(out_of_range="clp"), ValueError, "did you mean 'clip'"),
+    "env keyword typo": (dict(env_kwargs={"contxt": "task_id"}), TypeError, "did you mean 'context'"),
+    "a policy option nothing reads": (
+        dict(policy_options={"deterministic": "false"}),
+        PolicyLoadError,
+        "but oracle is not loaded by a policy loader that reads them",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", EVALUATE_CASES, ids=list(EVALUATE_CASES))
+def test_evaluate(case):
+    kwargs, error, message = EVALUATE_CASES[case]
+    kwargs = {"policy": "oracle", **TOY, "episodes_per_task": 1, **kwargs}
+    with pytest.raises(error, match=message):
+        evaluate(kwargs.pop("policy"), kwargs.pop("env_id"), **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("out", "message"),
+    [("{tmp}", "is a folder; give a file name"), ("{tmp}/a-file/result.json", "cannot write")],
+    ids=["out is a folder", "out under a file"],
+)
+def test_evaluate_checks_out_before_evaluating(tmp_path, capsys, out, message):
+    (tmp_path / "a-file").write_text("")
+    policy = tmp_path / "noisy.py"  # importing it would leave a mark: the evaluation had begun
+    policy.write_text(
+        f"from pathlib import Path\nPath({str(tmp_path / 'imported')!r}).write_text('x')\n"
+        "def act(obs):\n    return obs['observation'][:, :2] * 0\n"
+    )
+    argv = ["evaluate", "--policy", f"{policy}:act", "--env", "Toy-ZS-v0", "--no-progress"]
+    assert cli_main([*argv, "--out", out.format(tmp=tmp_path)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "imported").exists()
+
+
+CLI_CASES = {
+    "demo of an id typo": (["demo", "MT10-v1"], "did you mean 'bcmdp/MT10-v0'"),
+    "demo of a toy id": (["demo", "Toy-v0"], "bcmdp evaluate --policy oracle"),
+    "describe of an id typo": (["describe", "Toy-ZZ-v0"], "did you mean 'bcmdp/Toy-ZS-v0'"),
+    "evaluate with an env keyword typo": (
+        ["evaluate", "--policy", "oracle", "--env", "Toy-v0", "--env-kwargs", '{"goal": "fixed"}'],
+        "did you mean 'goals'",
+    ),
+    "evaluate with a policy option without a value": (
+        ["evaluate", "--policy", "oracle", "--env", "Toy-v0", "--policy-option", "allow"],
+        "--policy-option expects KEY=VALUE",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", CLI_CASES, ids=list(CLI_CASES))
+def test_cli(case, tmp_path, capsys):
+    argv, message = CLI_CASES[case]
+    if argv[0] == "evaluate":
+        argv = [*argv, "--no-progress", "--out", str(tmp_path / "r.json")]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith(f"bcmdp {argv[0]}: error:")
+    assert not (tmp_path / "r.json").exists()
+
+
+# -- bcmdp report -----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def good_record():
+    return json.loads(json.dumps(evaluate("oracle", **TOY, episodes_per_task=2, seed=0)))
+
+
+def _edited(record, edit):
+    out = copy.deepcopy(record)
+    edit(out)
+    return out
+
+
+def _overall(r, value):
+    r["overall"]["success_rate"] = value
+
+
+def _task_rate(r, value):
+    r["tasks"][0]["success_rate"] = value
+
+
+def _duplicate(r):
+    r["tasks"][1] = copy.deepcopy(r["tasks"][0])
+
+
+def _foreign(r):
+    r["tasks"][0]["task"] = "reach-red"  # a Toy-ZS train task in a test-split record
+
+
+def _wrong_id(r):
+    r["tasks"][0]["task_id"] += 1
+
+
+def _bad_success(r):
+    r["tasks"][0]["successes"] = [2, 0]
+
+
+REPORT_CASES = {
+    "overall rate that is not the mean of the tasks": (
+        lambda r: _overall(r, 0.5),
+        "not the mean of its tasks",
+    ),
+    "task rate that is not the mean of its episodes": (
+        lambda r: (_task_rate(r, 0.5), _overall(r, 0.5 / 3 + 2 / 3)),
+        "not the mean of its episodes",
+    ),
+    "a task listed twice": (_duplicate, "more than once"),
+    "a task from another split": (_foreign, r"not in the split \['reach-red'\]"),
+    "a task under another task's id": (_wrong_id, "has task_id"),
+    "success that is not 0 or 1": (_bad_success, "must hold 0 or 1"),
+}
+
+
+@pytest.mark.parametrize("case", REPORT_CASES, ids=list(REPORT_CASES))
+def test_report(case, good_record, tmp_path, capsys):
+    edit, message = REPORT_CASES[case]
+    bad = _edited(good_record, edit)
+    with pytest.raises(ValueError, match=message):
+        validate_record(bad)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(bad))  # as if edited by hand after `bcmdp evaluate` wrote it
+    assert cli_main(["report", str(path), "--out", str(tmp_path / "r"), "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.json" in err and "\n" not in err.strip()
+    assert not (tmp_path / "r" / "report.md").exists()
+
+
+def test_report_reference_typo_names_the_closest_method(good_record, tmp_path, capsys):
+    path = save_result(good_record, tmp_path / "oracle.json")
+    argv = ["report", str(path), "--out", str(tmp_path / "r"), "--no-plots", "--reference", "oracel"]
+    assert cli_main(argv) == 2
+    assert "unknown reference method 'oracel'; did you mean 'oracle'" in capsys.readouterr().err
+
+
+def test_report_never_compares_different_task_sets_and_escapes_method_names(tmp_path):
+    files = []
+    for task in ("reach", "push"):  # MT1 records of two tasks share an env id, split and protocol
+        record = evaluate(
+            "zeros",
+            "bcmdp/MT1-v0",
+            env_kwargs={"task": task},
+            episodes_per_task=1,
+            max_episode_steps=2,
+            vector_strategy="sync",
+            method="a|b *c*",
+        )
+        files.append(save_result(record, tmp_path / f"{task}.json"))
+    md = write_report(files, tmp_path / "r", plots=False).read_text()
+    assert "## bcmdp/MT1-v0 (task reach)" in md and "## bcmdp/MT1-v0 (task push)" in md
+    rows = [line for line in md.splitlines() if line.startswith("| a")]
+    assert rows == [rows[0]] * 2 and rows[0].startswith(r"| a\|b \*c\* | 1 |")
+    assert all(len(row.split(" | ")) == len(rows[0].split(" | ")) for row in rows)
+
+
+# -- the trainer's command line ---------------------------------------------------------------------------
+
+TRAIN = ["--env-id", "bcmdp/Toy-v0", "--agent", "care-toy", "--steps-per-task", "50", "--no-progress"]
+
+TRAIN_CASES = {
+    "checkpoint every 0 steps (looped for ever)": (
+        ["--checkpoint-every", "0"],
+        "--checkpoint-every must be at least 1",
+    ),
+    "a negative evaluation interval": (
+        ["--eval-every", "-5"],
+        "--eval-every must be 0 (only at the end) or more",
+    ),
+    "no evaluation episodes": (["--eval-episodes", "0"], "--eval-episodes must be at least 1"),
+    "evaluation protocol typo": (["--eval-protocol", "cara"], "did you mean 'care'"),
+    "vector strategy typo": (["--vector-strategy", "snyc"], "did you mean 'sync'"),
+    "evaluation vector strategy typo": (["--eval-vector-strategy", "asink"], "did you mean 'async'"),
+    "goal mode typo": (["--goals", "fixd"], "did you mean 'fixed'"),
+    "episode length 0": (["--max-episode-steps", "0"], "--max-episode-steps must be at least 1"),
+    "no steps": (["--steps-per-task", "0"], "--steps-per-task must be at least 1"),
+    "negative seed": (["--seed", "-1"], "--seed must be at least 0"),
+    "split typo": (["--env-id", "bcmdp/Toy-ZS-v0", "--split", "tset"], "did you mean 'test'"),
+    "agent field of the wrong type": (["--set", "batch_per_task=abc"], "expected an integer"),
+    "agent field typo": (["--set", "n_expert=4"], "Did you mean n_experts"),
+}
+
+
+@pytest.mark.parametrize("case", TRAIN_CASES, ids=list(TRAIN_CASES))
+def test_trainer_cli(case, tmp_path, capsys):
+    argv, message = TRAIN_CASES[case]
+    run = tmp_path / "run"
+    assert train_main([*TRAIN, *argv, "--run-dir", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("error:")
+    assert not run.exists()  # refused before anything was built or written
+
+
+def test_trainer_refuses_a_cuda_device_it_does_not_have(tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA GPU")
+    assert train_main([*TRAIN, "--device", "cuda", "--run-dir", str(tmp_path / "run")]) == 2
+    assert "torch sees no CUDA GPU" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+# -- checkpoints ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """A few steps of CARE on the toy zero-shot split: a real run folder with a real checkpoint."""
+    from agents.trainer import Trainer
+
+    run = tmp_path_factory.mktemp("bad-inputs") / "run"
+    trainer = Trainer(tiny_config(run, env_id="bcmdp/Toy-ZS-v0", steps_per_task=50), quiet=True)
+    trainer.run()
+    trainer.close()
+    return run
+
+
+CHECKPOINT_CASES = {
+    "another suite (other tasks under the same ids)": (
+        dict(env_id="bcmdp/MT1-v0", split="all", env_kwargs={"task": "reach"}, vector_strategy="sync"),
+        "other tasks under the same ids",
+    ),
+    "an observation without the embedding it reads": (
+        dict(env_kwargs={"context": ["task_id"]}),
+        r"lacks \['embedding'\]",
+    ),
+    "another embedding model": (dict(env_kwargs={"embedding_model": "TINY"}), "trained on embeddings of"),
+    "other descriptions of a trained task under the same model": (
+        dict(split="train", env_kwargs={"descriptions": {"reach-red": "Stay where you are."}}),
+        "obs\\['embedding'\\] of task id 0 is not the embedding",
+    ),
+    "a policy option the loader does not take": (
+        dict(policy_options={"allow_new_embedings": "true"}),
+        "allow_new_embeddings",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", CHECKPOINT_CASES, ids=list(CHECKPOINT_CASES))
+def test_checkpoint(case, toy_run, tiny_model_dir):
+    kwargs, message = CHECKPOINT_CASES[case]
+    kwargs = {**TOY, "episodes_per_task": 1, **copy.deepcopy(kwargs)}
+    if kwargs.get("env_kwargs", {}).get("embedding_model") == "TINY":
+        kwargs["env_kwargs"]["embedding_model"] = str(tiny_model_dir)
+    with pytest.raises(Exception, match=message):  # noqa: B017 - the loader's or the policy's error
+        evaluate(str(toy_run), kwargs.pop("env_id"), **kwargs)
+
+
+def test_new_embeddings_are_evaluated_only_when_asked_and_recorded(toy_run):
+    other = {"descriptions": {"reach-red": "Stay where you are."}}
+    options = {"allow_new_embeddings": "true"}
+    kwargs = dict(split="train", episodes_per_task=1, env_kwargs=other, policy_options=options)
+    record = evaluate(str(toy_run), "bcmdp/Toy-ZS-v0", **kwargs)
+    assert record["policy_options"] == options
+    assert evaluate(str(toy_run), **TOY, episodes_per_task=1)["policy_options"] == {}
+
+
+def test_checkpoint_records_where_the_agent_fits(toy_run):
+    from agents.checkpoint import load_checkpoint
+
+    state = load_checkpoint(toy_run)
+    fits = state["context"]
+    assert state["env_id"] == "bcmdp/Toy-ZS-v0" and state["split"] == "train"
+    assert fits["suite_tasks"] == list(bcmdp.get_suite("Toy-ZS").tasks)
+    assert fits["observation_keys"] == ["embedding", "observation", "task_id"]
+    assert fits["embedding_model"] == E.DEFAULT_MODEL
+    trained = bcmdp.get_suite("Toy-ZS").split("train")
+    ids = [bcmdp.get_suite("Toy-ZS").task_id(t) for t in trained]
+    assert fits["embedding_task_ids"] == sorted(ids)
+    np.testing.assert_array_equal(
+        fits["embedding_rows"].numpy(), E.embed_tasks(list(bcmdp.get_suite("Toy-ZS").tasks))[sorted(ids)]
+    )
+
+
+# -- the embedding cache ----------------------------------------------------------------------------------
+
+TEXTS = ["Open the drawer.", "Close the window."]
+
+
+def _row(cache: Path, text: str) -> Path:
+    (entry,) = [p for p in cache.iterdir() if p.is_dir()]
+    return entry / f"{E.text_sha256(text)}.npy"
+
+
+def _nan_row(path: Path) -> None:
+    np.save(path, np.full(32, np.nan, np.float32))
+
+
+def _zero_row(path: Path) -> None:
+    np.save(path, np.zeros(32, np.float32))
+
+
+def _empty(path: Path) -> None:
+    path.write_bytes(b"")
+
+
+def _manifest_list(path: Path) -> None:
+    (path.parent / "manifest.json").write_text("[1, 2]")
+
+
+def _manifest_empty(path: Path) -> None:
+    (path.parent / "manifest.json").write_text("")
+
+
+CACHE_CASES = {
+    "a row of NaN": (_nan_row, "non-finite values"),
+    "a row of zeros (not a unit vector)": (_zero_row, "has norm 0, not 1"),
+    "an empty row file": (_empty, "unreadable cache file"),
+    "a manifest that is not an object": (_manifest_list, "malformed cache manifest"),
+    "an empty manifest": (_manifest_empty, "unreadable cache manifest"),
+}
+
+
+@pytest.mark.parametrize("case", CACHE_CASES, ids=list(CACHE_CASES))
+def test_embedding_cache(case, tiny_model_dir, tmp_path):
+    damage, message = CACHE_CASES[case]
+    E.embed_texts(TEXTS, model=tiny_model_dir, cache_dir=tmp_path)
+    damage(_row(tmp_path, TEXTS[0]))
+    with pytest.raises(E.CacheError, match=message):
+        E.embed_texts(TEXTS, model=tiny_model_dir, cache_dir=tmp_path)
+
+
+def _nan_in_table(npy: Path, manifest: Path) -> None:
+    table = np.load(npy)
+    table[5, 7] = np.nan
+    np.save(npy, table)
+
+
+def _empty_table(npy: Path, manifest: Path) -> None:
+    npy.write_bytes(b"")
+
+
+def _manifest_without_rows(npy: Path, manifest: Path) -> None:
+    manifest.write_text('{"dim": 384}')
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (_nan_in_table, "row 5 .* holds non-finite values"),
+        (_empty_table, "could not be read"),
+        (_manifest_without_rows, "manifest .* is malformed"),
+    ],
+    ids=["shipped table with a NaN", "empty shipped table", "shipped manifest without rows"],
+)
+def test_shipped_table(tmp_path, damage, message):
+    for suffix in (".npy", ".json"):
+        shutil.copy(E.TABLE_DIR / f"{E.DEFAULT_MODEL}{suffix}", tmp_path / f"{E.DEFAULT_MODEL}{suffix}")
+    npy, man = tmp_path / f"{E.DEFAULT_MODEL}.npy", tmp_path / f"{E.DEFAULT_MODEL}.json"
+    manifest = json.loads(man.read_text())
+    manifest.pop("array_sha256", None)  # so the damage itself is what is detected
+    man.write_text(json.dumps(manifest))
+    damage(npy, man)
+    with pytest.raises(E.EmbeddingError, match=message):
+        E._load_table(tmp_path)
