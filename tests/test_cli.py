@@ -82,10 +82,10 @@ def test_help_shows_each_default_once_and_percent_signs_as_written():
     assert "95% bootstrap CI" in " ".join(sub.choices["report"].format_help().split())
 
 
-@pytest.mark.parametrize("argv", [["describe", "bcmdp/MT50-v0"], ["list", "--tasks"]], ids=" ".join)
-def test_output_into_a_closed_pipe_ends_quietly(argv):
+def test_output_into_a_closed_pipe_ends_quietly():
+    # describe writes tens of kilobytes: far more than one write, so the pipe closes while it still writes
     exe = shutil.which("bcmdp")
-    cmd = " ".join([exe or f"{sys.executable} -m bcmdp.cli", *argv]) + " | head -n 1"
+    cmd = " ".join([exe or f"{sys.executable} -m bcmdp.cli", "describe", "bcmdp/MT50-v0"]) + " | head -n 1"
     out = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True, timeout=120)
     assert out.stdout.count("\n") == 1
     assert out.stderr == "", out.stderr  # no BrokenPipeError traceback
