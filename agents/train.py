@@ -9,8 +9,9 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
-its budget, 2 for a usage or input error, 128 + the signal number when Ctrl-C (130) or SIGTERM (143)
-stopped it early with a checkpoint.
+its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
+checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
+checkpoint.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import tyro
 
 from agents.checkpoint import CheckpointError, load_checkpoint
 from agents.registry import PRESETS
-from agents.trainer import RESUMABLE_CHANGES, TrainConfig, Trainer
+from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
 
 PROG = "python -m agents.train"
 
@@ -92,7 +93,9 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
         changes["steps_per_task"] = -1  # the trainer keeps the saved budget
     step, total = int(state["counters"]["step"]), int(state["counters"]["total_steps"])
     budget = cfg.steps_per_task if "steps_per_task" in given else total
-    if step >= budget:
+    evaluations = json.loads(state.get("evaluations") or "{}").get(state.get("split"), [])
+    evaluated = bool(evaluations) and int(evaluations[-1][0]) == step  # else its final evaluation failed
+    if step >= budget and evaluated:
         raise RunFinished(
             f"{run_dir} is finished: it trained {step:,} steps per task (its budget). To train it further, "
             f"give a larger budget: {PROG} --resume {run_dir} --steps-per-task {2 * step}"
@@ -127,6 +130,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         summary = trainer.run()
+    except NonFiniteTransition as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     finally:
         trainer.close()
     if summary["stopped_early"]:

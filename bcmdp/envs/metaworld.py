@@ -8,6 +8,7 @@ task's MuJoCo model the first time the task is used. :func:`make_vector_env` bui
 
 from __future__ import annotations
 
+import atexit
 import copy
 import ctypes.util
 import functools
@@ -15,6 +16,7 @@ import os
 import pickle
 import sys
 import warnings
+import weakref
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,7 @@ from bcmdp.envs.common import (
     check_normalize_reward,
     check_options,
     check_vector_strategy,
+    checked_keywords,
     env_settings,
     env_tasks,
     fixed_variation,
@@ -101,6 +104,29 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float64)
 
 
+_RENDERING: weakref.WeakSet[MetaWorldBCMDP] = weakref.WeakSet()
+"""Envs that have rendered and not been closed."""
+_exit_hook = False
+
+
+def _close_renderers() -> None:
+    """Close every renderer still open when Python exits: left to garbage collection at interpreter
+    teardown, MuJoCo's EGL and OSMesa contexts print tracebacks (their modules are already gone)."""
+    for env in list(_RENDERING):
+        env.close()
+
+
+def _track_renderer(env: MetaWorldBCMDP) -> None:
+    """Remember a rendering env for :func:`_close_renderers`, registered at exit after the first render:
+    MuJoCo's EGL backend registers its own ``eglTerminate`` when it makes its first context, and exit
+    handlers run last-registered first, so the renderers close while the display is still there."""
+    global _exit_hook
+    if not _exit_hook:
+        atexit.register(_close_renderers)
+        _exit_hook = True
+    _RENDERING.add(env)
+
+
 def _choose_offscreen_backend() -> None:
     """Pick an OpenGL backend for offscreen rendering when the user has not (``MUJOCO_GL``).
 
@@ -137,6 +163,7 @@ class MetaWorldBCMDP(gym.Env):
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
 
+    @checked_keywords()
     def __init__(
         self,
         suite: str = "MT10",
@@ -255,7 +282,9 @@ class MetaWorldBCMDP(gym.Env):
             return None
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before render()")
-        return self._sims[self.task].render()
+        frame = self._sims[self.task].render()
+        _track_renderer(self)
+        return frame
 
     # -- exact resume without pickle: the whole resumable state as plain, JSON-serialisable data ------
     def get_resume_state(self) -> dict[str, Any]:
@@ -324,8 +353,10 @@ class MetaWorldBCMDP(gym.Env):
         for sim in self._sims.values():
             sim.close()
         self._sims.clear()
+        _RENDERING.discard(self)
 
 
+@checked_keywords(MetaWorldBCMDP, name="make_vec")
 def make_vector_env(
     suite: str = "MT10",
     split: str | None = None,
