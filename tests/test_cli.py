@@ -133,14 +133,20 @@ def test_a_rendering_env_left_open_exits_without_a_teardown_traceback():
 
     code = (
         "import gymnasium as gym, bcmdp\n"
+        "def render_and_drop():\n"  # an env dropped unclosed: its simulator outlives it in a cycle
+        "    env = gym.make('bcmdp/MT1-v0', task='drawer-open', render_mode='rgb_array', width=32)\n"
+        "    env.reset(seed=0)\n"
+        "    env.render()\n"
+        "render_and_drop()\n"
         "env = gym.make('bcmdp/MT1-v0', task='reach', render_mode='rgb_array', width=32, height=32)\n"
         "env.reset(seed=0)\n"
         "print(env.render().shape)\n"  # and no env.close(): Python's exit must tidy up
     )
     backends = [b for b, lib in (("osmesa", "OSMesa"), ("egl", "EGL")) if ctypes.util.find_library(lib)]
     assert backends, "neither OSMesa nor EGL is installed (CI installs libosmesa6)"
-    for backend in backends:
-        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+    plain = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    for backend in [None, *backends]:  # None: bcmdp picks the backend itself (what most users get)
+        env = plain if backend is None else {**plain, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
         cmd = [sys.executable, "-c", code]
         out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
         if out.returncode != 0 and backend == "egl" and "(32, 32, 3)" not in out.stdout:

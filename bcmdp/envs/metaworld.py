@@ -104,27 +104,42 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float64)
 
 
-_RENDERING: weakref.WeakSet[MetaWorldBCMDP] = weakref.WeakSet()
-"""Envs that have rendered and not been closed."""
+_RENDERING: weakref.WeakSet[SawyerXYZEnv] = weakref.WeakSet()
+"""Simulators that have rendered and not been closed. The simulators, not the bcmdp envs: a simulator
+can outlive its env (Meta-World's envs hold reference cycles, freed only by the garbage collector,
+which at interpreter exit runs after the OpenGL modules are gone)."""
 _exit_hook = False
 
 
 def _close_renderers() -> None:
     """Close every renderer still open when Python exits: left to garbage collection at interpreter
     teardown, MuJoCo's EGL and OSMesa contexts print tracebacks (their modules are already gone)."""
-    for env in list(_RENDERING):
-        env.close()
+    for sim in list(_RENDERING):
+        sim.close()
+        # Gymnasium's closed viewers stay alive, and their __del__ (and their OpenGL context's) frees the
+        # context again at interpreter teardown, when MuJoCo's OSMesa/EGL module globals are already None.
+        # They are freed now: make that second free a no-op.
+        renderer = getattr(sim, "mujoco_renderer", None)
+        for viewer in getattr(renderer, "_viewers", {}).values():
+            viewer.free = _already_freed
+            context = getattr(viewer, "opengl_context", None)
+            if context is not None:
+                context.free = _already_freed
 
 
-def _track_renderer(env: MetaWorldBCMDP) -> None:
-    """Remember a rendering env for :func:`_close_renderers`, registered at exit after the first render:
+def _already_freed() -> None:
+    """Stands in for the ``free`` of an OpenGL context closed by :func:`_close_renderers`."""
+
+
+def _track_renderer(sim: SawyerXYZEnv) -> None:
+    """Remember a rendering simulator for :func:`_close_renderers`, registered at exit after the first render:
     MuJoCo's EGL backend registers its own ``eglTerminate`` when it makes its first context, and exit
     handlers run last-registered first, so the renderers close while the display is still there."""
     global _exit_hook
     if not _exit_hook:
         atexit.register(_close_renderers)
         _exit_hook = True
-    _RENDERING.add(env)
+    _RENDERING.add(sim)
 
 
 def _choose_offscreen_backend() -> None:
@@ -282,8 +297,9 @@ class MetaWorldBCMDP(gym.Env):
             return None
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before render()")
-        frame = self._sims[self.task].render()
-        _track_renderer(self)
+        sim = self._sims[self.task]
+        frame = sim.render()
+        _track_renderer(sim)
         return frame
 
     # -- exact resume without pickle: the whole resumable state as plain, JSON-serialisable data ------
@@ -352,8 +368,8 @@ class MetaWorldBCMDP(gym.Env):
     def close(self) -> None:
         for sim in self._sims.values():
             sim.close()
+            _RENDERING.discard(sim)
         self._sims.clear()
-        _RENDERING.discard(self)
 
 
 @checked_keywords(MetaWorldBCMDP, name="make_vec")
