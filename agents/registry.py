@@ -10,12 +10,24 @@ import torch
 from gymnasium import spaces
 
 from agents import care, sac
-from agents.baselines import task_encoder
+from agents.baselines import film, multi_head, pcgrad, single_task, soft_modularization, task_encoder
 from agents.care import CAREConfig
 from agents.sac import SACAgent, SACConfig
 from agents.sac.parts import Method
 
-METHODS: dict[str, Method] = {m.name: m for m in (sac.METHOD, care.METHOD, task_encoder.METHOD)}
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        sac.METHOD,
+        care.METHOD,
+        task_encoder.METHOD,
+        multi_head.METHOD,
+        pcgrad.METHOD,
+        soft_modularization.METHOD,
+        film.METHOD,
+        single_task.METHOD,
+    )
+}
 """Method name (a config's ``name`` field) -> its config class and parts builder."""
 
 # Small, fast-learning settings for tests on the toy suite (not a paper setting; measured in
@@ -69,17 +81,30 @@ PRESETS: dict[str, SACConfig] = {
     # the CARE of the authors' released code (facebookresearch/mtrl), every difference switched over
     "care-mtrl-mt10": CAREConfig.for_suite(10, **_MTRL_CARE, n_experts=4),
     "care-mtrl-mt50": CAREConfig.for_suite(50, **_MTRL_CARE),
-    # baselines (appendix table 3)
-    "sac-te-mt10": task_encoder.TaskEncoderSACConfig(),
-    "sac-te-mt50": task_encoder.TaskEncoderSACConfig(),
     # fast settings for the toy suite (tests, smoke runs)
     "sac-toy": SACConfig(**_TOY),
     "care-toy": CAREConfig(n_experts=4, mixture_mlp=False, **_TOY),
 }
+# the other systems of the paper's tables: "<method>-mt10", "-mt50" (the paper's settings, appendix
+# tables) and "-toy" (the toy settings above; soft-mod splits the toy's 256 units of a layer into 4
+# modules of 64)
+_SYSTEMS = {
+    "sac-notask": SACConfig(task_input="none"),  # multi-task SAC on the state alone (the released baseline)
+    "sac-te": task_encoder.TaskEncoderSACConfig(),
+    "mh-sac": multi_head.MultiHeadSACConfig(),
+    "pcgrad": pcgrad.PCGradConfig(),
+    "soft-mod": soft_modularization.SoftModConfig(),
+    "film": film.FiLMConfig(),
+    "sac-single": single_task.SingleTaskSACConfig(),
+}
+_TOY_CHANGES = {"pcgrad": {"hidden_layers": _TOY["hidden_layers"]}, "soft-mod": {"module_dim": 64}}
+for _name, _config in _SYSTEMS.items():
+    PRESETS[f"{_name}-mt10"] = PRESETS[f"{_name}-mt50"] = _config
+    PRESETS[f"{_name}-toy"] = _config.replace(**{**_TOY, **_TOY_CHANGES.get(_name, {})})
 """Preset name -> frozen config. Derive variants with ``PRESETS[name].replace(field=value)``."""
 
-PAPER_DEFAULTS = ("care", "sac")
-"""Short names that pick the paper's preset for the suite (see :func:`preset_for`)."""
+SUITE_SIZES = ("toy", "mt10", "mt50")
+"""Preset suffixes: a preset family ``NAME`` has ``NAME-toy``, ``NAME-mt10`` and ``NAME-mt50``."""
 
 
 def get_config(name: str, **changes: Any) -> SACConfig:
@@ -92,14 +117,13 @@ def get_config(name: str, **changes: Any) -> SACConfig:
 
 
 def preset_for(name: str, suite: Any) -> str:
-    """A preset name; ``care`` / ``sac`` pick the paper's preset that fits ``suite`` (``-toy`` on the toy
-    family, ``-mt10`` up to 10 tasks, ``-mt50`` beyond)."""
+    """A preset name; a family name (``care``, ``sac``, ``pcgrad``, ...) picks its preset that fits
+    ``suite`` (``-toy`` on the toy family, ``-mt10`` up to 10 tasks, ``-mt50`` beyond)."""
     if name in PRESETS:
         return name
-    if name in PAPER_DEFAULTS:
-        if suite.family == "toy":
-            return f"{name}-toy"
-        return f"{name}-mt10" if suite.n_tasks <= 10 else f"{name}-mt50"
+    size = "toy" if suite.family == "toy" else "mt10" if suite.n_tasks <= 10 else "mt50"
+    if f"{name}-{size}" in PRESETS:
+        return f"{name}-{size}"
     get_config(name)  # raises with the closest names
     return name
 

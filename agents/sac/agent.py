@@ -26,7 +26,7 @@ from agents.common.nets import init_weights
 from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
-from agents.sac.parts import MeanGradient, Parts
+from agents.sac.parts import Loss, MeanGradient, Parts
 
 
 class SACAgent:
@@ -70,6 +70,7 @@ class SACAgent:
         self.actor_encoder = self.encoder if self.shared_encoder else parts.actor_encoder
         self.actor, self.critic = parts.actor, parts.critic
         self.gradient = parts.gradient or MeanGradient()
+        self.gradient.seed(seed + 2)
         nets: dict[str, nn.Module] = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic}
         if not self.shared_encoder:
             nets["actor_encoder"] = self.actor_encoder
@@ -95,6 +96,11 @@ class SACAgent:
             critic_params += enc_params
             actor_params += list(self.actor_encoder.parameters())
         adam = {"foreach": True}
+        # what each loss trains (a separate encoder stack belongs to its loss)
+        self._trains = {
+            "critic": self.critic if self.shared_encoder else nn.ModuleList([self.critic, self.encoder]),
+            "actor": self.actor if self.shared_encoder else nn.ModuleList([self.actor, self.actor_encoder]),
+        }
         self.optimizers: dict[str, torch.optim.Optimizer] = {
             "critic": torch.optim.Adam(critic_params, lr=config.critic_lr, betas=config.critic_betas, **adam),
             "actor": torch.optim.Adam(actor_params, lr=config.actor_lr, betas=config.actor_betas, **adam),
@@ -153,15 +159,39 @@ class SACAgent:
     def _normalise_action(self, action: torch.Tensor) -> torch.Tensor:
         return (action - self._action_bias) / self._action_scale
 
+    def _critic_loss(self, x: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Per-sample ``J_Q`` terms; ``x`` holds ``z`` (a shared encoder's output) or ``obs`` (for the
+        critic's own encoder), ``action`` (normalised), ``target`` and ``task``."""
+        with self._autocast():
+            z = x["z"] if "z" in x else self.encoder(x["obs"])
+            q = self.critic(z, x["action"], x["task"])
+            return critic_loss(q, x["target"], per_sample=True), {"q": q.transpose(0, 1), "z": z}
+
+    def _actor_loss(self, x: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Per-sample ``J_pi`` terms with the critics read on ``z_critic``; ``x`` holds ``z`` or ``obs``
+        (for the actor's own encoder), ``z_critic``, the policy ``noise``, ``alpha`` and ``task``."""
+        with self._autocast():
+            z = x["z"] if "z" in x else self.actor_encoder(x["obs"])
+            mean, log_std = self.actor(z, x["task"])
+            action, log_prob = squashed_gaussian(mean, log_std, x["noise"])
+            q_pi = self.critic(x["z_critic"], action, x["task"])
+            return actor_loss(log_prob, q_pi, x["alpha"], per_sample=True), {"log_prob": log_prob}
+
+    def _backward(self, name: str, x: dict[str, Any], task: torch.Tensor):
+        """The gradients of loss ``name`` on inputs ``x``, by the method's gradient rule."""
+        fn = self._critic_loss if name == "critic" else self._actor_loss
+        return self.gradient.backward(Loss(name, fn, x, self._trains[name], task))
+
     def update(self, batch: Batch) -> dict[str, float]:
         """One SAC step on a sampled batch: critic, then (every ``actor_update_freq``) actor and per-task
         temperature, then (every ``critic_target_update_freq``) the Polyak step of the targets.
         Returns scalar metrics.
 
-        A shared encoder with parameters (CARE's default) is run once on ``obs``; each loss's gradient
-        with respect to its output ``z`` is routed (:meth:`Encoder.route`) and the sum is
-        back-propagated through the encoder once, so the encoder takes one Adam step on ``J_Q + J_pi``
-        (the paper's ``J_C``) per update."""
+        Each loss reaches the method's gradient rule as a function of per-sample inputs
+        (:class:`~agents.sac.parts.Loss`). A shared encoder with parameters (CARE's default) is run once
+        on ``obs``; each loss's gradient with respect to its output ``z`` is routed
+        (:meth:`Encoder.route`) and the sum is back-propagated through the encoder once, so the encoder
+        takes one Adam step on ``J_Q + J_pi`` (the paper's ``J_C``) per update."""
         cfg = self.config
         obs, next_obs, task = batch.obs, batch.next_obs, batch.obs["task_id"]
         alpha = self.log_alpha.detach().exp()[task]
@@ -177,38 +207,39 @@ class SACAgent:
                 target = soft_q_target(
                     batch.reward, batch.done, next_q, next_log_prob, alpha, cfg.discount, cfg.reward_scale
                 )
-            z = self.encoder(obs)
-            z_critic = z.detach().requires_grad_() if joint else z
-            q = self.critic(z_critic, self._normalise_action(batch.action), task)
-            loss_q = critic_loss(q, target, per_sample=True)
+            z = self.encoder(obs) if self.shared_encoder else None
+        x: dict[str, Any] = {"action": self._normalise_action(batch.action), "target": target, "task": task}
+        if z is None:
+            x["obs"] = obs
+        else:
+            x["z"] = z.detach().requires_grad_() if joint else z
         opt["critic"].zero_grad(set_to_none=True)
-        self.gradient.backward(loss_q, task)
+        loss_q, out = self._backward("critic", x, task)
         opt["critic"].step()
-        grad_z = self.encoder.route(z_critic.grad, "critic") if joint else None
-        metrics = {"critic_loss": loss_q.detach().mean(), "q_mean": q.detach().mean()}
+        grad_z = self.encoder.route(x["z"].grad, "critic") if joint else None
+        metrics = {"critic_loss": loss_q.detach().mean(), "q_mean": out["q"].detach().mean()}
         metrics["target_q"] = target.mean()
 
         # actor and temperature: J_pi with the critics frozen, then J(alpha) per task
         if self.num_updates % cfg.actor_update_freq == 0:
-            with self._autocast():
-                if joint:
-                    z_actor = z.detach().requires_grad_()
-                elif self.shared_encoder:
-                    z_actor = z.detach()
-                else:
-                    z_actor = self.actor_encoder(obs)
-                action, log_prob = self._policy(z_actor, task)
-                self.critic.requires_grad_(False)
-                q_pi = self.critic(z.detach(), action, task)
-                self.critic.requires_grad_(True)
-                loss_pi = actor_loss(log_prob, q_pi, alpha, per_sample=True)
+            noise = torch.randn(
+                (len(task), self.spec.action_dim), generator=self.generator, device=self.device
+            )
+            x = {"z_critic": out["z"].detach(), "noise": noise, "alpha": alpha, "task": task}
+            if z is None:
+                x["obs"] = obs
+            else:
+                x["z"] = z.detach().requires_grad_() if joint else z.detach()
+            self.critic.requires_grad_(False)
             opt["actor"].zero_grad(set_to_none=True)
-            self.gradient.backward(loss_pi, task)
+            loss_pi, out = self._backward("actor", x, task)
+            self.critic.requires_grad_(True)
             opt["actor"].step()
             if joint:
-                g = self.encoder.route(z_actor.grad, "actor")
+                g = self.encoder.route(x["z"].grad, "actor")
                 if g is not None:
                     grad_z = g if grad_z is None else grad_z + g
+            log_prob = out["log_prob"]
             loss_alpha = temperature_loss(self.log_alpha[task], log_prob, self.target_entropy)
             opt["alpha"].zero_grad(set_to_none=True)
             loss_alpha.backward()
@@ -238,8 +269,8 @@ class SACAgent:
     # -- checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """Everything for an exact resume: networks, targets, temperatures, optimiser states, the
-        policy-noise generator and the update counter. Tensors, numbers and strings only, so
-        ``torch.load(..., weights_only=True)`` reads it."""
+        policy-noise generator, the gradient rule's state (its generator, if it has one) and the update
+        counter. Tensors, numbers and strings only, so ``torch.load(..., weights_only=True)`` reads it."""
         return {
             "nets": self.nets.state_dict(),
             "critic_target": self.critic_target.state_dict(),
@@ -247,6 +278,7 @@ class SACAgent:
             "log_alpha": self.log_alpha.detach().clone(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "generator": self.generator.get_state(),
+            "gradient": self.gradient.state_dict(),
             "num_updates": self.num_updates,
             "config": self.config.to_dict(),
         }
@@ -260,4 +292,5 @@ class SACAgent:
         for k, o in self.optimizers.items():
             o.load_state_dict(state["optimizers"][k])
         self.generator.set_state(state["generator"].cpu())
+        self.gradient.load_state_dict(state.get("gradient", {}))
         self.num_updates = int(state["num_updates"])

@@ -1,5 +1,6 @@
 """SAC's networks: the tanh-Gaussian actor and the twin critics (shared heads: one network serves every
-task), and multi-task SAC's encoder (the state with a one-hot task id)."""
+task; or one output head per task, chosen by the task id), and multi-task SAC's encoder (the state with a
+one-hot task id)."""
 
 from __future__ import annotations
 
@@ -36,46 +37,70 @@ def bound_log_std(log_std: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
     return log_std.clamp(lo, hi)
 
 
+def select_head(out: torch.Tensor, task_id: torch.Tensor, n_heads: int) -> torch.Tensor:
+    """``(..., B, n_heads * F) -> (..., B, F)``: each sample's block of the output layer, the one of its
+    task (``n_heads == 1``: the output itself)."""
+    if n_heads == 1:
+        return out
+    out = out.unflatten(-1, (n_heads, -1))
+    index = task_id.view(*([1] * (out.dim() - 3)), -1, 1, 1).expand(*out.shape[:-2], 1, out.shape[-1])
+    return out.gather(-2, index).squeeze(-2)
+
+
 class Actor(nn.Module):
     """Tanh-Gaussian policy head on an MLP trunk; the log-std is bounded (clamped by default, so a fresh
     policy with outputs near 0 is close to a standard Gaussian before the tanh; paper: "policy
-    initialization: standard Gaussian"). One network for every task (``task_id`` is not read)."""
+    initialization: standard Gaussian"). ``n_heads=1``: one network for every task (``task_id`` is not
+    read); ``n_heads=n_tasks``: the output layer holds one head per task and each sample is read from its
+    task's head (multi-headed SAC), so a head's weights get gradient only from its own task's samples."""
 
-    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig) -> None:
+    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig, n_heads: int = 1) -> None:
         super().__init__()
-        self.trunk = mlp(in_dim, cfg.hidden_dim, 2 * action_dim, cfg.hidden_layers)
+        self.trunk = mlp(in_dim, cfg.hidden_dim, n_heads * 2 * action_dim, cfg.hidden_layers)
+        self.n_heads = n_heads
         self.cfg = cfg
 
     def forward(
         self, z: torch.Tensor, task_id: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.trunk(z).float().chunk(2, dim=-1)
+        out = select_head(self.trunk(z).float(), task_id, self.n_heads)
+        mean, log_std = out.chunk(2, dim=-1)
         return mean, bound_log_std(log_std, self.cfg)
 
 
 class TwinCritic(nn.Module):
-    """Two Q functions as one ensemble: each layer is a single batched matmul over both critics. One
-    network for every task (``task_id`` is not read)."""
+    """Two Q functions as one ensemble: each layer is a single batched matmul over both critics.
+    ``n_heads=1``: one network for every task (``task_id`` is not read); ``n_heads=n_tasks``: each critic's
+    output layer holds one Q head per task, chosen by the sample's task id."""
 
-    def __init__(self, in_dim: int, action_dim: int, cfg: SACConfig, n_critics: int = 2) -> None:
+    def __init__(
+        self, in_dim: int, action_dim: int, cfg: SACConfig, n_critics: int = 2, n_heads: int = 1
+    ) -> None:
         super().__init__()
-        self.q = EnsembleMLP(n_critics, in_dim + action_dim, cfg.hidden_dim, 1, cfg.hidden_layers)
+        self.q = EnsembleMLP(n_critics, in_dim + action_dim, cfg.hidden_dim, n_heads, cfg.hidden_layers)
+        self.n_heads = n_heads
 
     def forward(
         self, z: torch.Tensor, action: torch.Tensor, task_id: torch.Tensor | None = None
     ) -> torch.Tensor:
         """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
         x = torch.cat([z, action.to(z.dtype)], dim=-1)
-        return self.q(x).squeeze(-1).float()
-
-
-def shared_heads(in_dim: int, spec: ObsSpec, cfg: SACConfig) -> tuple[Actor, TwinCritic]:
-    """The paper's actor and twin critics on ``in_dim`` features, shared by every task."""
-    return Actor(in_dim, spec.action_dim, cfg), TwinCritic(in_dim, spec.action_dim, cfg)
+        return select_head(self.q(x), task_id, self.n_heads).squeeze(-1).float()
 
 
 def with_shared_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:
     """The parts of a method that differs from multi-task SAC only in its encoder: the paper's shared
     actor and twin critics on the encoder's output (``parts``: further :class:`Parts` fields)."""
-    actor, critic = shared_heads(encoder.out_dim, spec, cfg)
+    actor, critic = (
+        Actor(encoder.out_dim, spec.action_dim, cfg),
+        TwinCritic(encoder.out_dim, spec.action_dim, cfg),
+    )
+    return Parts(encoder=encoder, actor=actor, critic=critic, **parts)  # type: ignore[arg-type]
+
+
+def with_task_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:
+    """Multi-headed networks on the encoder's output: a shared trunk and one output head per task, for
+    the actor and for each critic (``parts``: further :class:`Parts` fields)."""
+    n, d, a = spec.n_tasks, encoder.out_dim, spec.action_dim
+    actor, critic = Actor(d, a, cfg, n_heads=n), TwinCritic(d, a, cfg, n_heads=n)
     return Parts(encoder=encoder, actor=actor, critic=critic, **parts)  # type: ignore[arg-type]

@@ -9,7 +9,8 @@ builds its :class:`Parts` from the observation spec and the config:
 - optionally a separate **actor encoder** (then the actor's loss trains only it);
 - the **actor** and **critic** networks on top of ``z`` (shared heads, or one head per task);
 - the **gradient rule** that turns each loss into parameter gradients (a plain mean over the batch, or
-  a per-task rule such as PCGrad's projection).
+  a per-task rule such as PCGrad's projection); it sees each loss as a function of per-sample inputs
+  (:class:`Loss`), so it may evaluate it per task group.
 
 The core runs SAC's update on these parts and knows nothing of which method it runs. Adding a method is
 one file that defines its config and ``build`` function and one line in :data:`agents.registry.METHODS`
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 from torch import nn
@@ -50,20 +51,53 @@ class Encoder(nn.Module):
         return grad
 
 
-class GradientRule(Protocol):
-    """Turns a per-sample loss into gradients on the parameters it depends on."""
+@dataclass
+class Loss:
+    """One loss of an update as a gradient rule sees it: a function of per-sample inputs, the module
+    whose parameters it trains, and each sample's task id."""
 
-    def backward(self, losses: torch.Tensor, task: torch.Tensor) -> None:
-        """Accumulate gradients of the ``(B,)`` per-sample ``losses`` (``task`` gives each sample's task
-        id) into ``.grad`` of every parameter the losses depend on."""
-        ...
+    name: str
+    """Which loss (one of :data:`LOSSES`)."""
+    fn: Callable[[dict[str, Any]], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+    """``fn(inputs) -> (losses, by_products)``: the ``(B,)`` per-sample losses and per-sample tensors
+    the update needs afterwards (sample axis first). It reads the parameters of :attr:`module` through
+    the module itself, so a rule may evaluate it on other parameter values (``torch.func``)."""
+    inputs: dict[str, Any]
+    """Per-sample tensors (sample axis first), task-major like the replay buffer's batches; nested
+    dicts allowed. An input that requires grad (the shared encoder's output ``z`` when the encoder is
+    trained jointly by both losses) receives ``d mean(losses) / d input`` in its ``.grad``."""
+    module: nn.Module
+    """Whose parameters this loss trains (the critic, or the actor, with their own encoder if any)."""
+    task: torch.Tensor
+    """``(B,)`` task id of each sample."""
 
 
-class MeanGradient:
+class GradientRule:
+    """Turns a :class:`Loss` into gradients on its module's parameters (and on its inputs that require
+    grad). Subclasses implement :meth:`backward`; a rule that draws random numbers overrides
+    :meth:`seed`, :meth:`state_dict` and :meth:`load_state_dict` so that a run resumes exactly."""
+
+    def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:  # pragma: no cover
+        """Accumulate the gradients into ``.grad``; return what ``loss.fn`` returned."""
+        raise NotImplementedError
+
+    def seed(self, seed: int) -> None:
+        """Seed the rule's own random generator (called once by the agent, from its seed)."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+class MeanGradient(GradientRule):
     """The plain rule: the gradient of the batch mean (every task weighted by its share of the batch)."""
 
-    def backward(self, losses: torch.Tensor, task: torch.Tensor) -> None:
+    def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        losses, by_products = loss.fn(loss.inputs)
         losses.mean().backward()
+        return losses, by_products
 
 
 @dataclass

@@ -15,7 +15,17 @@ from agents.common import ReplayBuffer, field_docs
 from agents.registry import get_config
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
-NAMES = ["sac-toy", "care-toy", "care-mt10", "care-mlp-critic-mt10", "care-mtrl-mt10", "sac-te-mt10"]
+TOY = [name for name in PRESETS if name.endswith("-toy")]
+"""One toy preset per method family: every method of the registry."""
+NAMES = [
+    *TOY,
+    "care-mt10",
+    "care-mlp-critic-mt10",
+    "care-mtrl-mt10",
+    "sac-te-mt10",
+    "pcgrad-mt10",
+    "soft-mod-mt10",
+]
 
 
 def small_agent(name, spaces_, seed=0, **changes):
@@ -66,7 +76,7 @@ def test_action_bounds_are_respected(make_obs) -> None:
     assert a.shape == (200, 2) and (a[:, 0] >= 0).all() and (a[:, 0] <= 2).all() and (a[:, 1] >= -3).all()
 
 
-@pytest.mark.parametrize("name", ["sac-toy", "care-toy"])
+@pytest.mark.parametrize("name", TOY)
 def test_per_task_temperature_moves_only_for_tasks_in_the_batch(name, small_spaces, fill) -> None:
     agent = small_agent(name, small_spaces)
     buf = ReplayBuffer(*small_spaces, capacity=400)
@@ -113,8 +123,10 @@ def test_save_load_round_trip_gives_identical_actions_and_next_update(
     assert a.num_updates == b.num_updates == 4
 
 
-@pytest.mark.parametrize("bf16", [False, True])
-@pytest.mark.parametrize("name", ["sac-toy", "care-toy"])
+@pytest.mark.parametrize(
+    ("name", "bf16"),
+    [*((n, False) for n in TOY), ("sac-toy", True), ("care-toy", True), ("pcgrad-toy", True)],
+)
 def test_same_seed_is_deterministic_and_seeds_differ(name, bf16, small_spaces, fill, make_obs) -> None:
     def run(seed):
         buf = ReplayBuffer(*small_spaces, capacity=400)

@@ -1,0 +1,114 @@
+"""SAC + FiLM (Perez, Strub, de Vries, Dumoulin & Courville, "FiLM: Visual Reasoning with a General
+Conditioning Layer", AAAI 2018, eq. 1-2): the task's context conditions the state encoder by a
+feature-wise affine map of every layer, ``FiLM(h) = gamma(c) * h + beta(c)``.
+
+```
+z_context = C(embedding)                      the context encoder of CARE: two-layer MLP, hidden/output 50
+gamma, beta = 1 + G_gamma(z_context), G_beta(z_context)     one scale and shift per unit of every layer
+h^1 = ReLU(FiLM^1(W^1 s))                     the state encoder, hidden 50 ...
+z_enc = FiLM^L(W^L h^{L-1})                   ... output 50
+z = z_enc :: z_context                        input of the actor and the critics
+```
+
+CARE paper rows ("SAC + FiLM"): MT10 0.75 +- 0.037 (2M steps, table 1), 0.27 +- 0.037 (100K,
+table 2), 0.57 +- 0.035 (500K, table 12); MT50 0.40 +- 0.012 (2M, table 3), 0.16 +- 0.006 (100K,
+table 4), 0.30 +- 0.012 (500K, table 13); MT10 held out 0.20 +- 0.073 (table 7). Hyperparameters:
+appendix table "FiLM": task encoder a two-layer feedforward network with hidden and output size 50, a
+temperature per task; the CARE paper conditions "the encoder on the context (generated using a context
+encoder, just like in CARE)" (section 4). Followed from Perez et al.: feature-wise scales and shifts,
+applied before each ReLU. Where the paper is silent: the state encoder has CARE's expert sizes (one
+hidden layer of 50, output 50), ``z_context`` is concatenated to its output as in CARE and in the
+authors' released code (facebookresearch/mtrl, ``FiLM`` encoder, which modulates each layer by one scalar
+pair instead), the scale is predicted as ``1 + delta`` so a fresh encoder starts near the identity
+modulation, and both losses train the whole encoder (CARE paper, Algorithms 3-4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from agents.common.nets import mlp
+from agents.common.spaces import ObsSpec
+from agents.sac.config import SACConfig
+from agents.sac.networks import with_shared_heads
+from agents.sac.parts import Encoder, Method, Parts
+
+
+@dataclass(frozen=True)
+class FiLMConfig(SACConfig):
+    """Multi-task SAC whose state encoder is FiLM-conditioned on the language context (CARE paper,
+    appendix table "FiLM")."""
+
+    name: str = "film"
+    task_input: str = "none"
+    """The task reaches the networks through the context only."""
+    context_hidden: int = 50
+    """Hidden units of the context encoder (paper: two-layer feedforward network, hidden 50)."""
+    context_layers: int = 1
+    """Hidden layers of the context encoder (two layers = 1 hidden layer)."""
+    context_dim: int = 50
+    """Output size of the context encoder, z_context (paper: 50)."""
+    encoder_hidden: int = 50
+    """Hidden units of the state encoder (as CARE's encoders)."""
+    encoder_layers: int = 1
+    """Hidden layers of the state encoder."""
+    encoder_dim: int = 50
+    """Output size of the state encoder, z_enc."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.task_input != "none":
+            raise ValueError("film reads the task from its context; task_input must be 'none'")
+
+
+class FiLMEncoder(Encoder):
+    """``z = FiLM-conditioned state encoding :: z_context`` (the module docstring has the equations)."""
+
+    def __init__(self, spec: ObsSpec, cfg: FiLMConfig) -> None:
+        super().__init__()
+        if spec.embedding_dim == 0:
+            raise ValueError(
+                "film needs the 'embedding' context key in the observation (bcmdp's default "
+                "context=('task_id', 'embedding') has it)"
+            )
+        self.context = mlp(spec.embedding_dim, cfg.context_hidden, cfg.context_dim, cfg.context_layers)
+        dims = [spec.state_dim] + [cfg.encoder_hidden] * cfg.encoder_layers + [cfg.encoder_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.widths = dims[1:]
+        self.film = nn.Linear(cfg.context_dim, 2 * sum(self.widths))
+        """The FiLM generator: every layer's scale offset and shift, from z_context."""
+        self.out_dim = cfg.encoder_dim + cfg.context_dim
+
+    def modulation(self, z_context: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """``(gamma, beta)`` of every layer, each ``(B, width)``."""
+        delta_gamma, beta = self.film(z_context).chunk(2, dim=-1)
+        gammas = (1.0 + delta_gamma).split(self.widths, dim=-1)
+        return list(zip(gammas, beta.split(self.widths, dim=-1)))
+
+    def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``z_context``, ``z_enc`` and ``z``."""
+        z_context = self.context(obs["embedding"])
+        h = obs["observation"]
+        for i, (layer, (gamma, beta)) in enumerate(zip(self.layers, self.modulation(z_context))):
+            h = gamma * layer(h) + beta
+            if i < len(self.layers) - 1:
+                h = torch.relu(h)
+        return {"z_context": z_context, "z_enc": h, "z": torch.cat([h, z_context.to(h.dtype)], dim=-1)}
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.parts(obs)["z"]
+
+
+def build(spec: ObsSpec, cfg: FiLMConfig) -> Parts:
+    return with_shared_heads(FiLMEncoder(spec, cfg), spec, cfg)
+
+
+METHOD = Method(
+    name="film",
+    config=FiLMConfig,
+    build=build,
+    summary="SAC + FiLM (Perez et al. 2018): the language context scales and shifts the state encoder",
+)
