@@ -10,7 +10,7 @@ import torch
 from gymnasium import spaces
 
 from agents import care, sac
-from agents.baselines import film, multi_head, pcgrad, single_task, soft_modularization, task_encoder
+from agents.baselines import film, pcgrad, single_task, soft_modularization, task_encoder
 from agents.care import CAREConfig
 from agents.sac import SACAgent, SACConfig
 from agents.sac.parts import Method
@@ -21,7 +21,6 @@ METHODS: dict[str, Method] = {
         sac.METHOD,
         care.METHOD,
         task_encoder.METHOD,
-        multi_head.METHOD,
         pcgrad.METHOD,
         soft_modularization.METHOD,
         film.METHOD,
@@ -85,13 +84,18 @@ PRESETS: dict[str, SACConfig] = {
     "sac-toy": SACConfig(**_TOY),
     "care-toy": CAREConfig(n_experts=4, mixture_mlp=False, **_TOY),
 }
-# the other systems of the paper's tables: "<method>-mt10", "-mt50" (the paper's settings, appendix
-# tables) and "-toy" (the toy settings above; soft-mod splits the toy's 256 units of a layer into 4
-# modules of 64)
+"""Preset name -> frozen config. Derive variants with ``PRESETS[name].replace(field=value)``. A preset
+family ``NAME`` has ``NAME-toy``, ``NAME-mt10`` and ``NAME-mt50`` (see :func:`preset_for`)."""
+
+SUITE_SIZES = ("toy", "mt10", "mt50")
+
+# the other systems of the paper's tables: "-mt10" and "-mt50" with the paper's settings (appendix
+# tables), "-toy" with the toy settings above (pcgrad keeps the toy's 2 layers; soft-mod splits the
+# toy's 256 units of a layer into 4 modules of 64)
 _SYSTEMS = {
     "sac-notask": SACConfig(task_input="none"),  # multi-task SAC on the state alone (the released baseline)
     "sac-te": task_encoder.TaskEncoderSACConfig(),
-    "mh-sac": multi_head.MultiHeadSACConfig(),
+    "mh-sac": SACConfig(multi_head=True, task_input="none"),  # multi-headed SAC: a head per task
     "pcgrad": pcgrad.PCGradConfig(),
     "soft-mod": soft_modularization.SoftModConfig(),
     "film": film.FiLMConfig(),
@@ -101,10 +105,28 @@ _TOY_CHANGES = {"pcgrad": {"hidden_layers": _TOY["hidden_layers"]}, "soft-mod": 
 for _name, _config in _SYSTEMS.items():
     PRESETS[f"{_name}-mt10"] = PRESETS[f"{_name}-mt50"] = _config
     PRESETS[f"{_name}-toy"] = _config.replace(**{**_TOY, **_TOY_CHANGES.get(_name, {})})
-"""Preset name -> frozen config. Derive variants with ``PRESETS[name].replace(field=value)``."""
 
-SUITE_SIZES = ("toy", "mt10", "mt50")
-"""Preset suffixes: a preset family ``NAME`` has ``NAME-toy``, ``NAME-mt10`` and ``NAME-mt50``."""
+# CARE's ablations and its variant with multi-headed SAC (tables 5, 6 and 15; section 5.3), from the
+# CARE preset of each size
+_CARE_VARIANTS = {
+    "sac-me": {"context_source": "task_id"},  # the mixture of encoders without metadata
+    "sac-metadata": {"n_experts": 1},  # the context path with a single encoder
+    "care-mh": {"multi_head": True},  # CARE + multi-headed SAC
+}
+for _name, _changes in _CARE_VARIANTS.items():
+    for _size in SUITE_SIZES:
+        PRESETS[f"{_name}-{_size}"] = PRESETS[f"care-{_size}"].replace(**_changes)
+# each task attends uniformly over the encoders its skills and objects map to (MT10: the paper's table)
+PRESETS["care-manual-mt10"] = PRESETS["care-mt10"].replace(
+    attention="manual", manual_mapping="mt10", n_experts=9
+)
+PRESETS["care-manual-toy"] = PRESETS["care-toy"].replace(
+    attention="manual", manual_mapping="toy", n_experts=7
+)
+for _k in (2, 10):  # k encoders
+    PRESETS[f"care-k{_k}-mt10"] = PRESETS["care-mt10"].replace(n_experts=_k)
+for _active in (2, 4, 6, 8):  # 10 encoders of which the top-k are active
+    PRESETS[f"care-k10-top{_active}-mt10"] = PRESETS["care-mt10"].replace(n_experts=10, top_k=_active)
 
 
 def get_config(name: str, **changes: Any) -> SACConfig:

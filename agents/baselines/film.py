@@ -3,7 +3,7 @@ Conditioning Layer", AAAI 2018, eq. 1-2): the task's context conditions the stat
 feature-wise affine map of every layer, ``FiLM(h) = gamma(c) * h + beta(c)``.
 
 ```
-z_context = C(embedding)                      the context encoder of CARE: two-layer MLP, hidden/output 50
+z_context = C(embedding)                      CARE's context encoder: two-layer MLP, hidden/output 50
 gamma, beta = 1 + G_gamma(z_context), G_beta(z_context)     one scale and shift per unit of every layer
 h^1 = ReLU(FiLM^1(W^1 s))                     the state encoder, hidden 50 ...
 z_enc = FiLM^L(W^L h^{L-1})                   ... output 50
@@ -30,27 +30,18 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from agents.common.nets import mlp
+from agents.care.context import ContextConfig, context_key, context_modules
 from agents.common.spaces import ObsSpec
-from agents.sac.config import SACConfig
-from agents.sac.networks import with_shared_heads
+from agents.sac.networks import with_heads
 from agents.sac.parts import Encoder, Method, Parts
 
 
 @dataclass(frozen=True)
-class FiLMConfig(SACConfig):
+class FiLMConfig(ContextConfig):
     """Multi-task SAC whose state encoder is FiLM-conditioned on the language context (CARE paper,
-    appendix table "FiLM")."""
+    appendix table "FiLM"); the context encoder is CARE's, with its switches."""
 
     name: str = "film"
-    task_input: str = "none"
-    """The task reaches the networks through the context only."""
-    context_hidden: int = 50
-    """Hidden units of the context encoder (paper: two-layer feedforward network, hidden 50)."""
-    context_layers: int = 1
-    """Hidden layers of the context encoder (two layers = 1 hidden layer)."""
-    context_dim: int = 50
-    """Output size of the context encoder, z_context (paper: 50)."""
     encoder_hidden: int = 50
     """Hidden units of the state encoder (as CARE's encoders)."""
     encoder_layers: int = 1
@@ -58,23 +49,14 @@ class FiLMConfig(SACConfig):
     encoder_dim: int = 50
     """Output size of the state encoder, z_enc."""
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.task_input != "none":
-            raise ValueError("film reads the task from its context; task_input must be 'none'")
-
 
 class FiLMEncoder(Encoder):
     """``z = FiLM-conditioned state encoding :: z_context`` (the module docstring has the equations)."""
 
     def __init__(self, spec: ObsSpec, cfg: FiLMConfig) -> None:
         super().__init__()
-        if spec.embedding_dim == 0:
-            raise ValueError(
-                "film needs the 'embedding' context key in the observation (bcmdp's default "
-                "context=('task_id', 'embedding') has it)"
-            )
-        self.context = mlp(spec.embedding_dim, cfg.context_hidden, cfg.context_dim, cfg.context_layers)
+        self.context_input, self.context = context_modules(spec, cfg, "film")
+        self.context_key = context_key(cfg)
         dims = [spec.state_dim] + [cfg.encoder_hidden] * cfg.encoder_layers + [cfg.encoder_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.widths = dims[1:]
@@ -90,7 +72,7 @@ class FiLMEncoder(Encoder):
 
     def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``z_context``, ``z_enc`` and ``z``."""
-        z_context = self.context(obs["embedding"])
+        z_context = self.context(self.context_input(obs[self.context_key]))
         h = obs["observation"]
         for i, (layer, (gamma, beta)) in enumerate(zip(self.layers, self.modulation(z_context))):
             h = gamma * layer(h) + beta
@@ -103,7 +85,7 @@ class FiLMEncoder(Encoder):
 
 
 def build(spec: ObsSpec, cfg: FiLMConfig) -> Parts:
-    return with_shared_heads(FiLMEncoder(spec, cfg), spec, cfg)
+    return with_heads(FiLMEncoder(spec, cfg), spec, cfg)
 
 
 METHOD = Method(

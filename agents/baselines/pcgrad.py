@@ -32,7 +32,7 @@ from torch.utils._pytree import tree_map
 
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
-from agents.sac.networks import StateTaskInput, with_shared_heads
+from agents.sac.networks import StateTaskInput, with_heads
 from agents.sac.parts import GradientRule, Loss, Method, Parts
 
 
@@ -151,9 +151,7 @@ def _accumulate(t: torch.Tensor, grad: torch.Tensor) -> None:
 
 
 def build(spec: ObsSpec, cfg: PCGradConfig) -> Parts:
-    return with_shared_heads(
-        StateTaskInput(spec, one_hot=cfg.task_input == "one_hot"), spec, cfg, gradient=PCGrad()
-    )
+    return with_heads(StateTaskInput(spec, one_hot=cfg.task_input == "one_hot"), spec, cfg, gradient=PCGrad())
 
 
 METHOD = Method(

@@ -40,8 +40,8 @@ class SingleTaskSACConfig(SACConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.task_input != "none":
-            raise ValueError("each sac-single agent serves one task; task_input must be 'none'")
+        if self.task_input != "none" or self.multi_head:
+            raise ValueError("each sac-single agent serves one task: task_input='none', multi_head=False")
 
 
 def task_slots(task: torch.Tensor, n_tasks: int) -> tuple[torch.Tensor, int]:

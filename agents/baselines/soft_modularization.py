@@ -65,8 +65,10 @@ class SoftModConfig(SACConfig):
         super().__post_init__()
         if self.module_layers < 2 or self.modules_per_layer < 1:
             raise ValueError("soft-mod needs module_layers >= 2 and modules_per_layer >= 1")
-        if self.task_input != "none":
-            raise ValueError("soft-mod reads the task through its routing network; task_input must be 'none'")
+        if self.task_input != "none" or self.multi_head:
+            raise ValueError(
+                "soft-mod reads the task through its routing only: task_input='none', multi_head=False"
+            )
 
 
 class SoftModularNet(nn.Module):

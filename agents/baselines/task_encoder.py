@@ -11,7 +11,7 @@ import torch
 from agents.common.nets import mlp
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
-from agents.sac.networks import with_shared_heads
+from agents.sac.networks import with_heads
 from agents.sac.parts import Encoder, Method, Parts
 
 
@@ -43,7 +43,7 @@ class TaskIdEncoder(Encoder):
 
 
 def build(spec: ObsSpec, cfg: TaskEncoderSACConfig) -> Parts:
-    return with_shared_heads(TaskIdEncoder(spec, cfg), spec, cfg)
+    return with_heads(TaskIdEncoder(spec, cfg), spec, cfg)
 
 
 METHOD = Method(

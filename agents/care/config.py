@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agents.sac.config import SACConfig
+from agents.care.context import ContextConfig
+from agents.care.manual import MAPPINGS
 from agents.sac.parts import LOSSES
+
+ATTENTIONS = ("dot", "mlp", "manual")
 
 
 @dataclass(frozen=True)
-class CAREConfig(SACConfig):
+class CAREConfig(ContextConfig):
     """CARE (Sodhani, Zhang & Pineau 2021, Algorithm 1 and appendix table 8) on top of multi-task SAC.
 
     Where the paper and the authors' released code differ, the switch defaults to the paper; the
@@ -17,8 +20,6 @@ class CAREConfig(SACConfig):
     """
 
     name: str = "care"
-    task_input: str = "none"
-    """CARE sees the task only through the language context (no one-hot id)."""
     n_experts: int = 6
     """Number k of state encoders (paper: 6 for MT10, 10 for MT50; see :meth:`for_suite`)."""
     encoder_hidden: int = 50
@@ -27,25 +28,17 @@ class CAREConfig(SACConfig):
     """Hidden layers of each state encoder (1 hidden layer = two linear layers) (ref: two layers)."""
     encoder_dim: int = 50
     """Output size of each state encoder, z_enc^j (ref: 50; must equal context_dim for dot attention)."""
-    context_input_relu: bool = False
-    """Apply a ReLU to the raw language vector before the context encoder (bcmdp and the paper: no; the
-    released code's ``TaskEncoder`` does, which zeroes the vector's negative components)."""
-    context_projection: tuple[int, ...] = ()
-    """Widths of Linear+ReLU layers applied to the language vector before the context MLP (paper: none;
-    the released code projects 768 -> 100 -> 50 this way: ``(100, 50)``)."""
-    context_hidden: int = 50
-    """Hidden units of the context encoder (paper: two layer feedforward network, hidden 50)."""
-    context_layers: int = 1
-    """Hidden layers of the context encoder's MLP (paper: two layers = 1 hidden layer; the released code's
-    trunk has 2 hidden layers of 50)."""
-    context_dim: int = 50
-    """Output size of the context encoder, z_context (paper: 50)."""
     mixture_mlp: bool = True
     """Pass the attention-weighted sum through a two-layer MLP (paper, Algorithm 1 line 6:
     z_enc = MLP(sum_j alpha_j z_enc^j)); False feeds the weighted sum directly."""
     attention: str = "dot"
     """``"dot"``: alpha = softmax_j(z_enc^j . stopgrad(z_context)), state dependent (paper);
-    ``"mlp"``: alpha = softmax(MLP(z_context)), a k-way logit head on the context only (ref)."""
+    ``"mlp"``: alpha = softmax(MLP(z_context)), a k-way logit head on the context only (ref);
+    ``"manual"``: alpha fixed by a hand-made map of tasks to encoders (``manual_mapping``), uniform over
+    each task's listed encoders (the paper's "Manually mapping tasks to encoders" ablation)."""
+    manual_mapping: str | None = None
+    """With ``attention="manual"``: the map's name in ``agents.care.manual.MAPPINGS`` (``"mt10"``: the
+    paper's table, 9 encoders; ``"toy"``: bcmdp's, 7 encoders)."""
     attention_layers: int = 1
     """Hidden layers (of ``context_hidden`` units) of the ``"mlp"`` attention head (bcmdp: 1; the released
     code: 2, i.e. 50 -> 50 -> 50 -> k)."""
@@ -69,8 +62,18 @@ class CAREConfig(SACConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.attention not in ("dot", "mlp"):
-            raise ValueError(f"attention must be 'dot' or 'mlp', got {self.attention!r}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"attention must be one of {ATTENTIONS}, got {self.attention!r}")
+        if (self.attention == "manual") != (self.manual_mapping is not None):
+            raise ValueError("attention='manual' and manual_mapping go together (one without the other)")
+        if self.manual_mapping is not None:
+            if self.manual_mapping not in MAPPINGS:
+                raise ValueError(
+                    f"manual_mapping must be one of {sorted(MAPPINGS)}, got {self.manual_mapping!r}"
+                )
+            k = len(MAPPINGS[self.manual_mapping][1])
+            if self.n_experts != k or self.top_k is not None:
+                raise ValueError(f"manual_mapping={self.manual_mapping!r} needs n_experts={k} and top_k=None")
         if self.attention == "dot" and self.encoder_dim != self.context_dim:
             raise ValueError(
                 f"dot attention needs encoder_dim == context_dim, got {self.encoder_dim}, {self.context_dim}"
@@ -86,8 +89,6 @@ class CAREConfig(SACConfig):
                     f"with share_encoders=False each stack is trained by its own loss; leave {f} at "
                     f"{LOSSES} (it only routes gradients into a shared stack)"
                 )
-        if self.task_input != "none":
-            raise ValueError("CARE reads the task from its context; task_input must be 'none'")
 
     @classmethod
     def for_suite(cls, n_tasks: int, **changes) -> CAREConfig:

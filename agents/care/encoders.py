@@ -14,6 +14,8 @@ import torch
 from torch import nn
 
 from agents.care.config import CAREConfig
+from agents.care.context import context_key, context_modules
+from agents.care.manual import mapping_weights
 from agents.common.nets import EnsembleMLP, mlp
 from agents.common.spaces import ObsSpec
 from agents.sac.parts import Encoder
@@ -41,20 +43,11 @@ class CAREEncoder(Encoder):
 
     def __init__(self, spec: ObsSpec, cfg: CAREConfig) -> None:
         super().__init__()
-        if spec.embedding_dim == 0:
-            raise ValueError(
-                "CARE needs the 'embedding' context key in the observation (bcmdp's default "
-                "context=('task_id', 'embedding') has it)"
-            )
         self.cfg = cfg
-        prep: list[nn.Module] = [nn.ReLU()] if cfg.context_input_relu else []
-        width = spec.embedding_dim
-        for out in cfg.context_projection:
-            prep += [nn.Linear(width, out), nn.ReLU()]
-            width = out
-        self.context_input = nn.Sequential(*prep)
-        """What the language vector goes through before the context MLP (empty in the paper's CARE)."""
-        self.context = mlp(width, cfg.context_hidden, cfg.context_dim, cfg.context_layers)
+        self.context_input, self.context = context_modules(spec, cfg, "CARE")
+        """What the context goes through before the context MLP (empty in the paper's CARE), and the MLP."""
+        self.context_key = context_key(cfg)
+        """The observation key of the context: ``embedding`` (CARE) or ``task_id`` (SAC + ME)."""
         self.experts = EnsembleMLP(
             cfg.n_experts, spec.state_dim, cfg.encoder_hidden, cfg.encoder_dim, cfg.encoder_layers
         )
@@ -63,6 +56,14 @@ class CAREEncoder(Encoder):
             if cfg.attention == "mlp"
             else None
         )
+        if cfg.manual_mapping is not None:
+            table = torch.as_tensor(mapping_weights(cfg.manual_mapping))
+            if table.shape[0] != spec.n_tasks:
+                raise ValueError(
+                    f"manual_mapping={cfg.manual_mapping!r} maps {table.shape[0]} tasks; this suite has "
+                    f"{spec.n_tasks}"
+                )
+            self.register_buffer("manual_weights", table)
         self.mixture = (
             mlp(cfg.encoder_dim, cfg.encoder_dim, cfg.encoder_dim, 1) if cfg.mixture_mlp else nn.Identity()
         )
@@ -70,12 +71,18 @@ class CAREEncoder(Encoder):
         self.autocast = True
         """Let an enclosing bf16 autocast region apply here too (False keeps these small layers in fp32)."""
 
-    def encode_context(self, embedding: torch.Tensor) -> torch.Tensor:
-        """``z_context`` of a batch of language embeddings ``(B, D) -> (B, context_dim)``."""
-        return self.context(self.context_input(embedding))
+    def encode_context(self, context: torch.Tensor) -> torch.Tensor:
+        """``z_context`` of a batch of contexts (language embeddings ``(B, D)``, or task ids ``(B,)`` with
+        ``context_source="task_id"``): ``(B, context_dim)``."""
+        return self.context(self.context_input(context))
 
-    def attention(self, z_experts: torch.Tensor, z_context: torch.Tensor) -> torch.Tensor:
-        """``(k, B, E), (B, C) -> (B, k)`` attention weights (rows sum to 1)."""
+    def attention(
+        self, z_experts: torch.Tensor, z_context: torch.Tensor, task_id: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``(k, B, E), (B, C), (B,) -> (B, k)`` attention weights (rows sum to 1); ``task_id`` is read by
+        the manual map only."""
+        if self.cfg.attention == "manual":
+            return self.manual_weights[task_id]
         if self.attention_mlp is None:
             # elementwise product and sum: an einsum here becomes B tiny matmuls
             logits = (z_experts * z_context.to(z_experts.dtype).unsqueeze(0)).sum(-1).transpose(0, 1)
@@ -85,10 +92,10 @@ class CAREEncoder(Encoder):
 
     def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Every intermediate: ``z_context``, ``z_experts``, ``weights``, ``z_enc`` and ``z``."""
-        z_context = self.encode_context(obs["embedding"])
+        z_context = self.encode_context(obs[self.context_key])
         attention_input = z_context.detach() if self.cfg.detach_attention_input else z_context
         z_experts = self.experts(obs["observation"])
-        weights = self.attention(z_experts, attention_input)
+        weights = self.attention(z_experts, attention_input, obs.get("task_id"))
         mixed = (weights.to(z_experts.dtype).transpose(0, 1).unsqueeze(-1) * z_experts).sum(0)
         z_enc = self.mixture(mixed)
         z = torch.cat([z_enc, z_context.to(z_enc.dtype)], dim=-1)
@@ -120,33 +127,38 @@ class CAREEncoder(Encoder):
         return grad * mask
 
     # -- interpretability -------------------------------------------------------------------------
-    def _table(self, task_embeddings: np.ndarray) -> torch.Tensor:
+    def _contexts(self, task_embeddings: np.ndarray) -> dict[str, torch.Tensor]:
+        """The context inputs of the tasks of a ``(n_tasks, D)`` embedding table (rows in task-id order):
+        ``embedding`` (its rows) and ``task_id`` (0 .. n_tasks - 1)."""
         device = next(self.parameters()).device
-        return torch.as_tensor(np.asarray(task_embeddings), dtype=torch.float32, device=device)
+        table = torch.as_tensor(np.asarray(task_embeddings), dtype=torch.float32, device=device)
+        return {"embedding": table, "task_id": torch.arange(len(table), device=device)}
 
     @torch.no_grad()
     def context_representations(self, task_embeddings: np.ndarray) -> np.ndarray:
         """``z_context`` of each row of a ``(n_tasks, D)`` embedding table: ``(n_tasks, context_dim)``."""
-        return self.encode_context(self._table(task_embeddings)).float().cpu().numpy()
+        return self.encode_context(self._contexts(task_embeddings)[self.context_key]).float().cpu().numpy()
 
     @torch.no_grad()
     def attention_weights(self, task_embeddings: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
         """Attention of each task over the k encoders, ``(n_tasks, k)``, rows summing to 1.
 
-        With ``attention="mlp"`` the weights depend on the context only and ``states`` is ignored.
+        With ``attention="mlp"`` the weights depend on the context only and ``states`` is ignored (with
+        ``"manual"``, on the task only).
         With the paper's ``"dot"`` attention they depend on the state too: pass ``states`` as
         ``(n_tasks, M, S)`` (M states per task, e.g. from the replay buffer) or ``(M, S)`` (the same
         states for every task); the result is the mean over the M states. Without states, the zero
         state is used.
         """
-        table = self._table(task_embeddings)
-        n = table.shape[0]
+        contexts = self._contexts(task_embeddings)
+        n, device = len(contexts["task_id"]), contexts["task_id"].device
         if states is None:
             states = np.zeros((n, 1, self.experts.layers[0].in_features), np.float32)
-        states_t = torch.as_tensor(np.asarray(states), dtype=torch.float32, device=table.device)
+        states_t = torch.as_tensor(np.asarray(states), dtype=torch.float32, device=device)
         if states_t.dim() == 2:
             states_t = states_t.unsqueeze(0).expand(n, -1, -1)
         m = states_t.shape[1]
-        obs = {"observation": states_t.reshape(n * m, -1), "embedding": table.repeat_interleave(m, dim=0)}
+        obs = {k: v.repeat_interleave(m, dim=0) for k, v in contexts.items()}
+        obs["observation"] = states_t.reshape(n * m, -1)
         w = self.parts(obs)["weights"].float()
         return w.reshape(n, m, -1).mean(1).cpu().numpy()

@@ -6,13 +6,13 @@ from __future__ import annotations
 from agents.care.config import CAREConfig
 from agents.care.encoders import CAREEncoder
 from agents.common.spaces import ObsSpec
-from agents.sac.networks import with_shared_heads
+from agents.sac.networks import with_heads
 from agents.sac.parts import Method, Parts
 
 
 def build(spec: ObsSpec, cfg: CAREConfig) -> Parts:
     actor_encoder = None if cfg.share_encoders else CAREEncoder(spec, cfg)
-    return with_shared_heads(CAREEncoder(spec, cfg), spec, cfg, actor_encoder=actor_encoder)
+    return with_heads(CAREEncoder(spec, cfg), spec, cfg, actor_encoder=actor_encoder)
 
 
 METHOD = Method(

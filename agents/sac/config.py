@@ -27,6 +27,11 @@ class SACConfig(Config):
     task_input: str = "one_hot"
     """What tells the networks the task: ``"one_hot"`` appends a one-hot task id to the state (MT-SAC),
     ``"none"`` gives the state only (single-task use)."""
+    multi_head: bool = False
+    """``False``: one actor and one pair of critics shared by every task (multi-task SAC). ``True``: their
+    output layers hold one head per task and each sample is read from its own task's head (multi-headed
+    SAC, Meta-World's MT-MHSAC and the CARE paper's "Multi-headed SAC"; with CARE, the paper's CARE +
+    multi-headed SAC)."""
     batch_per_task: int = 128
     """Transitions sampled per task per update (paper: batch 128 x number of tasks)."""
     init_steps: int = 1500

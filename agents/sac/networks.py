@@ -88,19 +88,10 @@ class TwinCritic(nn.Module):
         return select_head(self.q(x), task_id, self.n_heads).squeeze(-1).float()
 
 
-def with_shared_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:
-    """The parts of a method that differs from multi-task SAC only in its encoder: the paper's shared
-    actor and twin critics on the encoder's output (``parts``: further :class:`Parts` fields)."""
-    actor, critic = (
-        Actor(encoder.out_dim, spec.action_dim, cfg),
-        TwinCritic(encoder.out_dim, spec.action_dim, cfg),
-    )
-    return Parts(encoder=encoder, actor=actor, critic=critic, **parts)  # type: ignore[arg-type]
-
-
-def with_task_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:
-    """Multi-headed networks on the encoder's output: a shared trunk and one output head per task, for
-    the actor and for each critic (``parts``: further :class:`Parts` fields)."""
-    n, d, a = spec.n_tasks, encoder.out_dim, spec.action_dim
+def with_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:
+    """The parts of a method that differs from multi-task SAC only in its encoder: the paper's actor and
+    twin critics on the encoder's output, shared by every task or, with ``cfg.multi_head``, with one
+    output head per task (``parts``: further :class:`Parts` fields)."""
+    n, d, a = spec.n_tasks if cfg.multi_head else 1, encoder.out_dim, spec.action_dim
     actor, critic = Actor(d, a, cfg, n_heads=n), TwinCritic(d, a, cfg, n_heads=n)
     return Parts(encoder=encoder, actor=actor, critic=critic, **parts)  # type: ignore[arg-type]

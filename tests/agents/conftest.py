@@ -62,4 +62,3 @@ def fill(make_obs):
             )
 
     return _fill
-

@@ -150,7 +150,7 @@ def test_pcgrad_networks_have_five_layers_of_400() -> None:
 # -- multi-head SAC -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["mh-sac-toy"])
+@pytest.mark.parametrize("name", ["mh-sac-toy", "care-mh-toy"])
 def test_a_head_gets_gradient_only_from_its_own_tasks_samples(name, small_spaces, make_obs) -> None:
     agent = small_agent(name, small_spaces)
     obs = tensors(make_obs, [1, 1, 1])
@@ -187,7 +187,7 @@ def test_film_scale_and_shift_change_with_the_context(small_spaces, make_obs, fi
     agent = small_agent("film-toy", small_spaces)
     enc = agent.encoder
     obs = tensors(make_obs, [0, 1, 2, 3])
-    film = enc.modulation(enc.context(obs["embedding"]))
+    film = enc.modulation(enc.context(enc.context_input(obs["embedding"])))
     assert [g.shape for g, _ in film] == [(4, 50), (4, 50)] and len(film) == 2
     for gamma, beta in film:  # each row is a task: different contexts, different scale and shift
         assert not torch.allclose(gamma[0], gamma[1]) and not torch.allclose(beta[0], beta[1])
@@ -308,3 +308,91 @@ def test_single_task_gradient_is_that_of_an_independent_agent(small_spaces, make
     # and the outputs agree too
     z = obs["observation"][rows]
     torch.testing.assert_close(agent.critic(z, action[rows], x_t["task"]), one.critic(z, action[rows]))
+
+
+# -- CARE's ablations -----------------------------------------------------------------------------
+
+
+def test_sac_me_attention_reads_the_task_id_not_the_language_embedding(small_spaces, make_obs) -> None:
+    agent = small_agent("sac-me-toy", small_spaces, n_experts=3)
+    enc = agent.encoder
+    obs = tensors(make_obs, [0, 1, 2, 3])
+    parts = enc.parts(obs)
+    assert isinstance(enc.context_input[0], nn.Embedding)
+    # another language embedding (here: another task's, or noise) changes nothing
+    for emb in (obs["embedding"].roll(1, dims=0), torch.randn(4, 8)):
+        other = enc.parts({**obs, "embedding": emb})
+        torch.testing.assert_close(other["weights"], parts["weights"])
+        torch.testing.assert_close(other["z"], parts["z"])
+    # the same states and embeddings under other task ids are weighted differently
+    relabelled = enc.parts({**obs, "task_id": obs["task_id"].roll(1)})
+    assert not torch.allclose(relabelled["weights"], parts["weights"])
+    # CARE itself does read the embedding
+    care = small_agent("care-toy", small_spaces, n_experts=3).encoder
+    assert not torch.allclose(
+        care.parts({**obs, "embedding": obs["embedding"].roll(1, dims=0)})["weights"],
+        care.parts(obs)["weights"],
+    )
+
+
+def test_sac_metadata_is_the_context_path_with_one_encoder(small_spaces, make_obs) -> None:
+    agent = small_agent("sac-metadata-toy", small_spaces)
+    parts = agent.encoder.parts(tensors(make_obs, [0, 1, 2, 3]))
+    assert parts["z_experts"].shape[0] == 1
+    torch.testing.assert_close(parts["weights"], torch.ones(4, 1))
+    torch.testing.assert_close(parts["z_enc"], parts["z_experts"][0])  # the toy preset has no mixture MLP
+
+
+def test_care_manual_weights_only_the_listed_encoders(make_obs) -> None:
+    import gymnasium as gym
+
+    import bcmdp
+    from agents.care.manual import MT10_ENCODERS, mapping_weights
+
+    envs = gym.make_vec("bcmdp/Toy-v0")
+    agent = make_agent(
+        "care-manual-toy", envs.single_observation_space, envs.single_action_space, device="cpu"
+    )
+    obs, _ = envs.reset(seed=0)
+    envs.close()
+    t = {k: torch.as_tensor(np.asarray(v)) for k, v in obs.items()}
+    t["observation"] = t["observation"].float()
+    weights = agent.encoder.parts(t)["weights"]
+    tasks = bcmdp.get_suite("Toy").tasks
+    for row, task_id in zip(weights, t["task_id"].tolist()):
+        skill, colour = tasks[task_id].split("-")
+        listed = {
+            ("reach", "halfway", "mirror").index(skill),
+            3 + ("red", "green", "blue", "yellow").index(colour),
+        }
+        for encoder in range(7):
+            assert row[encoder].item() == (0.5 if encoder in listed else 0.0)
+    # the MT10 map is the paper's table: every task on its skill and object encoders, nothing else
+    w = mapping_weights("mt10")
+    mt10 = bcmdp.get_suite("MT10").tasks
+    assert w.shape == (10, 9) and np.allclose(w.sum(1), 1.0)
+    assert set(np.flatnonzero(w[mt10.index("drawer-open")])) == {1, 2, 4}  # open, push, drawer
+    assert set(np.flatnonzero(w[mt10.index("reach")])) == {3, 5}  # remaining skills, goal
+    for encoder, (_, members) in enumerate(MT10_ENCODERS):
+        assert {mt10[i] for i in np.flatnonzero(w[:, encoder])} == set(members)
+    # the map is fixed: the update cannot move it, and the weights do not depend on the context
+    assert "manual_weights" not in dict(agent.encoder.named_parameters())
+    moved = agent.encoder.parts({**t, "embedding": t["embedding"].roll(1, dims=0)})["weights"]
+    torch.testing.assert_close(moved, weights)
+
+
+def test_care_manual_refuses_a_suite_it_has_no_map_for(small_spaces) -> None:
+    with pytest.raises(ValueError, match="maps 12 tasks; this suite has 4"):
+        small_agent("care-manual-toy", small_spaces)
+    with pytest.raises(ValueError, match="n_experts=9"):
+        make_agent("care-manual-mt10", *small_spaces, n_experts=6)
+
+
+def test_care_ablation_presets_are_the_appendix_table() -> None:
+    from agents import PRESETS
+
+    assert PRESETS["care-k2-mt10"].n_experts == 2 and PRESETS["care-k10-mt10"].n_experts == 10
+    for active in (2, 4, 6, 8):
+        cfg = PRESETS[f"care-k10-top{active}-mt10"]
+        assert (cfg.n_experts, cfg.top_k) == (10, active)
+    assert PRESETS["care-mh-mt50"].multi_head and PRESETS["care-mh-mt50"].n_experts == 10

@@ -24,11 +24,13 @@ COMMON = (
     "buffer_capacity=2400",
     "num_threads=1",
 )
-EXTRA = {"care": ("n_experts=2",), "soft-mod": ("module_dim=8",)}
+EXTRA = {f: ("n_experts=2",) for f in ("care", "care-mh", "sac-me")} | {"soft-mod": ("module_dim=8",)}
+NO_MT50 = {"care-manual"}
+"""Families without an MT50 preset: the paper's manual map of tasks to encoders covers MT10 only."""
 
 
 def overrides(family: str) -> tuple[str, ...]:
-    return COMMON + next((v for k, v in EXTRA.items() if family.startswith(k)), ())
+    return COMMON + EXTRA.get(family, ())
 
 
 def config(run_dir, family: str) -> TrainConfig:
@@ -50,9 +52,11 @@ def config(run_dir, family: str) -> TrainConfig:
 
 
 def test_every_family_has_toy_mt10_and_mt50_presets() -> None:
-    assert len(FAMILIES) >= 9
+    assert len(FAMILIES) >= 13
     for family in FAMILIES:
-        assert {f"{family}-mt10", f"{family}-mt50"} <= set(PRESETS), family
+        assert f"{family}-mt10" in PRESETS and (f"{family}-mt50" in PRESETS) is (family not in NO_MT50), (
+            family
+        )
 
 
 @pytest.mark.parametrize("family", FAMILIES)

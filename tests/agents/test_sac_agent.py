@@ -15,8 +15,9 @@ from agents.common import ReplayBuffer, field_docs
 from agents.registry import get_config
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
-TOY = [name for name in PRESETS if name.endswith("-toy")]
-"""One toy preset per method family: every method of the registry."""
+TOY = [name for name in PRESETS if name.endswith("-toy") and name != "care-manual-toy"]
+"""One toy preset per method family: every method of the registry (care-manual-toy maps the toy suite's
+12 tasks, not these 4: tests/agents/test_methods.py runs it on the toy)."""
 NAMES = [
     *TOY,
     "care-mt10",
