@@ -1,15 +1,20 @@
-"""Update throughput of our multi-task SAC and CARE against Stable-Baselines3's SAC, and achieved
-against peak matmul FLOP/s, all measured in one run; optionally the learning effect of bf16.
+"""Update throughput of every method of the registry at MT10's sizes, against plain multi-task SAC and
+Stable-Baselines3's SAC, and achieved against peak matmul FLOP/s, all measured in one run; optionally
+the learning effect of bf16.
 
     python benchmarks/bench_updates.py                    # speed, paper sizes (MT10: batch 128 x 10)
-    python benchmarks/bench_updates.py --threads 1 2      # thread counts to compare
+    python benchmarks/bench_updates.py --methods sac care pcgrad --threads 1 2
+    python benchmarks/bench_updates.py --bf16             # also bf16 rows where the CPU has no fast bf16
     python benchmarks/bench_updates.py --learning         # also: toy-suite learning, fp32 vs bf16
 
-Sizes are MT10's: 39-d state, 10 tasks, 384-d embedding, 4-d action, batch 1280, 3 x 400 ReLU layers,
-k = 6 experts for CARE. SB3 gets the same batch and ``net_arch=[400, 400, 400]`` on a Box observation
-of state + one-hot task (what multi-task SAC sees). Every update includes sampling its batch from a
-filled replay buffer (``model.train(gradient_steps=N, batch_size=1280)`` for SB3). FLOPs per update
-are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, forward and backward).
+Sizes are MT10's: 39-d state, 10 tasks, 384-d embedding, 4-d action, batch 1280; each method runs its
+``-mt10`` preset (the paper's settings: 3 x 400 ReLU layers, PCGrad's 5 x 400, CARE's k = 6, ...). SB3
+gets the same batch and ``net_arch=[400, 400, 400]`` on a Box observation of state + one-hot task (what
+multi-task SAC sees). Every update includes sampling its batch from a filled replay buffer
+(``model.train(gradient_steps=N, batch_size=1280)`` for SB3). FLOPs per update are counted with
+``torch.utils.flop_counter.FlopCounterMode`` (matmuls, forward and backward). bf16 rows are timed only
+where the device has fast bf16 matmuls (``agents.common.device.fast_bf16``: AMX CPUs, CUDA GPUs), unless
+``--bf16`` asks for them (on other CPUs bf16 matmuls are emulated and take minutes).
 """
 
 from __future__ import annotations
@@ -26,12 +31,16 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode
 
 from agents import make_agent
-from agents.common import ReplayBuffer
+from agents.common import ReplayBuffer, fast_bf16
 from agents.policy import AgentPolicy
+from agents.registry import PRESETS
 from agents.trainer import TrainConfig, Trainer
 from bcmdp.evaluation import evaluate
 
 STATE, TASKS, EMB, ACT, PER_TASK = 39, 10, 384, 4, 128
+METHODS = [name.removesuffix("-toy") for name in PRESETS if name.endswith("-toy")]
+"""Every method family of the registry (each has a toy and an MT10 preset)."""
+BASELINE = "sac-mt10 (fp32)"
 
 
 def mt10_spaces() -> tuple[spaces.Dict, spaces.Box]:
@@ -69,9 +78,9 @@ def peak_matmul(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
 class _Ours:
     """One of our agents, ready to time: ``run(n)`` does n updates, each sampling its own batch."""
 
-    def __init__(self, name: str, bf16: bool, buf: ReplayBuffer, fp32_encoder: bool = False) -> None:
+    def __init__(self, preset: str, bf16: bool, buf: ReplayBuffer, fp32_encoder: bool = False) -> None:
         obs_space, act_space = mt10_spaces()
-        self.agent = make_agent(name, obs_space, act_space, device="cpu", seed=0, bf16=bf16)
+        self.agent = make_agent(preset, obs_space, act_space, device="cpu", seed=0, bf16=bf16)
         if fp32_encoder:  # keep CARE's small encoder layers out of autocast
             self.agent.encoder.autocast = self.agent.encoder_target.autocast = False
         self.buf, self.rng = buf, np.random.default_rng(0)
@@ -130,29 +139,45 @@ class _SB3:
         self.model.train(gradient_steps=n, batch_size=TASKS * PER_TASK)
 
 
-def speed(threads: list[int], updates: int, rounds: int, skip_sb3: bool) -> None:
+def configurations(methods: list[str], bf16: bool) -> list[tuple[str, str, bool, bool]]:
+    """``(label, preset, bf16, fp32 encoder)`` of every row to time; plain multi-task SAC first."""
+    rows = [("sac-mt10", False, False)] + [(f"{m}-mt10", False, False) for m in methods if m != "sac"]
+    if bf16:
+        rows += [(f"{m}-mt10", True, False) for m in ["sac", *(m for m in methods if m != "sac")]]
+        if "care" in methods:
+            rows.append(("care-mt10", True, True))
+    out = []
+    for preset, b, enc in rows:
+        label = f"{preset} ({'bf16' if b else 'fp32'}{', fp32 enc.' if enc else ''})"
+        out.append((label, preset, b, enc))
+    return out
+
+
+def speed(
+    threads: list[int], updates: int, rounds: int, skip_sb3: bool, methods: list[str], bf16: bool
+) -> None:
     """Every configuration is timed in ``rounds`` interleaved rounds of ``updates`` updates; the
     fastest round counts (robust to other jobs on a shared machine)."""
     rng = np.random.default_rng(0)
     buf = filled_buffer(rng)
+    device_bf16 = fast_bf16(torch.device("cpu"))
+    with_bf16 = bf16 or device_bf16
     print(
-        f"torch {torch.__version__}, {platform.machine()}, mkldnn {torch.backends.mkldnn.is_available()}; "
-        f"batch {TASKS * PER_TASK}; best of {rounds} interleaved rounds of {updates} updates"
+        f"torch {torch.__version__}, {platform.machine()} ({platform.processor() or 'cpu'}), mkldnn "
+        f"{torch.backends.mkldnn.is_available()}, fast bf16 {device_bf16}; batch {TASKS * PER_TASK}; best "
+        f"of {rounds} interleaved rounds of {updates} updates"
+        + ("" if with_bf16 else "; bf16 rows skipped (no fast bf16 here: --bf16 to time them anyway)")
     )
     for th in threads:
         torch.set_num_threads(th)
-        peak32, peak16 = peak_matmul(torch.float32), peak_matmul(torch.bfloat16)
+        peak32 = peak_matmul(torch.float32)
+        peak16 = peak_matmul(torch.bfloat16) if with_bf16 else float("nan")
         print(f"\n== {th} thread(s): peak matmul fp32 {peak32 / 1e9:,.0f}, bf16 {peak16 / 1e9:,.0f} GFLOP/s")
         runs: dict[str, tuple[object, float]] = {}
         if not skip_sb3:
             runs["SB3 SAC (fp32)"] = (_SB3(), peak32)
-        for name, label in (("sac-mt10", "multi-task SAC"), ("care-mt10", "CARE (k=6)")):
-            for bf16 in (False, True):
-                runs[f"{label} ({'bf16' if bf16 else 'fp32'})"] = (
-                    _Ours(name, bf16, buf),
-                    peak16 if bf16 else peak32,
-                )
-        runs["CARE (bf16, fp32 enc.)"] = (_Ours("care-mt10", True, buf, fp32_encoder=True), peak16)
+        for label, preset, b, enc in configurations(methods, with_bf16):
+            runs[label] = (_Ours(preset, b, buf, fp32_encoder=enc), peak16 if b else peak32)
         best = {k: float("inf") for k in runs}
         for r in range(rounds + 1):
             for k, (bench, _) in runs.items():
@@ -160,18 +185,19 @@ def speed(threads: list[int], updates: int, rounds: int, skip_sb3: bool) -> None
                 bench.run(updates if r else 2)  # round 0 warms up
                 if r:
                     best[k] = min(best[k], (time.perf_counter() - t) / updates)
-        base = 1 / best["SB3 SAC (fp32)"] if not skip_sb3 else None
+        base = 1 / best[BASELINE]
+        sb3 = 1 / best["SB3 SAC (fp32)"] if not skip_sb3 else None
         print(
-            f"{'agent':<24}{'updates/s':>10}{'ms/upd':>8}{'GFLOP/upd':>11}{'GFLOP/s':>9}"
-            f"{'% peak':>8}{'x SB3':>7}"
+            f"{'agent':<34}{'updates/s':>10}{'ms/upd':>8}{'GFLOP/upd':>11}{'GFLOP/s':>9}"
+            f"{'% peak':>8}{'x sac':>7}{'x SB3':>7}"
         )
         for k, (bench, peak) in runs.items():
             ups, fl = 1 / best[k], bench.flops
-            ratio = f"{ups / base:7.2f}" if base else "      -"
+            ratio = f"{ups / sb3:7.2f}" if sb3 else "      -"
             achieved = fl * ups
             print(
-                f"{k:<24}{ups:10.2f}{1e3 / ups:8.1f}{fl / 1e9:11.2f}{achieved / 1e9:9.0f}"
-                f"{100 * achieved / peak:7.0f}%{ratio}"
+                f"{k:<34}{ups:10.2f}{1e3 / ups:8.1f}{fl / 1e9:11.2f}{achieved / 1e9:9.0f}"
+                f"{100 * achieved / peak:7.0f}%{ups / base:7.2f}{ratio}"
             )
 
 
@@ -182,6 +208,7 @@ def _stderr(x: np.ndarray) -> float:
 def learning(seeds: list[int], steps: int) -> None:
     """Toy-suite return and success of CARE after the same number of vector steps through the trainer,
     fp32 vs bf16, with the same seeds (and uniform random actions for reference)."""
+
     def score(policy, seed: int) -> tuple[float, float]:
         rec = evaluate(policy, "bcmdp/Toy-v0", episodes_per_task=10, seed=seed, goals="resample")
         return float(rec["overall"]["mean_return"]), rec.success
@@ -222,7 +249,9 @@ def learning(seeds: list[int], steps: int) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--threads", type=int, nargs="+", default=[1])
+    p.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS, help="method families to time")
+    p.add_argument("--bf16", action="store_true", help="time bf16 rows even without fast bf16 matmuls")
     p.add_argument("--updates", type=int, default=5, help="updates per timed round")
     p.add_argument("--rounds", type=int, default=4, help="interleaved timed rounds per configuration")
     p.add_argument("--skip-sb3", action="store_true")
@@ -232,7 +261,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3000, help="vector steps per learning run")
     a = p.parse_args()
     if not a.no_speed:
-        speed(a.threads, a.updates, a.rounds, a.skip_sb3)
+        speed(a.threads, a.updates, a.rounds, a.skip_sb3, a.methods, a.bf16)
     if a.learning:
         torch.set_num_threads(1)
         learning(a.seeds, a.steps)

@@ -1,6 +1,9 @@
-"""Multi-task SAC + task encoder (the CARE paper's "MT-SAC + task encoder" row, appendix table 3):
-``z = state :: MLP(Embedding(task_id))``, a learned embedding of the task id (size 50) through two
-fully connected layers (hidden and output 50), shared by actor and critic and trained by both losses."""
+"""Multi-task SAC + task encoder (the CARE paper's "Multi-task SAC + Task Encoder" row, appendix table
+"Multi-task SAC + Task Encoder"): ``z = state :: MLP(Embedding(task_id))``, a learned embedding of the
+task id (size 50) through two fully connected layers (hidden and output 50), shared by actor and critic
+and trained by both losses. Rows: MT10 0.54 +- 0.047 (2M steps, table 1), 0.14 +- 0.012 (100K,
+table 2), 0.42 +- 0.031 (500K, table 12); MT50 0.40 +- 0.024 (2M, table 3), 0.28 +- 0.015 (100K,
+table 4), 0.37 +- 0.016 (500K, table 13)."""
 
 from __future__ import annotations
 

@@ -3,6 +3,16 @@
 from agents.sac.agent import SACAgent
 from agents.sac.config import SACConfig
 from agents.sac.method import METHOD
-from agents.sac.parts import Encoder, GradientRule, MeanGradient, Method, Parts
+from agents.sac.parts import Encoder, GradientRule, Loss, MeanGradient, Method, Parts
 
-__all__ = ["METHOD", "Encoder", "GradientRule", "MeanGradient", "Method", "Parts", "SACAgent", "SACConfig"]
+__all__ = [
+    "METHOD",
+    "Encoder",
+    "GradientRule",
+    "Loss",
+    "MeanGradient",
+    "Method",
+    "Parts",
+    "SACAgent",
+    "SACConfig",
+]
