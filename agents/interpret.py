@@ -74,7 +74,7 @@ def interpret(
         for task_id in range(len(suite.tasks)):
             s = states.get(task_id, pooled)
             s = None if s is None else s[None]
-            rows.append(encoder.attention_weights(table[task_id : task_id + 1], s)[0])
+            rows.append(encoder.attention_weights(table[task_id : task_id + 1], s, task_ids=[task_id])[0])
         out["attention"] = np.stack(rows).tolist()
         out["attention_states"] = (
             "replay states of each task (pooled for tasks without data)" if states else "zero state"

@@ -8,6 +8,7 @@ layer for all k experts), attention weights ``(B, k)``, output ``z = z_enc :: z_
 from __future__ import annotations
 
 import contextlib
+from typing import Any
 
 import numpy as np
 import torch
@@ -127,21 +128,27 @@ class CAREEncoder(Encoder):
         return grad * mask
 
     # -- interpretability -------------------------------------------------------------------------
-    def _contexts(self, task_embeddings: np.ndarray) -> dict[str, torch.Tensor]:
-        """The context inputs of the tasks of a ``(n_tasks, D)`` embedding table (rows in task-id order):
-        ``embedding`` (its rows) and ``task_id`` (0 .. n_tasks - 1)."""
+    def _contexts(self, task_embeddings: np.ndarray, task_ids: Any = None) -> dict[str, torch.Tensor]:
+        """The context inputs of the tasks of an ``(n, D)`` embedding table: ``embedding`` (its rows) and
+        ``task_id`` (``task_ids``; default 0 .. n - 1, a table in task-id order)."""
         device = next(self.parameters()).device
         table = torch.as_tensor(np.asarray(task_embeddings), dtype=torch.float32, device=device)
-        return {"embedding": table, "task_id": torch.arange(len(table), device=device)}
+        ids = np.arange(len(table)) if task_ids is None else np.asarray(task_ids)
+        return {"embedding": table, "task_id": torch.as_tensor(ids, dtype=torch.int64, device=device)}
 
     @torch.no_grad()
-    def context_representations(self, task_embeddings: np.ndarray) -> np.ndarray:
-        """``z_context`` of each row of a ``(n_tasks, D)`` embedding table: ``(n_tasks, context_dim)``."""
-        return self.encode_context(self._contexts(task_embeddings)[self.context_key]).float().cpu().numpy()
+    def context_representations(self, task_embeddings: np.ndarray, task_ids: Any = None) -> np.ndarray:
+        """``z_context`` of each row of a ``(n_tasks, D)`` embedding table: ``(n_tasks, context_dim)``
+        (with ``context_source="task_id"``, of the tasks ``task_ids``, default 0 .. n_tasks - 1)."""
+        contexts = self._contexts(task_embeddings, task_ids)
+        return self.encode_context(contexts[self.context_key]).float().cpu().numpy()
 
     @torch.no_grad()
-    def attention_weights(self, task_embeddings: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
-        """Attention of each task over the k encoders, ``(n_tasks, k)``, rows summing to 1.
+    def attention_weights(
+        self, task_embeddings: np.ndarray, states: np.ndarray | None = None, task_ids: Any = None
+    ) -> np.ndarray:
+        """Attention of each task over the k encoders, ``(n_tasks, k)``, rows summing to 1 (``task_ids``:
+        the tasks of the rows, read by the manual map and the task-id context; default 0 .. n_tasks - 1).
 
         With ``attention="mlp"`` the weights depend on the context only and ``states`` is ignored (with
         ``"manual"``, on the task only).
@@ -150,7 +157,7 @@ class CAREEncoder(Encoder):
         states for every task); the result is the mean over the M states. Without states, the zero
         state is used.
         """
-        contexts = self._contexts(task_embeddings)
+        contexts = self._contexts(task_embeddings, task_ids)
         n, device = len(contexts["task_id"]), contexts["task_id"].device
         if states is None:
             states = np.zeros((n, 1, self.experts.layers[0].in_features), np.float32)

@@ -12,6 +12,7 @@ from agents import make_agent
 from agents.baselines.pcgrad import PCGrad, project_conflicting
 from agents.baselines.single_task import SumOfTaskMeans, task_slots
 from agents.common import ReplayBuffer
+from agents.interpret import interpret
 from agents.sac.parts import Loss
 
 SMALL = {"hidden_dim": 16, "hidden_layers": 2, "batch_per_task": 6}
@@ -379,6 +380,9 @@ def test_care_manual_weights_only_the_listed_encoders(make_obs) -> None:
     assert "manual_weights" not in dict(agent.encoder.named_parameters())
     moved = agent.encoder.parts({**t, "embedding": t["embedding"].roll(1, dims=0)})["weights"]
     torch.testing.assert_close(moved, weights)
+    # and the interpretability readout shows the map, task by task
+    data = interpret(agent, bcmdp.get_suite("Toy"))
+    np.testing.assert_allclose(np.asarray(data["attention"]), mapping_weights("toy"))
 
 
 def test_care_manual_refuses_a_suite_it_has_no_map_for(small_spaces) -> None:
