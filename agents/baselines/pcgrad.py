@@ -45,21 +45,30 @@ class PCGradConfig(SACConfig):
     """Hidden layers of actor and critics (paper: five fully connected layers of 400 units)."""
 
 
-def project_conflicting(grads: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
-    """PCGrad's projection (Yu et al. 2020, Algorithm 1) of the ``(T, P)`` per-task gradients.
+def projection_weights(gram: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+    """PCGrad's projection (Yu et al. 2020, Algorithm 1) in the span of the task gradients: ``(T, T)``
+    coefficients ``C`` with ``g_i^PC = sum_k C[i, k] g_k``, from the Gram matrix ``gram[i, j] = g_i . g_j``.
 
     ``order[i]`` lists the other tasks in the order task ``i`` visits them (``(T, T - 1)``). Each step
     treats every task at once: ``g_i <- g_i - min(g_i . u_j, 0) u_j`` with ``u_j = g_j / |g_j|`` the
-    *original* gradient of the task visited; a zero ``g_j`` projects nothing. Returns ``(T, P)``.
+    *original* gradient of the task visited; a zero ``g_j`` projects nothing. Every projected gradient
+    stays a combination of the original ones, so the steps need only ``gram``, never the gradients.
     """
-    norms = grads.norm(dim=1, keepdim=True)
-    units = grads / norms.clamp_min(torch.finfo(grads.dtype).tiny)
-    out = grads.clone()
+    n = gram.shape[0]
+    norms = gram.diagonal().clamp_min(torch.finfo(gram.dtype).tiny).sqrt()
+    coef = torch.eye(n, dtype=gram.dtype, device=gram.device)
+    rows = torch.arange(n, device=gram.device)
     for step in range(order.shape[1]):  # T - 1 rounds of one projection per task; not a loop over tasks
-        u = units[order[:, step]]
-        dot = (out * u).sum(dim=1, keepdim=True)
-        out -= dot.clamp(max=0.0) * u
-    return out
+        j = order[:, step]
+        dot = (coef * gram[:, j].T).sum(dim=1) / norms[j]  # g_i^PC . u_j
+        coef[rows, j] -= dot.clamp(max=0.0) / norms[j]
+    return coef
+
+
+def project_conflicting(grads: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+    """PCGrad's projected gradients ``(T, P)`` of the per-task gradients ``grads`` ``(T, P)``, visiting
+    the other tasks in ``order`` (see :func:`projection_weights`)."""
+    return projection_weights(grads @ grads.T, order) @ grads
 
 
 class _Bound(nn.Module):
@@ -77,7 +86,8 @@ class _Bound(nn.Module):
 
 class PCGrad(GradientRule):
     """The gradient rule of PCGrad: per-task gradients by ``vmap`` over the batch's task groups, projected
-    (:func:`project_conflicting`) in a random order per update, then averaged over the tasks.
+    (:func:`projection_weights`, on their Gram matrix) in a random order per update, then averaged over
+    the tasks.
 
     The batch must be task-major with the same number of samples from every task present (the replay
     buffer's stratified sample). Inputs that require grad (a jointly trained shared encoder's output)
@@ -129,13 +139,13 @@ class PCGrad(GradientRule):
         (g_params, g_wanted), (losses, out) = torch.func.vmap(grad_fn, in_dims=(None, 0, 0))(
             params, tree_map(group, wanted), tree_map(group, inputs)
         )
-        flat = torch.cat([g.reshape(n, -1) for g in g_params.values()], dim=1)
-        projected = project_conflicting(flat.float(), self.orders(n).to(flat.device)).mean(dim=0)
-        for p, g in zip(
-            (p for p in loss.module.parameters() if p.requires_grad),
-            projected.split([q.numel() for q in params.values()]),
-        ):
-            _accumulate(p, g.view_as(p).to(p.dtype))
+        grads = [g.reshape(n, -1).float() for g in g_params.values()]
+        gram = sum(g @ g.T for g in grads)
+        # the mean of the projected gradients, sum_i g_i^PC / n, as one combination of the originals
+        weights = projection_weights(gram, self.orders(n).to(gram.device)).mean(dim=0)
+        trained = (p for p in loss.module.parameters() if p.requires_grad)
+        for p, g in zip(trained, grads):
+            _accumulate(p, (weights @ g).view_as(p).to(p.dtype))
         for k, g in g_wanted.items():  # d mean / d x_s = (1 / n) d mean_t / d x_s
             _accumulate(loss.inputs[k], (g / n).reshape(loss.inputs[k].shape))
         ungroup = lambda t: t.reshape(-1, *t.shape[2:])  # noqa: E731

@@ -71,6 +71,26 @@ def test_projection_of_three_tasks_follows_the_order() -> None:
     torch.testing.assert_close(out[0], torch.tensor([0.5, 0.5, 0.0]))
 
 
+def test_projection_in_the_gram_space_equals_the_papers_loop() -> None:
+    """Algorithm 1 written out (a loop over tasks and over the others in order, on the vectors) gives
+    the same projected gradients for random conflicting tasks."""
+    gen = torch.Generator().manual_seed(3)
+    n, dim = 5, 7
+    g = torch.randn(n, dim, generator=gen, dtype=torch.float64)
+    g[4] = 0.0  # a task without gradient projects nothing and is not changed
+    order = torch.stack(
+        [torch.tensor([j for j in torch.randperm(n, generator=gen).tolist() if j != i]) for i in range(n)]
+    )
+    expected = g.clone()
+    for i in range(n):
+        for j in order[i].tolist():
+            dot = expected[i] @ g[j]
+            if dot < 0:
+                expected[i] -= dot / (g[j] @ g[j]) * g[j]
+    assert (g[:4] @ g[:4].T).min() < 0
+    torch.testing.assert_close(project_conflicting(g, order), expected)
+
+
 def test_pcgrad_rule_gives_the_mean_of_projected_per_task_gradients() -> None:
     """The vmapped per-task gradients, projected, averaged, equal a per-task autograd loop; an input
     that requires grad gets the plain gradient of the batch mean."""
