@@ -55,6 +55,7 @@ from agents.interpret import buffer_states, write_figures
 from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
 from agents.run_log import RunLogger, hparam_table
+from agents.sac.agent import metric_floats
 from bcmdp.evaluation import check_settings, evaluate, save_result, training_record
 from bcmdp.experiments import DEFAULT_EXPERIMENT, env_kwargs_for, get_experiment
 from bcmdp.experiments import ENV_KEYWORDS as EXPERIMENT_ENV_KEYWORDS
@@ -267,8 +268,9 @@ class Trainer:
 
     ``resume`` continues the run folder's checkpoint exactly; ``stop_after_steps`` (tests) stops at the
     first episode boundary at or after that many steps per task as if Ctrl-C had been pressed.
-    ``on_update`` (tests) sees every update's metrics. A new run refuses a folder that holds a run unless
-    ``overwrite`` is set (then the old run's files are deleted first).
+    ``on_update`` (tests) sees every update's metrics (0-d tensors, as :meth:`SACAgent.update` returns
+    them). A new run refuses a folder that holds a run unless ``overwrite`` is set (then the old run's
+    files are deleted first).
     """
 
     def __init__(
@@ -276,7 +278,7 @@ class Trainer:
         cfg: TrainConfig,
         resume: bool = False,
         stop_after_steps: int | None = None,
-        on_update: Callable[[int, dict[str, float]], None] | None = None,
+        on_update: Callable[[int, dict[str, torch.Tensor]], None] | None = None,
         quiet: bool = False,
         overwrite: bool = False,
     ) -> None:
@@ -483,7 +485,7 @@ class Trainer:
         self._check_finite("observation", obs["observation"])
         ep_return = np.zeros(self.n_envs)
         ep_success = np.zeros(self.n_envs, dtype=bool)
-        sums: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}  # on the agent's device: read once per episode
         n_updates = 0
         t0 = time.perf_counter()
         for _ in range(self.horizon):
@@ -502,7 +504,7 @@ class Trainer:
                     metrics = self.agent.update(self.buffer.sample(self.rng, cfg.batch_per_task, stratified))
                     n_updates += 1
                     for k, v in metrics.items():
-                        sums[k] = sums.get(k, 0.0) + v
+                        sums[k] = sums[k] + v if k in sums else v
                     if self.on_update is not None:
                         self.on_update(self.step, metrics)
             obs = next_obs
@@ -522,7 +524,7 @@ class Trainer:
             "updates_per_s": n_updates / wall,
             "wall_s": wall,
         }
-        row.update({k: v / n_updates for k, v in sums.items()} if n_updates else {})
+        row.update({k: v / n_updates for k, v in metric_floats(sums).items()} if n_updates else {})
         row["alpha_mean"] = float(np.mean(self.agent.temperatures()[self.envs.task_ids]))
         return row
 

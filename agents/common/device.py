@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+
 import torch
 
 
@@ -39,3 +41,30 @@ def fast_bf16(device: torch.device) -> bool:
         probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
         return bool(probe()) if probe is not None else False
     return False
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+_allocator_kept: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Let this process's C allocator keep freed blocks of up to 32 MiB for reuse (glibc only; once per
+    process; returns whether it applies).
+
+    An update allocates and frees the same few-MiB activation buffers every step. By default glibc
+    serves blocks above its adaptive threshold with fresh ``mmap`` pages and hands freed memory at the
+    top of the heap back to the kernel, so each update page-faults its buffers in again: a few thousand
+    faults per MT10 update here, about 5 % of its time (benchmarks/bench_updates.py prints the count).
+    Raising the mmap and trim thresholds makes the heap keep them. It changes no numbers, only when
+    memory is returned to the system; ``malloc_trim(0)`` from ctypes gives it back on demand."""
+    global _allocator_kept
+    if _allocator_kept is None:
+        _allocator_kept = False
+        try:
+            libc = ctypes.CDLL(None)
+            mallopt = libc.mallopt
+        except (OSError, AttributeError, TypeError):  # no C library with mallopt (macOS, Windows)
+            return False
+        kept = mallopt(_M_MMAP_THRESHOLD, 32 << 20) == 1
+        _allocator_kept = kept and mallopt(_M_TRIM_THRESHOLD, 256 << 20) == 1
+    return _allocator_kept

@@ -36,7 +36,8 @@ class EnsembleLinear(nn.Module):
     """``n`` independent linear layers applied in one ``baddbmm``.
 
     Weight ``(n, in, out)``, bias ``(n, 1, out)``. Input ``(n, B, in)`` (one batch per member) or
-    ``(B, in)`` (the same batch for every member, broadcast without a copy); output ``(n, B, out)``.
+    ``(B, in)`` (the same batch for every member, broadcast without a copy); output ``(n, B, out)``,
+    contiguous (so the next layer's ``baddbmm`` reads it as is).
     """
 
     def __init__(self, n: int, in_features: int, out_features: int) -> None:
@@ -47,11 +48,14 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.out_features == 1:
+            # a single output (a Q value) as a product and a row sum: a one-column GEMM and its backward
+            # ran at about 1 % of the CPU's matmul rate, 3x slower than these memory passes
+            return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
         if x.dim() == 2:
-            # one shared batch: a single (B, in) x (in, n * out) GEMM instead of n small ones
-            w = self.weight.permute(1, 0, 2).reshape(self.in_features, self.n * self.out_features)
-            y = torch.addmm(self.bias.reshape(1, -1), x, w)
-            return y.view(x.shape[0], self.n, self.out_features).transpose(0, 1).contiguous()
+            # one shared batch: a stride-0 member axis, so neither the input nor the output is copied
+            # (a single (B, in) x (in, n * out) GEMM would need its output transposed to (n, B, out))
+            x = x.expand(self.n, *x.shape)
         return torch.baddbmm(self.bias, x, self.weight)
 
     def extra_repr(self) -> str:
@@ -60,7 +64,9 @@ class EnsembleLinear(nn.Module):
 
 class EnsembleMLP(nn.Module):
     """``n`` MLPs of identical shape evaluated together: ``in -> hidden x layers -> out``, ReLU between
-    layers, none after the last. ``layers`` counts the hidden layers (0 means a single linear map)."""
+    layers, none after the last. ``layers`` counts the hidden layers (0 means a single linear map).
+    The ReLUs work in place on the layer outputs (no extra activation buffer; autograd keeps the ReLU's
+    output, which is all its backward and the next layer's need)."""
 
     def __init__(self, n: int, in_features: int, hidden: int, out_features: int, layers: int) -> None:
         super().__init__()
@@ -70,17 +76,18 @@ class EnsembleMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers):
             if i:
-                x = torch.relu(x)
+                x = torch.relu_(x)
             x = layer(x)
         return x
 
 
 def mlp(in_features: int, hidden: int, out_features: int, layers: int) -> nn.Sequential:
-    """A plain MLP ``in -> hidden x layers -> out`` with ReLU between layers (``layers`` hidden layers)."""
+    """A plain MLP ``in -> hidden x layers -> out`` with ReLU between layers (``layers`` hidden layers), in
+    place on each layer's output (as in :class:`EnsembleMLP`)."""
     dims = [in_features] + [hidden] * layers + [out_features]
     mods: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
         if i:
-            mods.append(nn.ReLU())
+            mods.append(nn.ReLU(inplace=True))
         mods.append(nn.Linear(a, b))
     return nn.Sequential(*mods)

@@ -21,12 +21,36 @@ from gymnasium import spaces
 from torch import nn
 
 from agents.common.buffer import Batch
-from agents.common.device import fast_bf16, resolve_device
+from agents.common.device import fast_bf16, keep_freed_memory, resolve_device
 from agents.common.nets import init_weights
 from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
 from agents.sac.parts import MeanGradient, Parts
+
+FUSED_ADAM_DEVICES = ("cpu", "cuda")
+"""Devices whose Adam steps use torch's fused kernel (one pass over each parameter, about 3x faster than
+``foreach`` on the CPU at these sizes); elsewhere ``foreach``."""
+
+
+def _keep_adam_kernel(opt: torch.optim.Optimizer, kernel: dict[str, bool]) -> None:
+    """After ``opt.load_state_dict``: a checkpoint's param groups bring the kernel flags they were saved
+    with (checkpoints before the fused kernel say ``foreach``); put back this agent's and keep the
+    ``step`` counters where that kernel wants them (float32 on the parameter's device when fused). The
+    state's values are the same for both kernels."""
+    fused = bool(kernel.get("fused"))
+    for group in opt.param_groups:
+        group["fused"], group["foreach"] = (True, None) if fused else (None, True)
+        for p in group["params"]:
+            st = opt.state.get(p)
+            if fused and st and "step" in st:
+                st["step"] = st["step"].to(dtype=torch.float32, device=p.device)
+
+
+def metric_floats(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+    """:meth:`SACAgent.update`'s metrics as Python floats (one device-to-host copy for all of them)."""
+    names = list(metrics)
+    return dict(zip(names, torch.stack([metrics[k] for k in names]).tolist())) if names else {}
 
 
 class SACAgent:
@@ -58,8 +82,10 @@ class SACAgent:
         self.device = resolve_device(device)
         self.bf16 = fast_bf16(self.device) if config.bf16 is None else bool(config.bf16)
         """Whether updates run under bf16 autocast (``config.bf16``, resolved for this device)."""
-        if config.num_threads is not None and self.device.type == "cpu":
-            torch.set_num_threads(config.num_threads)
+        if self.device.type == "cpu":
+            keep_freed_memory()  # process-wide: the update's buffers are reused, not faulted in again
+            if config.num_threads is not None:
+                torch.set_num_threads(config.num_threads)
         init_gen = torch.Generator().manual_seed(seed)
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
 
@@ -94,17 +120,18 @@ class SACAgent:
         if not self.shared_encoder:
             critic_params += enc_params
             actor_params += list(self.actor_encoder.parameters())
-        adam = {"foreach": True}
+        adam = {"fused": True} if self.device.type in FUSED_ADAM_DEVICES else {"foreach": True}
         self.optimizers: dict[str, torch.optim.Optimizer] = {
             "critic": torch.optim.Adam(critic_params, lr=config.critic_lr, betas=config.critic_betas, **adam),
             "actor": torch.optim.Adam(actor_params, lr=config.actor_lr, betas=config.actor_betas, **adam),
-            "alpha": torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, betas=config.alpha_betas),
+            "alpha": torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, betas=config.alpha_betas, **adam),
         }
         if self.shared_encoder and enc_params:
             # a shared encoder takes one step per update on the routed gradients of both losses
             self.optimizers["encoder"] = torch.optim.Adam(
                 enc_params, lr=config.critic_lr, betas=config.critic_betas, **adam
             )
+        self._adam = adam
         self._critic_pairs = (list(self.critic_target.parameters()), list(self.critic.parameters()))
         self._encoder_pairs = (list(self.encoder_target.parameters()), list(self.encoder.parameters()))
         self.encoder_tau = config.tau if config.encoder_tau is None else config.encoder_tau
@@ -153,10 +180,11 @@ class SACAgent:
     def _normalise_action(self, action: torch.Tensor) -> torch.Tensor:
         return (action - self._action_bias) / self._action_scale
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One SAC step on a sampled batch: critic, then (every ``actor_update_freq``) actor and per-task
         temperature, then (every ``critic_target_update_freq``) the Polyak step of the targets.
-        Returns scalar metrics.
+        Returns scalar metrics as 0-d float32 tensors on the agent's device, so that an update never
+        waits for the device (``float(m)`` or :func:`metric_floats` when they are needed).
 
         A shared encoder with parameters (CARE's default) is run once on ``obs``; each loss's gradient
         with respect to its output ``z`` is routed (:meth:`Encoder.route`) and the sum is
@@ -232,8 +260,7 @@ class SACAgent:
                 if self._encoder_pairs[0]:
                     torch._foreach_lerp_(*self._encoder_pairs, self.encoder_tau)
         self.num_updates += 1
-        names = list(metrics)
-        return dict(zip(names, torch.stack([metrics[k].float() for k in names]).tolist()))
+        return {k: v.detach().float() for k, v in metrics.items()}
 
     # -- checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -259,5 +286,6 @@ class SACAgent:
             self.log_alpha.copy_(state["log_alpha"])
         for k, o in self.optimizers.items():
             o.load_state_dict(state["optimizers"][k])
+            _keep_adam_kernel(o, self._adam)
         self.generator.set_state(state["generator"].cpu())
         self.num_updates = int(state["num_updates"])

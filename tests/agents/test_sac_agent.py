@@ -13,6 +13,7 @@ import bcmdp  # noqa: F401
 from agents import PRESETS, make_agent
 from agents.common import ReplayBuffer, field_docs
 from agents.registry import get_config
+from agents.sac.agent import metric_floats
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
 NAMES = ["sac-toy", "care-toy", "care-mt10", "care-mlp-critic-mt10", "care-mtrl-mt10", "sac-te-mt10"]
@@ -89,20 +90,32 @@ def test_temperatures_differ_per_task(small_spaces, fill) -> None:
     assert len(set(agent.log_alpha.detach().tolist())) > 1
 
 
+def _trained(name, small_spaces, fill):
+    """An agent after 3 updates (seed 3) and the buffer they were sampled from."""
+    buf = ReplayBuffer(*small_spaces, capacity=400)
+    fill(buf, np.random.default_rng(0), 20)
+    agent = small_agent(name, small_spaces, seed=3)
+    for i in range(3):
+        agent.update(buf.sample(np.random.default_rng(i), 8))
+    return agent, buf
+
+
+def _reloaded(state, name, small_spaces):
+    """A fresh agent of another seed that loads ``state`` through a torch.save file."""
+    blob = io.BytesIO()
+    torch.save(state, blob)
+    blob.seek(0)
+    agent = small_agent(name, small_spaces, seed=99)  # different init: everything must come from the file
+    agent.load_state_dict(torch.load(blob, weights_only=True))
+    return agent
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_save_load_round_trip_gives_identical_actions_and_next_update(
     name, small_spaces, fill, make_obs
 ) -> None:
-    buf = ReplayBuffer(*small_spaces, capacity=400)
-    fill(buf, np.random.default_rng(0), 20)
-    a = small_agent(name, small_spaces, seed=3)
-    for i in range(3):
-        a.update(buf.sample(np.random.default_rng(i), 8))
-    blob = io.BytesIO()
-    torch.save(a.state_dict(), blob)
-    blob.seek(0)
-    b = small_agent(name, small_spaces, seed=99)  # different init: everything must come from the file
-    b.load_state_dict(torch.load(blob, weights_only=True))
+    a, buf = _trained(name, small_spaces, fill)
+    b = _reloaded(a.state_dict(), name, small_spaces)
     obs = make_obs(np.random.default_rng(7), [0, 1, 2, 3])
     np.testing.assert_array_equal(a.act(obs, True), b.act(obs, True))
     np.testing.assert_array_equal(a.act(obs, False), b.act(obs, False))  # same noise stream
@@ -111,6 +124,35 @@ def test_save_load_round_trip_gives_identical_actions_and_next_update(
     for (k, pa), pb in zip(a.nets.state_dict().items(), b.nets.state_dict().values()):
         torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=k)
     assert a.num_updates == b.num_updates == 4
+
+
+@pytest.mark.parametrize("name", ["sac-toy", "care-toy"])
+def test_a_checkpoint_of_the_foreach_adam_kernel_loads_and_continues_fused(name, small_spaces, fill) -> None:
+    """Checkpoints written before the fused Adam kernel carry ``foreach=True`` in their param groups (the
+    state tensors are the same): the agent loads them, keeps its own kernel and continues as the agent
+    that saved them."""
+    a, buf = _trained(name, small_spaces, fill)
+    state = a.state_dict()
+    for opt in state["optimizers"].values():
+        for group in opt["param_groups"]:
+            group["fused"], group["foreach"] = None, True  # as bcmdp saved them before
+    b = _reloaded(state, name, small_spaces)
+    groups = [g for o in b.optimizers.values() for g in o.param_groups]
+    assert all(g["fused"] and not g["foreach"] for g in groups)
+    batch = buf.sample(np.random.default_rng(8), 8)
+    assert metric_floats(a.update(batch)) == metric_floats(b.update(batch))
+    for (k, pa), pb in zip(a.nets.state_dict().items(), b.nets.state_dict().values()):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=k)
+
+
+def test_update_metrics_are_device_tensors_read_once(small_spaces, fill) -> None:
+    buf = ReplayBuffer(*small_spaces, capacity=400)
+    fill(buf, np.random.default_rng(0), 20)
+    metrics = small_agent("care-toy", small_spaces).update(buf.sample(np.random.default_rng(1), 8))
+    assert {"critic_loss", "q_mean", "target_q", "actor_loss", "alpha_loss", "entropy"} <= set(metrics)
+    assert all(v.dim() == 0 and v.dtype == torch.float32 and not v.requires_grad for v in metrics.values())
+    floats = metric_floats(metrics)
+    assert floats == {k: float(v) for k, v in metrics.items()} and all(map(np.isfinite, floats.values()))
 
 
 @pytest.mark.parametrize("bf16", [False, True])

@@ -1,0 +1,40 @@
+"""Devices and the process allocator: device names resolve or fail with the fix named; after
+``keep_freed_memory`` a freed multi-MiB buffer is reused instead of being page-faulted in again."""
+
+from __future__ import annotations
+
+import platform
+import resource
+
+import pytest
+import torch
+
+from agents.common.device import fast_bf16, keep_freed_memory, resolve_device
+
+
+def test_devices_resolve_and_a_missing_gpu_is_a_clear_error() -> None:
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="use auto, cpu, cuda"):
+        resolve_device("gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="--device cpu"):
+            resolve_device("cuda")
+    assert isinstance(fast_bf16(torch.device("cpu")), bool)
+
+
+def _faults_of_fresh_buffers(n: int = 20) -> int:
+    """Minor page faults of allocating, writing and freeing an 8 MiB tensor ``n`` times."""
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(n):
+        torch.empty(2 << 20).fill_(1.0)
+        torch.empty(2 << 20).fill_(2.0)  # a second one, so the first is not simply kept at the top
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt tuning is glibc's")
+def test_freed_buffers_are_reused_after_keep_freed_memory() -> None:
+    assert keep_freed_memory() and keep_freed_memory()  # once per process, then a no-op
+    _faults_of_fresh_buffers(2)  # the heap grows to its working set once
+    # 40 fresh 8 MiB buffers would be 80,000 faults of 4 KiB pages if the memory went back each time
+    assert _faults_of_fresh_buffers() < 200

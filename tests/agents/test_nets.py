@@ -1,0 +1,83 @@
+"""The batched building blocks: an ensemble layer is its members' linear maps (values and gradients, for
+a shared and a per-member batch, one output or many), in-place ReLUs leave their inputs alone, and the
+layers work under ``torch.func`` transforms (which per-task gradient rules use)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from agents.common import EnsembleLinear, EnsembleMLP, mlp
+
+
+def _members(ens: EnsembleMLP, x: torch.Tensor) -> torch.Tensor:
+    """The ensemble's output computed member by member with plain matmuls (the definition)."""
+    out = []
+    for j in range(ens.layers[0].n):
+        h = x if x.dim() == 2 else x[j]
+        for i, layer in enumerate(ens.layers):
+            if i:
+                h = torch.relu(h)
+            h = h @ layer.weight[j] + layer.bias[j]
+        out.append(h)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("out_features", [1, 3])
+@pytest.mark.parametrize("shared", [True, False])
+def test_ensemble_mlp_is_its_members_values_and_gradients(shared: bool, out_features: int) -> None:
+    g = torch.Generator().manual_seed(0)
+    ens = EnsembleMLP(3, 5, 16, out_features, layers=2).double()  # float64: compare the maths only
+    for p in ens.parameters():
+        with torch.no_grad():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+    x = torch.randn((7, 5) if shared else (3, 7, 5), generator=g, dtype=torch.float64, requires_grad=True)
+    y = ens(x)
+    assert y.shape == (3, 7, out_features) and y.is_contiguous()
+    grads = torch.autograd.grad(y.square().sum(), [x, *ens.parameters()])
+
+    x_ref = x.detach().clone().requires_grad_()
+    y_ref = _members(ens, x_ref)
+    ref = torch.autograd.grad(y_ref.square().sum(), [x_ref, *ens.parameters()])
+    torch.testing.assert_close(y, y_ref)
+    for a, b in zip(grads, ref):
+        torch.testing.assert_close(a, b)
+
+
+def test_in_place_relus_leave_the_input_and_saved_tensors_intact() -> None:
+    net = mlp(4, 8, 2, layers=2)
+    x = torch.randn(5, 4) - 1.0  # many negative entries: an in-place ReLU on x would change it
+    before = x.clone()
+    x.requires_grad_()
+    y = net(x)
+    y.sum().backward()
+    torch.testing.assert_close(x.detach(), before, rtol=0, atol=0)
+    ref = torch.nn.Sequential(*(torch.nn.ReLU() if isinstance(m, torch.nn.ReLU) else m for m in net))
+    x2 = before.clone().requires_grad_()
+    ref(x2).sum().backward()
+    torch.testing.assert_close(x.grad, x2.grad)
+
+
+def test_ensemble_layers_work_under_vmap_and_grad() -> None:
+    """Per-group gradients with ``torch.func`` (as a per-task gradient rule computes them) equal the
+    gradients of each group's loss taken one at a time."""
+    torch.manual_seed(0)
+    ens = EnsembleMLP(2, 5, 8, 1, layers=2)
+    params = dict(ens.named_parameters())
+    xs = torch.randn(3, 4, 5)  # 3 groups of 4 samples
+
+    def loss(p, x):
+        return torch.func.functional_call(ens, p, (x,)).square().mean()
+
+    per_group = torch.func.vmap(torch.func.grad(loss), in_dims=(None, 0))(params, xs)
+    for i in range(3):
+        one = torch.func.grad(loss)(params, xs[i])
+        for k in params:
+            torch.testing.assert_close(per_group[k][i], one[k])
+
+
+def test_ensemble_linear_refuses_nothing_it_documents() -> None:
+    layer = EnsembleLinear(2, 3, 4)
+    assert layer(torch.zeros(6, 3)).shape == (2, 6, 4)
+    assert layer(torch.zeros(2, 6, 3)).shape == (2, 6, 4)
+    assert "n=2, in_features=3, out_features=4" in repr(layer)
