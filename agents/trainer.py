@@ -477,7 +477,7 @@ class Trainer:
             ).astype(np.float32)
         return self.agent.act(obs, deterministic=False)
 
-    def _episode(self, bar: Any) -> dict[str, float]:
+    def _episode(self, bar: Any = None) -> dict[str, float]:
         """One episode of every sub-env in lockstep, one update per step after the random phase."""
         cfg = self.agent_config
         # the first reset seeds the envs; its seed is also the goal seed of fixed goals

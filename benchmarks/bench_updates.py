@@ -1,37 +1,59 @@
-"""Update throughput of our multi-task SAC and CARE against Stable-Baselines3's SAC, and achieved
-against peak matmul FLOP/s, all measured in one run; optionally the learning effect of bf16.
+"""Update throughput of our methods against Stable-Baselines3's SAC, and achieved against the peak matmul
+rate, all measured in one run; optionally the learning effect of bf16.
 
-    python benchmarks/bench_updates.py                    # speed, paper sizes (MT10: batch 128 x 10)
+    python benchmarks/bench_updates.py                    # speed at the paper's MT10 sizes, 1 thread
     python benchmarks/bench_updates.py --threads 1 2      # thread counts to compare
+    python benchmarks/bench_updates.py --bf16             # bf16 rows even where bf16 is slow (minutes)
+    python benchmarks/bench_updates.py --device cuda      # on a GPU (SB3 on the same GPU)
     python benchmarks/bench_updates.py --learning         # also: toy-suite learning, fp32 vs bf16
 
 Sizes are MT10's: 39-d state, 10 tasks, 384-d embedding, 4-d action, batch 1280, 3 x 400 ReLU layers,
 k = 6 experts for CARE. SB3 gets the same batch and ``net_arch=[400, 400, 400]`` on a Box observation
 of state + one-hot task (what multi-task SAC sees). Every update includes sampling its batch from a
 filled replay buffer (``model.train(gradient_steps=N, batch_size=1280)`` for SB3). FLOPs per update
-are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, forward and backward).
+are counted with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, forward and backward), and the
+dtype column says in which dtypes those matmuls actually ran (as dispatched, after autocast).
+
+bf16 rows run where ``agents.common.device.fast_bf16`` finds fast bf16 matmuls (AMX tiles, a bf16 GPU)
+or with ``--bf16``; on a CPU without them a bf16 matmul runs at a fraction of fp32's rate (the bf16
+peak probe alone takes minutes here). Timing: benchmarks/harness.py (interleaved rounds, fastest
+counts; CPU time and wall time). The goals of issue 12 are printed as ratios at the end.
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
 import tempfile
 import time
 
-import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from harness import MatmulCensus, Timed, interleaved, load_average, machine_report, peak_matmul, sb3_sac
 from torch.utils.flop_counter import FlopCounterMode
 
 from agents import make_agent
 from agents.common import ReplayBuffer
+from agents.common.device import fast_bf16, resolve_device
 from agents.policy import AgentPolicy
 from agents.trainer import TrainConfig, Trainer
 from bcmdp.evaluation import evaluate
 
-STATE, TASKS, EMB, ACT, PER_TASK = 39, 10, 384, 4, 128
+STATE, TASKS, EMB, ACT, PER_TASK, HIDDEN = 39, 10, 384, 4, 128, (400, 400, 400)
+
+METHODS = [
+    ("multi-task SAC", "sac-mt10"),
+    ("CARE (k=6)", "care-mt10"),
+]
+"""(label, preset) of every method timed, one line each."""
+
+GOALS = {
+    ("sac-mt10", "fp32"): (1.4, 0.85),
+    ("care-mt10", "fp32"): (1.25, 0.85),
+    ("care-mt10", "bf16"): (3.0, 0.40),
+}
+"""Issue 12's goals: (preset, dtype) -> (at least this many times SB3's fp32 update rate, at least this
+share of the peak matmul rate of that dtype)."""
 
 
 def mt10_spaces() -> tuple[spaces.Dict, spaces.Box]:
@@ -45,9 +67,9 @@ def mt10_spaces() -> tuple[spaces.Dict, spaces.Box]:
     return obs, spaces.Box(-1.0, 1.0, (ACT,), np.float32)
 
 
-def filled_buffer(rng: np.random.Generator, per_task: int = 5000) -> ReplayBuffer:
+def filled_buffer(rng: np.random.Generator, device: torch.device, per_task: int = 5000) -> ReplayBuffer:
     obs_space, act_space = mt10_spaces()
-    buf = ReplayBuffer(obs_space, act_space, per_task * TASKS)
+    buf = ReplayBuffer(obs_space, act_space, per_task * TASKS, device=device)
     table = rng.normal(size=(TASKS, EMB)).astype(np.float32)
     for t in range(TASKS):
         o = {"observation": rng.normal(size=(per_task, STATE)), "task_id": np.full(per_task, t)}
@@ -56,123 +78,99 @@ def filled_buffer(rng: np.random.Generator, per_task: int = 5000) -> ReplayBuffe
     return buf
 
 
-def peak_matmul(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    for _ in range(3):
-        a @ b
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n**3 * reps / (time.perf_counter() - t)
+def counted(config: Timed) -> Timed:
+    """``config`` with the matmul FLOPs of one unit and the dtypes they ran in filled in."""
+    census = MatmulCensus()
+    with FlopCounterMode(display=False) as counter, census:
+        config.run(1)
+    config.flops, config.note = counter.get_total_flops(), census.summary()
+    return config
 
 
-class _Ours:
-    """One of our agents, ready to time: ``run(n)`` does n updates, each sampling its own batch."""
-
-    def __init__(self, name: str, bf16: bool, buf: ReplayBuffer, fp32_encoder: bool = False) -> None:
-        obs_space, act_space = mt10_spaces()
-        self.agent = make_agent(name, obs_space, act_space, device="cpu", seed=0, bf16=bf16)
-        if fp32_encoder:  # keep CARE's small encoder layers out of autocast
-            self.agent.encoder.autocast = self.agent.encoder_target.autocast = False
-        self.buf, self.rng = buf, np.random.default_rng(0)
-        with FlopCounterMode(display=False) as counter:
-            self.run(1)
-        self.flops = counter.get_total_flops()
-
-    def run(self, n: int) -> None:
-        for _ in range(n):
-            self.agent.update(self.buf.sample(self.rng, PER_TASK))
-
-
-class _BoxEnv(gym.Env):
-    """State + one-hot task as a flat Box (what SB3's MlpPolicy needs); never stepped."""
-
-    observation_space = spaces.Box(-np.inf, np.inf, (STATE + TASKS,), np.float32)
-    action_space = spaces.Box(-1.0, 1.0, (ACT,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        return np.zeros(STATE + TASKS, np.float32), {}
-
-    def step(self, action):
-        return np.zeros(STATE + TASKS, np.float32), 0.0, False, False, {}
-
-
-class _SB3:
-    """Stable-Baselines3's SAC with the same batch and layers; ``run(n)`` is ``model.train(n, 1280)``."""
-
-    def __init__(self) -> None:
-        from stable_baselines3 import SAC
-        from stable_baselines3.common.logger import configure
-
-        self.model = SAC(
-            "MlpPolicy",
-            _BoxEnv(),
-            buffer_size=50_000,
-            batch_size=TASKS * PER_TASK,
-            learning_starts=0,
-            policy_kwargs={"net_arch": [400, 400, 400]},
-            device="cpu",
-            seed=0,
-        )
-        self.model.set_logger(configure(None, []))
-        rng = np.random.default_rng(0)
-        rb = self.model.replay_buffer
-        rb.observations[:] = rng.normal(size=rb.observations.shape)
-        rb.next_observations[:] = rng.normal(size=rb.next_observations.shape)
-        rb.actions[:] = rng.uniform(-1, 1, rb.actions.shape)
-        rb.rewards[:] = rng.normal(size=rb.rewards.shape)
-        rb.full = True
-        with FlopCounterMode(display=False) as counter:
-            self.run(1)
-        self.flops = counter.get_total_flops()
-
-    def run(self, n: int) -> None:
-        self.model.train(gradient_steps=n, batch_size=TASKS * PER_TASK)
-
-
-def speed(threads: list[int], updates: int, rounds: int, skip_sb3: bool) -> None:
-    """Every configuration is timed in ``rounds`` interleaved rounds of ``updates`` updates; the
-    fastest round counts (robust to other jobs on a shared machine)."""
+def ours(label: str, preset: str, bf16: bool, buf: ReplayBuffer, device: torch.device) -> Timed:
+    """One of our agents: ``run(n)`` does n updates, each sampling its own batch."""
+    obs_space, act_space = mt10_spaces()
+    agent = make_agent(preset, obs_space, act_space, device=device, seed=0, bf16=bf16)
     rng = np.random.default_rng(0)
-    buf = filled_buffer(rng)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            agent.update(buf.sample(rng, PER_TASK))
+
+    dtype = "bf16" if bf16 else "fp32"
+    return counted(Timed(f"{label} ({dtype})", run, dtype=dtype, key=preset))
+
+
+def sb3(device: torch.device) -> Timed:
+    model = sb3_sac(STATE + TASKS, ACT, TASKS * PER_TASK, HIDDEN, device)
+
+    def run(n: int) -> None:
+        model.train(gradient_steps=n, batch_size=TASKS * PER_TASK)
+
+    return counted(Timed("SB3 SAC (fp32)", run))
+
+
+def speed(args: argparse.Namespace) -> None:
+    device = resolve_device(args.device)
+    cuda = device.type == "cuda"
+    bf16 = fast_bf16(device) if args.bf16 is None else args.bf16
+    buf = filled_buffer(np.random.default_rng(0), device)
+    print("\n".join(machine_report(device)))
     print(
-        f"torch {torch.__version__}, {platform.machine()}, mkldnn {torch.backends.mkldnn.is_available()}; "
-        f"batch {TASKS * PER_TASK}; best of {rounds} interleaved rounds of {updates} updates"
+        f"batch {TASKS * PER_TASK}, layers {HIDDEN}; best of {args.rounds} interleaved rounds of "
+        f"{args.updates} updates; {'wall time (CUDA synchronised)' if cuda else 'CPU time and wall time'}"
     )
-    for th in threads:
-        torch.set_num_threads(th)
-        peak32, peak16 = peak_matmul(torch.float32), peak_matmul(torch.bfloat16)
-        print(f"\n== {th} thread(s): peak matmul fp32 {peak32 / 1e9:,.0f}, bf16 {peak16 / 1e9:,.0f} GFLOP/s")
-        runs: dict[str, tuple[object, float]] = {}
-        if not skip_sb3:
-            runs["SB3 SAC (fp32)"] = (_SB3(), peak32)
-        for name, label in (("sac-mt10", "multi-task SAC"), ("care-mt10", "CARE (k=6)")):
-            for bf16 in (False, True):
-                runs[f"{label} ({'bf16' if bf16 else 'fp32'})"] = (
-                    _Ours(name, bf16, buf),
-                    peak16 if bf16 else peak32,
-                )
-        runs["CARE (bf16, fp32 enc.)"] = (_Ours("care-mt10", True, buf, fp32_encoder=True), peak16)
-        best = {k: float("inf") for k in runs}
-        for r in range(rounds + 1):
-            for k, (bench, _) in runs.items():
-                t = time.perf_counter()
-                bench.run(updates if r else 2)  # round 0 warms up
-                if r:
-                    best[k] = min(best[k], (time.perf_counter() - t) / updates)
-        base = 1 / best["SB3 SAC (fp32)"] if not skip_sb3 else None
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        by_cpu = not cuda and threads == 1  # CPU time is a rate only for one thread on the CPU
+        peaks = {"fp32": peak_matmul(torch.float32, device)}
+        if bf16:
+            peaks["bf16"] = peak_matmul(torch.bfloat16, device)
+        peak_text = ", ".join(f"{k} {w / 1e9:,.0f} (CPU time {c / 1e9:,.0f})" for k, (w, c) in peaks.items())
+        print(f"\n== {threads} thread(s); peak matmul GFLOP/s, wall: {peak_text}")
+        configs = [] if args.skip_sb3 else [sb3(device)]
+        for label, preset in METHODS:
+            for use_bf16 in (False, True) if bf16 else (False,):
+                configs.append(ours(label, preset, use_bf16, buf, device))
+        t0 = time.perf_counter()
+        interleaved(configs, device, args.rounds, args.updates)
+        print(f"timed in {time.perf_counter() - t0:.0f} s; load average after: {load_average()}")
+        report(configs, peaks, by_cpu, skip_sb3=args.skip_sb3)
+
+
+def report(configs: list[Timed], peaks: dict[str, tuple[float, float]], by_cpu: bool, skip_sb3: bool) -> None:
+    """The table (per configuration: matmul dtypes, rates, FLOPs, share of peak, ratio to SB3) and the
+    goals. With ``by_cpu`` the rates are per CPU second (one thread), else per wall second."""
+    kind = 1 if by_cpu else 0
+    base = None if skip_sb3 else configs[0]
+
+    def rate(c: Timed) -> float:
+        return 1.0 / (c.best.cpu if by_cpu else c.best.wall)
+
+    print(
+        f"{'configuration':<24}{'matmul dtypes':<18}{'upd/s':>7}{'wall':>7}{'ms/upd':>8}{'GFLOP':>7}"
+        f"{'GFLOP/s':>9}{'% peak':>8}{'x SB3':>7}{'(wall)':>7}"
+    )
+    lines = []
+    for c in configs:
+        share = c.flops * rate(c) / peaks[c.dtype][kind]
+        x = rate(c) * (base.best.cpu if by_cpu else base.best.wall) if base else float("nan")
+        x_wall = base.best.wall / c.best.wall if base else float("nan")
         print(
-            f"{'agent':<24}{'updates/s':>10}{'ms/upd':>8}{'GFLOP/upd':>11}{'GFLOP/s':>9}"
-            f"{'% peak':>8}{'x SB3':>7}"
+            f"{c.label:<24}{c.note:<18}{rate(c):7.2f}{1 / c.best.wall:7.2f}{1e3 / rate(c):8.1f}"
+            f"{c.flops / 1e9:7.2f}{c.flops * rate(c) / 1e9:9.0f}{100 * share:7.0f}%{x:7.2f}{x_wall:7.2f}"
         )
-        for k, (bench, peak) in runs.items():
-            ups, fl = 1 / best[k], bench.flops
-            ratio = f"{ups / base:7.2f}" if base else "      -"
-            achieved = fl * ups
-            print(
-                f"{k:<24}{ups:10.2f}{1e3 / ups:8.1f}{fl / 1e9:11.2f}{achieved / 1e9:9.0f}"
-                f"{100 * achieved / peak:7.0f}%{ratio}"
+        goal = GOALS.get((c.key, c.dtype))
+        if goal and base:
+            ok = x >= goal[0] and share >= goal[1]
+            lines.append(
+                f"  {c.label}: {x:.2f}x SB3 (goal {goal[0]}x), {100 * share:.0f}% of the {c.dtype} peak "
+                f"(goal {100 * goal[1]:.0f}%): {'met' if ok else 'NOT met'}"
             )
+    clock = "CPU" if by_cpu else "wall"
+    print(f"(upd/s, % peak and x SB3 per {clock} second; 'wall' and '(wall)' per wall second)")
+    if lines:
+        print("goals (issue 12):\n" + "\n".join(lines))
 
 
 def _stderr(x: np.ndarray) -> float:
@@ -182,6 +180,7 @@ def _stderr(x: np.ndarray) -> float:
 def learning(seeds: list[int], steps: int) -> None:
     """Toy-suite return and success of CARE after the same number of vector steps through the trainer,
     fp32 vs bf16, with the same seeds (and uniform random actions for reference)."""
+
     def score(policy, seed: int) -> tuple[float, float]:
         rec = evaluate(policy, "bcmdp/Toy-v0", episodes_per_task=10, seed=seed, goals="resample")
         return float(rec["overall"]["mean_return"]), rec.success
@@ -222,9 +221,12 @@ def learning(seeds: list[int], steps: int) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--updates", type=int, default=5, help="updates per timed round")
-    p.add_argument("--rounds", type=int, default=4, help="interleaved timed rounds per configuration")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    p.add_argument("--threads", type=int, nargs="+", default=[1])
+    p.add_argument("--updates", type=int, default=3, help="updates per timed round")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved timed rounds per configuration")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                   help="bf16 rows on or off (default: where bf16 matmuls are fast)")  # fmt: skip
     p.add_argument("--skip-sb3", action="store_true")
     p.add_argument("--learning", action="store_true", help="also compare fp32 and bf16 learning on the toy")
     p.add_argument("--no-speed", action="store_true", help="skip the speed part")
@@ -232,7 +234,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3000, help="vector steps per learning run")
     a = p.parse_args()
     if not a.no_speed:
-        speed(a.threads, a.updates, a.rounds, a.skip_sb3)
+        speed(a)
     if a.learning:
         torch.set_num_threads(1)
         learning(a.seeds, a.steps)

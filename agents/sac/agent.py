@@ -104,6 +104,10 @@ class SACAgent:
         self.nets.to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
+        if config.compile_mode is not None:
+            # in place: the modules (and their state_dict keys) stay what they are
+            for module in (*self.nets.values(), self.critic_target, self.encoder_target):
+                module.compile(mode=config.compile_mode, dynamic=False)
         self.log_alpha = nn.Parameter(
             torch.full((self.spec.n_tasks,), math.log(config.init_temperature), device=self.device)
         )
@@ -191,6 +195,8 @@ class SACAgent:
         back-propagated through the encoder once, so the encoder takes one Adam step on ``J_Q + J_pi``
         (the paper's ``J_C``) per update."""
         cfg = self.config
+        if cfg.compile_mode == "reduce-overhead":
+            torch.compiler.cudagraph_mark_step_begin()  # the last update's graph outputs may be reused
         obs, next_obs, task = batch.obs, batch.next_obs, batch.obs["task_id"]
         alpha = self.log_alpha.detach().exp()[task]
         opt = self.optimizers

@@ -9,6 +9,7 @@ from agents.common.config import Config
 LOG_STD_BOUNDING = ("clamp", "tanh")
 INITS = ("orthogonal", "xavier_uniform")
 BATCH_SAMPLING = ("per_task", "uniform")
+COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune")
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,12 @@ class SACConfig(Config):
     num_threads: int | None = None
     """If set, ``torch.set_num_threads`` at agent construction (process-wide). ``None`` leaves torch's
     default. On the 2-vCPU dev machines 1 thread was as fast as 2 (see benchmarks/bench_updates.py)."""
+    compile_mode: str | None = None
+    """``torch.compile`` the networks' forward passes (their backward comes compiled with them) with this
+    mode: ``"default"``, ``"reduce-overhead"`` (CUDA graphs, against the launch overhead of a GPU) or
+    ``"max-autotune"``; ``None`` runs eagerly. Off by default: on the AVX2 dev CPU compiled updates were
+    0.83x as fast as eager ones after about 2.5 min of compiling (docs/agents.md, "Speed"). Changes no
+    maths, but fused kernels round differently, so a run keeps its mode when resumed."""
 
     def __post_init__(self) -> None:
         if self.task_input not in ("one_hot", "none"):
@@ -101,6 +108,8 @@ class SACConfig(Config):
             raise ValueError(f"log_std_bounding must be in {LOG_STD_BOUNDING}, not {self.log_std_bounding!r}")
         if self.batch_sampling not in BATCH_SAMPLING:
             raise ValueError(f"batch_sampling must be in {BATCH_SAMPLING}, not {self.batch_sampling!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         for f in ("batch_per_task", "hidden_dim", "actor_update_freq", "critic_target_update_freq"):

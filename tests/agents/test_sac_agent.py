@@ -14,6 +14,7 @@ from agents import PRESETS, make_agent
 from agents.common import ReplayBuffer, field_docs
 from agents.registry import get_config
 from agents.sac.agent import metric_floats
+from agents.sac.config import SACConfig
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
 NAMES = ["sac-toy", "care-toy", "care-mt10", "care-mlp-critic-mt10", "care-mtrl-mt10", "sac-te-mt10"]
@@ -211,3 +212,25 @@ def test_care_needs_an_embedding() -> None:
     with pytest.raises(ValueError, match="embedding"):
         make_agent("care-toy", obs_space, spaces.Box(-1, 1, (2,)), device="cpu")
     make_agent("sac-toy", obs_space, spaces.Box(-1, 1, (2,)), device="cpu", **SMALL)  # SAC does not
+
+
+@pytest.mark.slow
+def test_compiled_networks_give_the_eager_numbers_deterministically(small_spaces, fill, make_obs) -> None:
+    """``compile_mode="default"`` (minutes of compiling on a busy 2-core machine): the same updates as
+    eager up to rounding, identical between two compiled agents of one seed, and checkpoints that an
+    eager agent loads (the state_dict keys are the modules' own)."""
+    buf = ReplayBuffer(*small_spaces, capacity=400)
+    fill(buf, np.random.default_rng(0), 20)
+    agents = [small_agent("care-toy", small_spaces, compile_mode=m) for m in ("default", "default", None)]
+    for i in range(3):
+        batch = buf.sample(np.random.default_rng(i), 8)
+        first, second, eager = (metric_floats(a.update(batch)) for a in agents)
+        assert first == second
+        assert first.keys() == eager.keys()
+        np.testing.assert_allclose(list(first.values()), list(eager.values()), rtol=1e-4, atol=1e-5)
+    reloaded = small_agent("care-toy", small_spaces, seed=9)
+    reloaded.load_state_dict(agents[0].state_dict())
+    obs = make_obs(np.random.default_rng(2), [0, 1, 2, 3])
+    np.testing.assert_allclose(reloaded.act(obs, True), agents[0].act(obs, True), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="compile_mode"):
+        SACConfig(compile_mode="fast")
