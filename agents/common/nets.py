@@ -47,7 +47,9 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+        if isinstance(x, tuple):
+            return self._on_parts(x)
         if self.out_features == 1:
             # a single output (a Q value) as a product and a row sum: a one-column GEMM and its backward
             # ran at about 1 % of the CPU's matmul rate, 3x slower than these memory passes
@@ -57,6 +59,21 @@ class EnsembleLinear(nn.Module):
             # (a single (B, in) x (in, n * out) GEMM would need its output transposed to (n, B, out))
             x = x.expand(self.n, *x.shape)
         return torch.baddbmm(self.bias, x, self.weight)
+
+    def _on_parts(self, parts: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """The layer on the concatenation of ``parts`` along the feature axis. When most input columns
+        need no gradient but some do (the actor's loss reads the critics with ``z`` fixed and the action
+        free), each part meets its own rows of the weight, so that the backward computes the input
+        gradient of the parts that need one only."""
+        frozen = sum(p.shape[-1] for p in parts if not p.requires_grad)
+        if self.out_features == 1 or frozen == self.in_features or 2 * frozen < self.in_features:
+            return self(torch.cat(parts, dim=-1))
+        y, start = self.bias, 0
+        for part in parts:
+            w = self.weight[:, start : start + part.shape[-1]]
+            start += part.shape[-1]
+            y = torch.baddbmm(y, part.expand(self.n, *part.shape) if part.dim() == 2 else part, w)
+        return y
 
     def extra_repr(self) -> str:
         return f"n={self.n}, in_features={self.in_features}, out_features={self.out_features}"
@@ -73,7 +90,9 @@ class EnsembleMLP(nn.Module):
         dims = [in_features] + [hidden] * layers + [out_features]
         self.layers = nn.ModuleList(EnsembleLinear(n, a, b) for a, b in zip(dims[:-1], dims[1:]))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """``x``: ``(B, in)``, ``(n, B, in)``, or a tuple of such tensors whose features concatenate to
+        ``in`` (see :meth:`EnsembleLinear._on_parts`)."""
         for i, layer in enumerate(self.layers):
             if i:
                 x = torch.relu_(x)

@@ -65,8 +65,7 @@ class TwinCritic(nn.Module):
         self, z: torch.Tensor, action: torch.Tensor, task_id: torch.Tensor | None = None
     ) -> torch.Tensor:
         """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
-        x = torch.cat([z, action.to(z.dtype)], dim=-1)
-        return self.q(x).squeeze(-1).float()
+        return self.q((z, action.to(z.dtype))).squeeze(-1).float()
 
 
 def shared_heads(in_dim: int, spec: ObsSpec, cfg: SACConfig) -> tuple[Actor, TwinCritic]:

@@ -44,6 +44,30 @@ def test_ensemble_mlp_is_its_members_values_and_gradients(shared: bool, out_feat
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("grad", [(False, True), (True, False), (True, True), (False, False)])
+def test_an_ensemble_on_feature_parts_is_the_ensemble_on_their_concatenation(grad) -> None:
+    """A tuple input ``(z, action)`` is ``cat([z, action])`` in values and in every gradient, whichever
+    parts need one (the actor's loss: only the action does, and only its input gradient is computed)."""
+    g = torch.Generator().manual_seed(1)
+    ens = EnsembleMLP(2, 9, 16, 1, layers=2).double()
+    for p in ens.parameters():
+        with torch.no_grad():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+    z0, a0 = (torch.randn(7, d, generator=g, dtype=torch.float64) for d in (6, 3))
+    z, a = z0.clone().requires_grad_(grad[0]), a0.clone().requires_grad_(grad[1])
+    zc, ac = z0.clone().requires_grad_(grad[0]), a0.clone().requires_grad_(grad[1])
+    y, y_cat = ens((z, a)), ens(torch.cat([zc, ac], dim=-1))
+    torch.testing.assert_close(y, y_cat)
+    inputs = [t for t in (z, a) if t.requires_grad]
+    inputs_cat = [t for t in (zc, ac) if t.requires_grad]
+    params = list(ens.parameters())
+    for a_, b_ in zip(
+        torch.autograd.grad(y.square().sum(), inputs + params),
+        torch.autograd.grad(y_cat.square().sum(), inputs_cat + params),
+    ):
+        torch.testing.assert_close(a_, b_)
+
+
 def test_in_place_relus_leave_the_input_and_saved_tensors_intact() -> None:
     net = mlp(4, 8, 2, layers=2)
     x = torch.randn(5, 4) - 1.0  # many negative entries: an in-place ReLU on x would change it
@@ -74,6 +98,14 @@ def test_ensemble_layers_work_under_vmap_and_grad() -> None:
         one = torch.func.grad(loss)(params, xs[i])
         for k in params:
             torch.testing.assert_close(per_group[k][i], one[k])
+
+    def action_loss(a, z):  # the actor's loss through frozen critics: z fixed, the action free
+        return torch.func.functional_call(ens, params, ((z, a),)).square().mean()
+
+    zs, acts = xs[..., :4], xs[..., 4:]
+    per_group = torch.func.vmap(torch.func.grad(action_loss))(acts, zs)
+    for i in range(3):
+        torch.testing.assert_close(per_group[i], torch.func.grad(action_loss)(acts[i], zs[i]))
 
 
 def test_ensemble_linear_refuses_nothing_it_documents() -> None:
