@@ -4,7 +4,7 @@ rate, all measured in one run; optionally the learning effect of bf16.
     python benchmarks/bench_updates.py                    # speed at the paper's MT10 sizes, 1 thread
     python benchmarks/bench_updates.py --threads 1 2      # thread counts to compare
     python benchmarks/bench_updates.py --bf16             # bf16 rows even where bf16 is slow (minutes)
-    python benchmarks/bench_updates.py --device cuda      # on a GPU (SB3 on the same GPU)
+    python benchmarks/bench_updates.py --device cuda --compile-mode reduce-overhead   # a GPU, CUDA graphs
     python benchmarks/bench_updates.py --learning         # also: toy-suite learning, fp32 vs bf16
 
 Sizes are MT10's: 39-d state, 10 tasks, 384-d embedding, 4-d action, batch 1280, 3 x 400 ReLU layers,
@@ -78,27 +78,45 @@ def filled_buffer(rng: np.random.Generator, device: torch.device, per_task: int 
     return buf
 
 
-def counted(config: Timed) -> Timed:
-    """``config`` with the matmul FLOPs of one unit and the dtypes they ran in filled in."""
+def counted(config: Timed, counting: Timed | None = None) -> Timed:
+    """``config`` with the matmul FLOPs of one unit and the dtypes they ran in filled in, counted on
+    ``counting`` (an eager twin of a compiled configuration: the same maths) or on itself."""
     census = MatmulCensus()
     with FlopCounterMode(display=False) as counter, census:
-        config.run(1)
+        (counting or config).run(1)
     config.flops, config.note = counter.get_total_flops(), census.summary()
     return config
 
 
-def ours(label: str, preset: str, bf16: bool, buf: ReplayBuffer, device: torch.device) -> Timed:
-    """One of our agents: ``run(n)`` does n updates, each sampling its own batch."""
-    obs_space, act_space = mt10_spaces()
-    agent = make_agent(preset, obs_space, act_space, device=device, seed=0, bf16=bf16)
-    rng = np.random.default_rng(0)
+def ours(
+    label: str,
+    preset: str,
+    bf16: bool,
+    buf: ReplayBuffer,
+    device: torch.device,
+    compile_mode: str | None = None,
+) -> Timed:
+    """One of our agents: ``run(n)`` does n updates, each sampling its own batch. With ``compile_mode``
+    the first update (compiling) is timed and reported in the label."""
 
-    def run(n: int) -> None:
-        for _ in range(n):
-            agent.update(buf.sample(rng, PER_TASK))
+    def timed(mode: str | None) -> Timed:
+        agent = make_agent(preset, *mt10_spaces(), device=device, seed=0, bf16=bf16, compile_mode=mode)
+        rng = np.random.default_rng(0)
 
-    dtype = "bf16" if bf16 else "fp32"
-    return counted(Timed(f"{label} ({dtype})", run, dtype=dtype, key=preset))
+        def run(n: int) -> None:
+            for _ in range(n):
+                agent.update(buf.sample(rng, PER_TASK))
+
+        dtype = "bf16" if bf16 else "fp32"
+        return Timed(f"{label} ({dtype}{', ' + mode if mode else ''})", run, dtype=dtype, key=preset)
+
+    config = timed(compile_mode)
+    if compile_mode is None:
+        return counted(config)
+    t0 = time.perf_counter()
+    config.run(1)
+    config.label += f" [compiled in {time.perf_counter() - t0:.0f} s]"
+    return counted(config, counting=timed(None))
 
 
 def sb3(device: torch.device) -> Timed:
@@ -132,6 +150,8 @@ def speed(args: argparse.Namespace) -> None:
         for label, preset in METHODS:
             for use_bf16 in (False, True) if bf16 else (False,):
                 configs.append(ours(label, preset, use_bf16, buf, device))
+                if args.compile_mode:
+                    configs.append(ours(label, preset, use_bf16, buf, device, args.compile_mode))
         t0 = time.perf_counter()
         interleaved(configs, device, args.rounds, args.updates)
         print(f"timed in {time.perf_counter() - t0:.0f} s; load average after: {load_average()}")
@@ -143,12 +163,13 @@ def report(configs: list[Timed], peaks: dict[str, tuple[float, float]], by_cpu: 
     goals. With ``by_cpu`` the rates are per CPU second (one thread), else per wall second."""
     kind = 1 if by_cpu else 0
     base = None if skip_sb3 else configs[0]
+    width = max(24, *(len(c.label) + 2 for c in configs))
 
     def rate(c: Timed) -> float:
         return 1.0 / (c.best.cpu if by_cpu else c.best.wall)
 
     print(
-        f"{'configuration':<24}{'matmul dtypes':<18}{'upd/s':>7}{'wall':>7}{'ms/upd':>8}{'GFLOP':>7}"
+        f"{'configuration':<{width}}{'matmul dtypes':<18}{'upd/s':>7}{'wall':>7}{'ms/upd':>8}{'GFLOP':>7}"
         f"{'GFLOP/s':>9}{'% peak':>8}{'x SB3':>7}{'(wall)':>7}"
     )
     lines = []
@@ -157,7 +178,7 @@ def report(configs: list[Timed], peaks: dict[str, tuple[float, float]], by_cpu: 
         x = rate(c) * (base.best.cpu if by_cpu else base.best.wall) if base else float("nan")
         x_wall = base.best.wall / c.best.wall if base else float("nan")
         print(
-            f"{c.label:<24}{c.note:<18}{rate(c):7.2f}{1 / c.best.wall:7.2f}{1e3 / rate(c):8.1f}"
+            f"{c.label:<{width}}{c.note:<18}{rate(c):7.2f}{1 / c.best.wall:7.2f}{1e3 / rate(c):8.1f}"
             f"{c.flops / 1e9:7.2f}{c.flops * rate(c) / 1e9:9.0f}{100 * share:7.0f}%{x:7.2f}{x_wall:7.2f}"
         )
         goal = GOALS.get((c.key, c.dtype))
@@ -227,6 +248,8 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=5, help="interleaved timed rounds per configuration")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                    help="bf16 rows on or off (default: where bf16 matmuls are fast)")  # fmt: skip
+    p.add_argument("--compile-mode", choices=("default", "reduce-overhead", "max-autotune"),
+                   help="also time our agents compiled so (reduce-overhead: CUDA graphs)")  # fmt: skip
     p.add_argument("--skip-sb3", action="store_true")
     p.add_argument("--learning", action="store_true", help="also compare fp32 and bf16 learning on the toy")
     p.add_argument("--no-speed", action="store_true", help="skip the speed part")
