@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
-import platform
 import re
 import tempfile
 import time
@@ -28,26 +27,10 @@ import torch
 from gymnasium import spaces
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from agents.common.device import fast_bf16, keep_freed_memory
-
-CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_fp16")
-"""The /proc/cpuinfo flags that decide the matmul kernels (AVX-512 and AMX tiles for bf16)."""
+from agents.common.device import CPU_FLAGS, cpu_features, fast_bf16, keep_freed_memory
 
 
 # -- the machine ------------------------------------------------------------------------------------
-def cpu_model() -> tuple[str, list[str]]:
-    """The CPU's model name and which of :data:`CPU_FLAGS` it has (Linux; elsewhere platform's name)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            info = fh.read()
-    except OSError:
-        return platform.processor() or platform.machine(), []
-    name = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
-    flags = re.search(r"^flags\s*:\s*(.+)$", info, re.M)
-    have = set(flags.group(1).split()) if flags else set()
-    return (name.group(1).strip() if name else platform.machine()), [f for f in CPU_FLAGS if f in have]
-
-
 @contextlib.contextmanager
 def _stdout_of_c_code() -> Iterator[list[str]]:
     """Collect what C libraries (MKL, oneDNN verbose modes) write to file descriptor 1."""
@@ -97,7 +80,7 @@ def onednn_isa() -> str:
 def machine_report(device: torch.device) -> list[str]:
     """Printable lines: CPU and its matmul-relevant features, torch's kernels for fp32 and bf16 matmuls,
     whether bcmdp considers bf16 fast here, the allocator setting and the load average."""
-    name, flags = cpu_model()
+    name, flags = cpu_features()
     features = ", ".join(flags) or f"none of {CPU_FLAGS}"
     lines = [
         f"CPU: {name}, {os.cpu_count()} logical CPUs; features: {features}",

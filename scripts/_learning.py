@@ -10,26 +10,15 @@ from pathlib import Path
 import torch
 
 from agents.common import fast_bf16
-
-
-def cpu_name() -> str:
-    """The CPU's model name (Linux ``/proc/cpuinfo``), or "unknown CPU"."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
+from agents.common.device import cpu_features
 
 
 def precision_line(agent, device: torch.device) -> str:
     """Which dtype the updates use and the CPU they ran on, so a figure can say what produced it."""
     amx = "with AMX" if fast_bf16(torch.device("cpu")) else "without AMX"
     dtype = "bf16 autocast" if agent.bf16 else "fp32"
-    return (
-        f"updates in {dtype} on {device}; CPU: {cpu_name()} ({amx}), torch threads {torch.get_num_threads()}"
-    )
+    cpu = cpu_features()[0]
+    return f"updates in {dtype} on {device}; CPU: {cpu} ({amx}), torch threads {torch.get_num_threads()}"
 
 
 def learning_curve(run_dir: str | Path, split: str) -> list[tuple[int, float]]:

@@ -1,10 +1,15 @@
-"""Which device the agents run on, and whether it has fast bfloat16 matmuls."""
+"""Which device the agents run on, what its CPU is, and whether it has fast bfloat16 matmuls."""
 
 from __future__ import annotations
 
 import ctypes
+import platform
+import re
 
 import torch
+
+CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_fp16")
+"""The CPU feature flags that decide the matmul kernels (AVX-512, and AMX tiles for bf16)."""
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -31,6 +36,20 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
                 f"device {str(resolved)!r} does not exist: there are {torch.cuda.device_count()} GPU(s)"
             )
     return resolved
+
+
+def cpu_features() -> tuple[str, list[str]]:
+    """The CPU's model name and which of :data:`CPU_FLAGS` it has (read from Linux's ``/proc/cpuinfo``;
+    elsewhere the platform's processor name and no flags)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            info = fh.read()
+    except OSError:
+        return platform.processor() or platform.machine() or "unknown CPU", []
+    name = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
+    flags = re.search(r"^flags\s*:\s*(.+)$", info, re.M)
+    have = set(flags.group(1).split()) if flags else set()
+    return (name.group(1).strip() if name else "unknown CPU"), [f for f in CPU_FLAGS if f in have]
 
 
 def fast_bf16(device: torch.device) -> bool:

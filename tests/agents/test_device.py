@@ -9,7 +9,7 @@ import resource
 import pytest
 import torch
 
-from agents.common.device import fast_bf16, keep_freed_memory, resolve_device
+from agents.common.device import CPU_FLAGS, cpu_features, fast_bf16, keep_freed_memory, resolve_device
 
 
 def test_devices_resolve_and_a_missing_gpu_is_a_clear_error() -> None:
@@ -21,6 +21,14 @@ def test_devices_resolve_and_a_missing_gpu_is_a_clear_error() -> None:
         with pytest.raises(ValueError, match="--device cpu"):
             resolve_device("cuda")
     assert isinstance(fast_bf16(torch.device("cpu")), bool)
+
+
+def test_cpu_features_agree_with_torchs_own_probes() -> None:
+    name, flags = cpu_features()
+    assert isinstance(name, str) and name and set(flags) <= set(CPU_FLAGS)
+    if platform.system() == "Linux" and platform.machine() == "x86_64":
+        assert ("avx2" in flags) == torch.cpu._is_avx2_supported()
+        assert ("amx_tile" in flags) == torch.cpu._is_amx_tile_supported()
 
 
 def _faults_of_fresh_buffers(n: int = 20) -> int:
