@@ -1,8 +1,15 @@
-"""Which device the agents run on, and whether it has fast bfloat16 matmuls."""
+"""Which device the agents run on, what its CPU is, and whether it has fast bfloat16 matmuls."""
 
 from __future__ import annotations
 
+import ctypes
+import platform
+import re
+
 import torch
+
+CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_fp16")
+"""The CPU feature flags that decide the matmul kernels (AVX-512, and AMX tiles for bf16)."""
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -31,6 +38,20 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return resolved
 
 
+def cpu_features() -> tuple[str, list[str]]:
+    """The CPU's model name and which of :data:`CPU_FLAGS` it has (read from Linux's ``/proc/cpuinfo``;
+    elsewhere the platform's processor name and no flags)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            info = fh.read()
+    except OSError:
+        return platform.processor() or platform.machine() or "unknown CPU", []
+    name = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
+    flags = re.search(r"^flags\s*:\s*(.+)$", info, re.M)
+    have = set(flags.group(1).split()) if flags else set()
+    return (name.group(1).strip() if name else "unknown CPU"), [f for f in CPU_FLAGS if f in have]
+
+
 def fast_bf16(device: torch.device) -> bool:
     """Whether ``device`` has fast bfloat16 matmuls: a CPU with AMX tiles, or a CUDA GPU with bf16."""
     if device.type == "cuda":
@@ -39,3 +60,30 @@ def fast_bf16(device: torch.device) -> bool:
         probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
         return bool(probe()) if probe is not None else False
     return False
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+_allocator_kept: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Let this process's C allocator keep freed blocks of up to 32 MiB for reuse (glibc only; once per
+    process; returns whether it applies).
+
+    An update allocates and frees the same few-MiB activation buffers every step. By default glibc
+    serves blocks above its adaptive threshold with fresh ``mmap`` pages and hands freed memory at the
+    top of the heap back to the kernel, so each update page-faults its buffers in again: a few thousand
+    faults per MT10 update here, about 5 % of its time (benchmarks/bench_updates.py prints the count).
+    Raising the mmap and trim thresholds makes the heap keep them. It changes no numbers, only when
+    memory is returned to the system; ``malloc_trim(0)`` from ctypes gives it back on demand."""
+    global _allocator_kept
+    if _allocator_kept is None:
+        _allocator_kept = False
+        try:
+            libc = ctypes.CDLL(None)
+            mallopt = libc.mallopt
+        except (OSError, AttributeError, TypeError):  # no C library with mallopt (macOS, Windows)
+            return False
+        kept = mallopt(_M_MMAP_THRESHOLD, 32 << 20) == 1
+        _allocator_kept = kept and mallopt(_M_TRIM_THRESHOLD, 256 << 20) == 1
+    return _allocator_kept

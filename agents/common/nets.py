@@ -36,7 +36,8 @@ class EnsembleLinear(nn.Module):
     """``n`` independent linear layers applied in one ``baddbmm``.
 
     Weight ``(n, in, out)``, bias ``(n, 1, out)``. Input ``(n, B, in)`` (one batch per member) or
-    ``(B, in)`` (the same batch for every member, broadcast without a copy); output ``(n, B, out)``.
+    ``(B, in)`` (the same batch for every member, broadcast without a copy); output ``(n, B, out)``,
+    contiguous (so the next layer's ``baddbmm`` reads it as is).
     """
 
     def __init__(self, n: int, in_features: int, out_features: int) -> None:
@@ -46,13 +47,33 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+        if isinstance(x, tuple):
+            return self._on_parts(x)
+        if self.out_features == 1:
+            # a single output (a Q value) as a product and a row sum: a one-column GEMM and its backward
+            # ran at about 1 % of the CPU's matmul rate, 3x slower than these memory passes
+            return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
         if x.dim() == 2:
-            # one shared batch: a single (B, in) x (in, n * out) GEMM instead of n small ones
-            w = self.weight.permute(1, 0, 2).reshape(self.in_features, self.n * self.out_features)
-            y = torch.addmm(self.bias.reshape(1, -1), x, w)
-            return y.view(x.shape[0], self.n, self.out_features).transpose(0, 1).contiguous()
+            # one shared batch: a stride-0 member axis, so neither the input nor the output is copied
+            # (a single (B, in) x (in, n * out) GEMM would need its output transposed to (n, B, out))
+            x = x.expand(self.n, *x.shape)
         return torch.baddbmm(self.bias, x, self.weight)
+
+    def _on_parts(self, parts: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """The layer on the concatenation of ``parts`` along the feature axis. When most input columns
+        need no gradient but some do (the actor's loss reads the critics with ``z`` fixed and the action
+        free), each part meets its own rows of the weight, so that the backward computes the input
+        gradient of the parts that need one only."""
+        frozen = sum(p.shape[-1] for p in parts if not p.requires_grad)
+        if self.out_features == 1 or frozen == self.in_features or 2 * frozen < self.in_features:
+            return self(torch.cat(parts, dim=-1))
+        y, start = self.bias, 0
+        for part in parts:
+            w = self.weight[:, start : start + part.shape[-1]]
+            start += part.shape[-1]
+            y = torch.baddbmm(y, part.expand(self.n, *part.shape) if part.dim() == 2 else part, w)
+        return y
 
     def extra_repr(self) -> str:
         return f"n={self.n}, in_features={self.in_features}, out_features={self.out_features}"
@@ -60,27 +81,32 @@ class EnsembleLinear(nn.Module):
 
 class EnsembleMLP(nn.Module):
     """``n`` MLPs of identical shape evaluated together: ``in -> hidden x layers -> out``, ReLU between
-    layers, none after the last. ``layers`` counts the hidden layers (0 means a single linear map)."""
+    layers, none after the last. ``layers`` counts the hidden layers (0 means a single linear map).
+    The ReLUs work in place on the layer outputs (no extra activation buffer; autograd keeps the ReLU's
+    output, which is all its backward and the next layer's need)."""
 
     def __init__(self, n: int, in_features: int, hidden: int, out_features: int, layers: int) -> None:
         super().__init__()
         dims = [in_features] + [hidden] * layers + [out_features]
         self.layers = nn.ModuleList(EnsembleLinear(n, a, b) for a, b in zip(dims[:-1], dims[1:]))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """``x``: ``(B, in)``, ``(n, B, in)``, or a tuple of such tensors whose features concatenate to
+        ``in`` (see :meth:`EnsembleLinear._on_parts`)."""
         for i, layer in enumerate(self.layers):
             if i:
-                x = torch.relu(x)
+                x = torch.relu_(x)
             x = layer(x)
         return x
 
 
 def mlp(in_features: int, hidden: int, out_features: int, layers: int) -> nn.Sequential:
-    """A plain MLP ``in -> hidden x layers -> out`` with ReLU between layers (``layers`` hidden layers)."""
+    """A plain MLP ``in -> hidden x layers -> out`` with ReLU between layers (``layers`` hidden layers), in
+    place on each layer's output (as in :class:`EnsembleMLP`)."""
     dims = [in_features] + [hidden] * layers + [out_features]
     mods: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
         if i:
-            mods.append(nn.ReLU())
+            mods.append(nn.ReLU(inplace=True))
         mods.append(nn.Linear(a, b))
     return nn.Sequential(*mods)

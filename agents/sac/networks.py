@@ -84,8 +84,7 @@ class TwinCritic(nn.Module):
         self, z: torch.Tensor, action: torch.Tensor, task_id: torch.Tensor | None = None
     ) -> torch.Tensor:
         """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
-        x = torch.cat([z, action.to(z.dtype)], dim=-1)
-        return select_head(self.q(x), task_id, self.n_heads).squeeze(-1).float()
+        return select_head(self.q((z, action.to(z.dtype))), task_id, self.n_heads).squeeze(-1).float()
 
 
 def with_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:
