@@ -52,6 +52,7 @@ from bcmdp.envs.common import (
     sub_env_tasks,
     task_in_suite,
 )
+from bcmdp.envs.fast_step import FastStepper, supported
 from bcmdp.suites import Suite, get_suite
 from bcmdp.tasks import get_task
 
@@ -155,6 +156,7 @@ class MetaWorldBCMDP(gym.Env):
         camera_name: str | None = None,
         width: int = 480,
         height: int = 480,
+        fast_step: bool = True,
         _contexts: TaskContexts | None = None,
     ) -> None:
         self.suite: Suite = get_suite(suite, task=task)
@@ -167,6 +169,7 @@ class MetaWorldBCMDP(gym.Env):
         if render_mode is not None:
             _choose_offscreen_backend()
         self.reward_version = reward_version
+        self.fast_step = fast_step
         self.render_mode = render_mode
         self._render_kwargs = {"camera_name": camera_name, "width": width, "height": height}
         self.sampler = TaskSampler(self.tasks, task_sampling)
@@ -180,6 +183,7 @@ class MetaWorldBCMDP(gym.Env):
         self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._sims: dict[str, SawyerXYZEnv] = {}
+        self._steppers: dict[str, FastStepper] = {}
         self._goal_seed: int | None = None
         self.task: str | None = None
         self.task_id: int | None = None
@@ -198,7 +202,22 @@ class MetaWorldBCMDP(gym.Env):
             # Episode length is the TimeLimit's job; Meta-World's own limit would raise past 500 steps.
             sim.max_path_length = sys.maxsize
             self._sims[task] = sim
+            env_name = get_task(task).env_name
+            # The fast step reproduces the v2 rewards; v1 stays on Meta-World's own code.
+            if self.fast_step and self.reward_version == "v2" and supported(env_name):
+                self._steppers[task] = FastStepper(env_name, sim.model, sim.data, vars(sim))
         return sim
+
+    def _start_episode(self, task: str, variation: int) -> tuple[np.ndarray, dict[str, Any]]:
+        """Meta-World's reset of ``task``'s simulator on goal ``variation``."""
+        sim = self._sim(task)
+        self._set_variation(sim, task, variation)
+        state, sim_info = sim.reset()
+        stepper = self._steppers.get(task)
+        if stepper is not None:
+            space = sim.sawyer_observation_space
+            stepper.begin_episode(space.low, space.high)
+        return state, sim_info
 
     @staticmethod
     def _set_variation(sim: SawyerXYZEnv, task: str, variation: int) -> None:
@@ -224,9 +243,7 @@ class MetaWorldBCMDP(gym.Env):
                 else fixed_variation(self._goal_seed, self.suite.task_id(task))
             )
 
-        sim = self._sim(task)
-        self._set_variation(sim, task, variation)
-        state, sim_info = sim.reset()
+        state, sim_info = self._start_episode(task, variation)
         self.task, self.task_id, self.variation = task, self.suite.task_id(task), int(variation)
         info = {**sim_info, **self._task_info()}
         return self.contexts.observation(state, self.task_id), info
@@ -235,7 +252,8 @@ class MetaWorldBCMDP(gym.Env):
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         action = check_action(action, self.action_space.shape)
-        state, reward, _, _, sim_info = self._sims[self.task].step(action)
+        stepper = self._steppers.get(self.task)
+        state, reward, _, _, sim_info = (stepper or self._sims[self.task]).step(action)
         info = {**sim_info, **self._task_info(), "raw_reward": float(reward)}
         if self.reward_normalizer is not None:
             reward = self.reward_normalizer(self.task_id, float(reward))
@@ -297,6 +315,7 @@ class MetaWorldBCMDP(gym.Env):
         state = self.__dict__.copy()
         sims = state.pop("_sims")
         state["_sims"] = {}
+        state["_steppers"] = {}
         state["_sim_state"] = None
         if self.task is not None:
             sim = sims[self.task]
@@ -311,9 +330,8 @@ class MetaWorldBCMDP(gym.Env):
         self.__dict__.update(state)
         if sim_state is not None:
             physics, attrs = sim_state
-            sim = self._sim(self.task)
-            self._set_variation(sim, self.task, self.variation)
-            sim.reset()
+            self._start_episode(self.task, self.variation)
+            sim = self._sims[self.task]
             mujoco.mj_setState(sim.model, sim.data, physics, _FULL_STATE)
             mujoco.mj_forward(sim.model, sim.data)
             mujoco.mj_setState(sim.model, sim.data, physics, _FULL_STATE)
@@ -324,6 +342,7 @@ class MetaWorldBCMDP(gym.Env):
         for sim in self._sims.values():
             sim.close()
         self._sims.clear()
+        self._steppers.clear()
 
 
 def make_vector_env(

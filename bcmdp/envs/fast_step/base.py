@@ -1,0 +1,239 @@
+"""What every task's fast step shares: the object slots of the observation, ids, gripper geometry.
+
+A task is a :class:`Task` subclass naming the objects its observation shows (``objects``: one
+:class:`Slot` per object, position then orientation) and computing its reward from the clipped
+observation, the action, MuJoCo's arrays and the values Meta-World's reset left in the env's
+attribute dict (``self.env``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, MutableMapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from bcmdp.envs.fast_step.rotation import matrix_to_quat
+from bcmdp.envs.fast_step.shaping import hamacher, long_tail, norm
+
+_KINDS = {
+    "body": mujoco.mjtObj.mjOBJ_BODY,
+    "site": mujoco.mjtObj.mjOBJ_SITE,
+    "geom": mujoco.mjtObj.mjOBJ_GEOM,
+    "joint": mujoco.mjtObj.mjOBJ_JOINT,
+}
+Writer = Callable[[np.ndarray], None]
+
+
+@dataclass(frozen=True)
+class Slot:
+    """One object of the observation (7 numbers: position, quaternion).
+
+    ``pos`` is ``(kind, name)`` or ``(kind, name, offset)``: the world position of a body, site or
+    geom, plus a constant offset. ``quat`` is ``("body", name)`` for MuJoCo's body quaternion (w
+    first), ``("body_mat" | "geom_mat" | "site_mat", name)`` for SciPy's quaternion (w last) of that
+    frame's rotation matrix, or a constant 4-tuple.
+    """
+
+    pos: tuple
+    quat: tuple
+
+
+class Task:
+    """Observation objects and v2 reward of one Meta-World task, on MuJoCo's arrays."""
+
+    objects: ClassVar[tuple[Slot, ...]] = ()
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, env: MutableMapping[str, Any]) -> None:
+        self.model, self.data, self.env = model, data, env
+        self.xpos, self.xquat, self.xmat = data.xpos, data.xquat, data.xmat
+        self.site_xpos, self.site_xmat = data.site_xpos, data.site_xmat
+        self.geom_xpos, self.geom_xmat = data.geom_xpos, data.geom_xmat
+        self.qpos = data.qpos
+        self._right_tip, self._left_tip = (
+            self.id("site", "rightEndEffector"),
+            self.id("site", "leftEndEffector"),
+        )
+        self._left_pad, self._right_pad = self.id("body", "leftpad"), self.id("body", "rightpad")
+        self._pad_geoms = (self.id("geom", "leftpad_geom"), self.id("geom", "rightpad_geom"))
+        self._writers = [self._slot_writer(slot, 4 + 7 * i) for i, slot in enumerate(self.objects)]
+
+    # -- ids and views -------------------------------------------------------------------------------
+    def id(self, kind: str, name: str) -> int:
+        index = mujoco.mj_name2id(self.model, _KINDS[kind], name)
+        if index < 0:
+            raise KeyError(f"{type(self).__name__}: no {kind} named {name!r} in the model")
+        return index
+
+    def joint_qpos_index(self, name: str) -> int:
+        return int(self.model.jnt_qposadr[self.id("joint", name)])
+
+    def _position_array(self, kind: str) -> np.ndarray:
+        return {"body": self.xpos, "site": self.site_xpos, "geom": self.geom_xpos}[kind]
+
+    def _slot_writer(self, slot: Slot, start: int) -> Writer:
+        kind, name, *offset = slot.pos
+        rows, index = self._position_array(kind), self.id(kind, name)
+        pos = slice(start, start + 3)
+        quat = slice(start + 3, start + 7)
+        if offset:
+            shift = np.asarray(offset[0], dtype=np.float64)
+
+            def write_pos(obs: np.ndarray) -> None:
+                np.add(rows[index], shift, out=obs[pos])
+        else:
+
+            def write_pos(obs: np.ndarray) -> None:
+                obs[pos] = rows[index]
+
+        source = slot.quat
+        if source[0] == "body":
+            body = self.id("body", source[1])
+
+            def write_quat(obs: np.ndarray) -> None:
+                obs[quat] = self.xquat[body]
+        elif isinstance(source[0], str):
+            frame_kind = source[0].removesuffix("_mat")
+            mats = {"body": self.xmat, "geom": self.geom_xmat, "site": self.site_xmat}[frame_kind]
+            frame = self.id(frame_kind, source[1])
+
+            def write_quat(obs: np.ndarray) -> None:
+                obs[quat] = matrix_to_quat(mats[frame].tolist())
+        else:
+            constant = np.asarray(source, dtype=np.float64)
+
+            def write_quat(obs: np.ndarray) -> None:
+                obs[quat] = constant
+
+        def write(obs: np.ndarray) -> None:
+            write_pos(obs)
+            write_quat(obs)
+
+        return write
+
+    # -- per step ------------------------------------------------------------------------------------
+    def begin_episode(self) -> None:
+        """After Meta-World's reset; a task caches per-episode constants here."""
+
+    def write_objects(self, obs: np.ndarray) -> None:
+        """Fill ``obs[4:18]`` (already zero) with the task's objects."""
+        for write in self._writers:
+            write(obs)
+
+    def reward(self, action: np.ndarray, obs: np.ndarray) -> tuple[Any, dict[str, Any]]:
+        raise NotImplementedError
+
+    # -- gripper geometry ----------------------------------------------------------------------------
+    def tcp(self) -> np.ndarray:
+        """Midpoint of the two finger tips (Meta-World's ``tcp_center``)."""
+        return (self.site_xpos[self._right_tip] + self.site_xpos[self._left_tip]) / 2.0
+
+    def left_pad(self) -> np.ndarray:
+        return self.xpos[self._left_pad]
+
+    def right_pad(self) -> np.ndarray:
+        return self.xpos[self._right_pad]
+
+    def touching(self, geom: int) -> bool:
+        """Both finger pads push on ``geom``: the summed normal force of each pad's contacts is positive.
+
+        Meta-World's ``touching_object``, as an array test over MuJoCo's contact list.
+        """
+        data = self.data
+        if data.ncon == 0:
+            return False
+        contact = data.contact
+        force = data.efc_force
+        left_pad, right_pad = self._pad_geoms
+        left = right = 0
+        for g1, g2, row in zip(contact.geom1.tolist(), contact.geom2.tolist(), contact.efc_address.tolist()):
+            if geom == g1 or geom == g2:
+                if left_pad == g1 or left_pad == g2:
+                    left += force[row]
+                if right_pad == g1 or right_pad == g2:
+                    right += force[row]
+        return 0 < left and 0 < right
+
+    def caging(
+        self,
+        action: np.ndarray,
+        obj: np.ndarray,
+        obj_radius: float,
+        pad_success_thresh: float,
+        object_reach_radius: float,
+        xz_thresh: float,
+        desired_gripper_effort: float = 1.0,
+        high_density: bool = False,
+        medium_density: bool = False,
+        start: str = "obj_init_pos",
+    ) -> Any:
+        """Meta-World's shared grasp reward (``SawyerXYZEnv._gripper_caging_reward``).
+
+        How well the two pads straddle ``obj`` along y (each pad's distance to the object against its
+        distance to the object's start, ``self.env[start]``), how close the gripper centre is in the
+        x-z plane, and, once caged, how hard the gripper closes (``action[3]``, in float32).
+        """
+        init_obj = self.env[start]
+        obj_y = obj[1]
+        init_y = init_obj[1]
+        factors = []
+        for pad in (self.left_pad()[1], self.right_pad()[1]):
+            margin = abs(abs(pad - init_y) - pad_success_thresh)
+            factors.append(long_tail(abs(pad - obj_y), obj_radius, pad_success_thresh, margin))
+        caging_y = hamacher(factors[0], factors[1])
+
+        tcp = self.tcp()
+        init_tcp = self.env["init_tcp"]
+        xz_margin = norm(_xz(init_obj) - _xz(init_tcp)) - xz_thresh
+        caging_xz = long_tail(norm(_xz(tcp) - _xz(obj)), 0, xz_thresh, xz_margin)
+
+        effort = action[-1]
+        closed = min(max(0, effort), desired_gripper_effort) / desired_gripper_effort
+        caged = hamacher(caging_y, caging_xz)
+        gripping = closed if caged > 0.97 else 0.0
+        result = hamacher(caged, gripping)
+        if high_density:
+            result = (result + caged) / 2
+        if medium_density:
+            reach_margin = abs(norm(init_obj - init_tcp) - object_reach_radius)
+            reach = long_tail(norm(obj - tcp), 0, object_reach_radius, reach_margin)
+            result = (result + reach) / 2
+        return result
+
+    def pad_grip(self, obj: np.ndarray, obj_radius: float, grip_margin: float, xz_margin: float) -> Any:
+        """The grasp reward of the sweeping and pushing tasks that grade the grip by pad distance alone.
+
+        Caging (each pad's y offset from the object within ``[obj_radius, 0.05]``) combined with the
+        x-z distance, plus, once caged above 0.95, gripping (offsets within ``[obj_radius,
+        obj_radius + grip_margin]``); the gripper effort plays no part.
+        """
+        env = self.env
+        obj_y = obj[1]
+        to_left, to_right = self.left_pad()[1] - obj_y, obj_y - self.right_pad()[1]
+        right_margin = abs(abs(obj_y - env["init_right_pad"][1]) - 0.05)
+        left_margin = abs(abs(obj_y - env["init_left_pad"][1]) - 0.05)
+        grip_upper = obj_radius + grip_margin
+        caging_y = hamacher(
+            long_tail(to_right, obj_radius, 0.05, right_margin),
+            long_tail(to_left, obj_radius, 0.05, left_margin),
+        )
+        gripping_y = hamacher(
+            long_tail(to_right, obj_radius, grip_upper, right_margin),
+            long_tail(to_left, obj_radius, grip_upper, left_margin),
+        )
+        margin = xz_distance(env["obj_init_pos"], env["init_tcp"]) - xz_margin
+        caging_xz = long_tail(xz_distance(self.tcp(), obj), 0, xz_margin, margin)
+        caged = hamacher(caging_y, caging_xz)
+        gripping = gripping_y if caged > 0.95 else 0.0
+        return (caged + gripping) / 2
+
+
+def _xz(v: np.ndarray) -> np.ndarray:
+    return v[[0, 2]]
+
+
+def xz_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance in the x-z plane, summed as those tasks sum it (a 3-vector with y zeroed)."""
+    return norm(np.array((a[0] - b[0], 0.0, a[2] - b[2])))

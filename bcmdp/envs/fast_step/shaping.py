@@ -1,0 +1,74 @@
+"""Reward-shaping arithmetic of Meta-World's v2 rewards, on Python scalars.
+
+Meta-World's rewards build on dm_control's ``tolerance`` (only its ``long_tail`` and ``gaussian``
+sigmoids occur, always with value 0.1 at the margin) and the Hamacher t-norm, evaluated with NumPy on
+scalars. These functions give the same numbers and the same result types for the argument types those
+rewards pass:
+
+- plain ``+ - * /`` and comparisons are IEEE operations whatever the scalar type, so Python floats
+  and NumPy float64 scalars give the same bits; ``x ** 2`` on either calls the C library's ``pow``;
+- a NumPy float32 argument (the gripper action) keeps NumPy's promotion: Python floats meeting it are
+  rounded to float32 first, as in Meta-World, because these functions leave the operators to the
+  operand types;
+- ``exp``/``log`` go through NumPy (its SIMD kernels may differ from ``math`` in the last bit);
+- a Euclidean norm is ``sqrt(v.dot(v))``, what ``np.linalg.norm`` computes for a vector, so the same
+  BLAS ``dot`` sums it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+_VALUE_AT_MARGIN = 0.1
+# NumPy scalars on purpose: Meta-World's scales are, and they decide the precision of a float32 input.
+_LONG_TAIL_SCALE = np.sqrt(1 / _VALUE_AT_MARGIN - 1)
+_GAUSSIAN_SCALE = np.sqrt(-2 * np.log(_VALUE_AT_MARGIN))
+
+
+def norm(v: np.ndarray) -> float:
+    """Euclidean norm of a float64 vector, as ``float(np.linalg.norm(v))``."""
+    return math.sqrt(v.dot(v))
+
+
+def _margins_out(x: Any, lower: float, upper: float, margin: Any) -> Any:
+    """How many margins ``x`` lies outside ``[lower, upper]``; None inside (or, for margin 0, 0 outside)."""
+    if margin < 0:
+        raise ValueError(f"`margin` must be non-negative. Current value: {margin}")
+    if lower <= x <= upper:
+        return None
+    if margin == 0:
+        return 0
+    return (lower - x if x < lower else x - upper) / margin
+
+
+def long_tail(x: Any, lower: float, upper: float, margin: Any) -> float:
+    """1 inside ``[lower, upper]``, else ``1 / ((3 d)^2 + 1)``, ``d`` margins outside (0 for margin 0)."""
+    d = _margins_out(x, lower, upper, margin)
+    if d is None:
+        return 1.0
+    if margin == 0:
+        return 0.0
+    return float(1 / ((d * _LONG_TAIL_SCALE) ** 2 + 1))
+
+
+def gaussian(x: Any, lower: float, upper: float, margin: Any) -> float:
+    """1 inside ``[lower, upper]``, else ``exp(-(s d)^2 / 2)``, 0.1 at one margin out (0 if margin is 0)."""
+    d = _margins_out(x, lower, upper, margin)
+    if d is None:
+        return 1.0
+    if margin == 0:
+        return 0.0
+    return float(np.exp(-0.5 * (d * _GAUSSIAN_SCALE) ** 2))
+
+
+def hamacher(a: Any, b: Any) -> Any:
+    """The Hamacher product ``ab / (a + b - ab)`` of two values in [0, 1] (0 when both are 0)."""
+    if not ((0.0 <= a <= 1.0) and (0.0 <= b <= 1.0)):
+        raise ValueError(f"a ({b}) and b ({b}) must range between 0 and 1")
+    denominator = a + b - (a * b)
+    product = ((a * b) / denominator) if denominator > 0 else 0
+    assert 0.0 <= product <= 1.0
+    return product

@@ -1,0 +1,113 @@
+"""One Meta-World step on MuJoCo's arrays: action to mocap and gripper, physics, observation, reward.
+
+:class:`FastStepper` does what ``SawyerXYZEnv.step`` does, number for number, for one task (see
+:mod:`bcmdp.envs.fast_step`). It does not hold the episode: Meta-World's env does. The stepper reads
+the values each reset leaves there (goal, initial object and gripper positions, ...) from the env's
+attribute dict and writes back what a step changes (``curr_path_length``, ``_prev_obs``,
+``_last_stable_obs`` and the few task attributes a reward sets on first use), so pickling the env,
+rendering it, or stepping it with Meta-World's own ``step`` all see one state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import MutableMapping
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from bcmdp.envs.fast_step.tasks import TASKS, Task
+
+OBS_DIM = 39
+_MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0])
+"""The hand orientation Meta-World holds the mocap body at every step."""
+
+
+def supported(env_name: str) -> bool:
+    """Whether :class:`FastStepper` knows the Meta-World task ``env_name`` (e.g. ``"reach-v3"``)."""
+    return env_name in TASKS
+
+
+class FastStepper:
+    """Steps one Meta-World task (``env_name``) on its ``model`` and ``data``.
+
+    ``env`` is the Meta-World env's attribute dict (``vars(env)``); call :meth:`begin_episode`
+    after each of Meta-World's resets.
+    """
+
+    def __init__(
+        self,
+        env_name: str,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        env: MutableMapping[str, Any],
+    ) -> None:
+        if model.nmocap != 1 or model.nu != 2:
+            raise ValueError(f"{env_name}: expected one mocap body and two actuators (Meta-World's Sawyer)")
+        self.env_name = env_name
+        self.model, self.data, self.env = model, data, env
+        self.task: Task = TASKS[env_name](model, data, env)
+        self._frame_skip = int(env["frame_skip"])
+        self._action_scale = np.float32(env["action_scale"])  # Meta-World scales float32 actions
+        self._mocap_low = np.asarray(env["mocap_low"], dtype=np.float64)
+        self._mocap_high = np.asarray(env["mocap_high"], dtype=np.float64)
+        body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
+        self._hand, self._right_claw, self._left_claw = body("hand"), body("rightclaw"), body("leftclaw")
+        self._delta = np.empty(3, dtype=np.float32)
+        self._obs_low: np.ndarray | None = None
+        self._obs_high: np.ndarray | None = None
+
+    def begin_episode(self, obs_low: np.ndarray, obs_high: np.ndarray) -> None:
+        """After Meta-World's reset: the bounds it clips step observations to (its observation space)."""
+        if self.env["_partially_observable"]:
+            raise ValueError("the fast step serves fully observable tasks (goal in the observation)")
+        self._obs_low = np.asarray(obs_low, dtype=np.float64)
+        self._obs_high = np.asarray(obs_high, dtype=np.float64)
+        self.task.begin_episode()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        """Meta-World's ``step(action)`` for a float32 ``action`` of shape (4,)."""
+        if self._obs_low is None:
+            raise RuntimeError("call begin_episode() after the env's reset, before step()")
+        model, data, env = self.model, self.data, self.env
+        self._apply_action(action)
+        mujoco.mj_step(model, data, nstep=self._frame_skip)
+        # Meta-World's mj_forward after the physics is not only for the observation: the constraint
+        # solver's result becomes the next step's warm start, so it shapes the trajectory.
+        mujoco.mj_forward(model, data)
+        env["curr_path_length"] += 1
+
+        obs = self._observe()
+        reward, info = self.task.reward(action, obs)
+        return obs, reward, False, False, info
+
+    def _apply_action(self, action: np.ndarray) -> None:
+        # Hand: the mocap target moves by the clipped xyz action times the scale, in float32 as in
+        # Meta-World, and stays in the mocap box. Gripper: the raw last component, mirrored.
+        delta = self._delta
+        np.clip(action[:3], -1, 1, out=delta)
+        np.multiply(delta, self._action_scale, out=delta)
+        target = self.data.mocap_pos[0] + delta
+        self.data.mocap_pos[0] = np.clip(target, self._mocap_low, self._mocap_high)
+        self.data.mocap_quat[0] = _MOCAP_QUAT
+        grip = action[3]
+        self.data.ctrl[0] = grip
+        self.data.ctrl[1] = -grip
+
+    def _observe(self) -> np.ndarray:
+        """The 39-d observation: hand, gripper opening, objects, the previous frame's 18, goal; clipped."""
+        data, env = self.data, self.env
+        xpos = data.xpos
+        obs = np.zeros(OBS_DIM)
+        obs[0:3] = xpos[self._hand]
+        fingers = xpos[self._right_claw] - xpos[self._left_claw]
+        opening = math.sqrt(fingers.dot(fingers)) / 0.1
+        obs[3] = 0.0 if opening < 0.0 else (1.0 if opening > 1.0 else opening)
+        self.task.write_objects(obs)
+        obs[18:36] = env["_prev_obs"]
+        obs[36:39] = env["_target_pos"]
+        env["_prev_obs"] = obs[0:18].copy()
+        np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        env["_last_stable_obs"] = obs
+        return obs
