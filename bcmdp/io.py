@@ -1,4 +1,4 @@
-"""Writing files so that nothing half-written is ever left behind."""
+"""Files on disk: where bcmdp caches things, and writing so that nothing half-written is left behind."""
 
 from __future__ import annotations
 
@@ -37,3 +37,12 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def cache_root() -> Path:
+    """bcmdp's cache folder: ``$BCMDP_CACHE_DIR``, else ``$XDG_CACHE_HOME/bcmdp``, else ``~/.cache/bcmdp``."""
+    explicit = os.environ.get("BCMDP_CACHE_DIR")
+    if explicit:
+        return Path(explicit).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path("~/.cache").expanduser()) / "bcmdp"

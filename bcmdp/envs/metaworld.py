@@ -53,6 +53,7 @@ from bcmdp.envs.common import (
     task_in_suite,
 )
 from bcmdp.envs.fast_step import FastStepper, supported
+from bcmdp.envs.model_cache import load_model
 from bcmdp.suites import Suite, get_suite
 from bcmdp.tasks import get_task
 
@@ -113,6 +114,28 @@ def _choose_offscreen_backend() -> None:
     backend = "osmesa" if ctypes.util.find_library("OSMesa") else "egl"
     os.environ["MUJOCO_GL"] = backend
     os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+
+
+def build_sim(env_cls: type[SawyerXYZEnv], **kwargs: Any) -> SawyerXYZEnv:
+    """``env_cls(**kwargs)`` with its MuJoCo model from the compiled-model cache (:mod:`.model_cache`).
+
+    Gymnasium's ``MujocoEnv.__init__`` gets its model and data from ``self._initialize_simulation()``;
+    an instance attribute of that name, set before ``__init__`` runs, answers instead of the method.
+    """
+    sim = env_cls.__new__(env_cls)
+    sim._initialize_simulation = functools.partial(_cached_simulation, sim)
+    env_cls.__init__(sim, **kwargs)
+    del sim._initialize_simulation
+    return sim
+
+
+def _cached_simulation(sim: SawyerXYZEnv) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """What ``MujocoEnv._initialize_simulation`` returns, the model coming from the cache: the
+    offscreen framebuffer grown (never shrunk) to the render size, and fresh data."""
+    model = load_model(sim.fullpath)
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, sim.width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, sim.height)
+    return model, mujoco.MjData(model)
 
 
 class MetaWorldBCMDP(gym.Env):
@@ -194,7 +217,8 @@ class MetaWorldBCMDP(gym.Env):
         sim = self._sims.get(task)
         if sim is None:
             env_cls = ALL_V3_ENVIRONMENTS[get_task(task).env_name]
-            sim = env_cls(
+            sim = build_sim(
+                env_cls,
                 reward_function_version=self.reward_version,
                 render_mode=self.render_mode,
                 **self._render_kwargs,

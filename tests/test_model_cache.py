@@ -1,0 +1,173 @@
+"""The compiled-model cache: same model and trajectories as the XML, invalidated by any input, self-healing.
+
+Every test points ``BCMDP_CACHE_DIR`` at a temporary folder; none touches the user's cache.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+from bcmdp.envs import model_cache
+from bcmdp.envs.metaworld import MetaWorldBCMDP, build_sim
+from bcmdp.envs.model_cache import cache_folder, load_model, model_key
+from bcmdp.io import cache_root
+
+
+@pytest.fixture(autouse=True)
+def private_cache(tmp_path, monkeypatch) -> Path:
+    monkeypatch.setenv("BCMDP_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def _bytes(model: mujoco.MjModel) -> bytes:
+    buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer.tobytes()
+
+
+def _entries() -> list[Path]:
+    return sorted(cache_folder().glob("*.mjb"))
+
+
+def test_cache_root_honours_bcmdp_then_xdg_then_home(monkeypatch, tmp_path):
+    assert cache_root() == tmp_path / "cache"
+    monkeypatch.delenv("BCMDP_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_root() == tmp_path / "xdg" / "bcmdp"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert cache_root() == Path("~/.cache/bcmdp").expanduser()
+
+
+@pytest.mark.parametrize("env_name", ["pick-place-v3", "door-open-v3"])
+def test_cached_sim_model_is_metaworlds_model_cold_and_warm(env_name):
+    env_cls = ALL_V3_ENVIRONMENTS[env_name]
+    reference = _bytes(env_cls(width=640, height=720).model)  # Meta-World's own construction
+    cold = build_sim(env_cls, width=640, height=720)
+    assert len(_entries()) == 1
+    warm = build_sim(env_cls, width=640, height=720)
+    assert _bytes(cold.model) == reference
+    assert _bytes(warm.model) == reference
+
+
+def _rollout(env: MetaWorldBCMDP, actions: np.ndarray) -> list[bytes]:
+    obs, _ = env.reset(seed=3, options={"task": "pick-place", "variation": 5})
+    out = [obs["observation"].tobytes()]
+    for action in actions:
+        obs, reward, *_ = env.step(action)
+        out += [obs["observation"].tobytes(), struct.pack("d", reward)]
+    return out
+
+
+def test_trajectories_from_cached_model_equal_those_from_xml():
+    actions = np.random.default_rng(0).uniform(-1, 1, (150, 4)).astype(np.float32)
+    compiled = _rollout(MetaWorldBCMDP(suite="MT10"), actions)  # cold: compiled from the XML
+    assert len(_entries()) == 1
+    cached = _rollout(MetaWorldBCMDP(suite="MT10"), actions)  # warm: loaded from the .mjb
+    assert cached == compiled
+
+
+def _damage_truncate(entry: Path) -> None:
+    entry.write_bytes(entry.read_bytes()[:1000])
+
+
+def _damage_flip_a_byte(entry: Path) -> None:
+    data = bytearray(entry.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    entry.write_bytes(bytes(data))
+
+
+def _damage_garbage_same_size(entry: Path) -> None:
+    size = entry.stat().st_size
+    entry.write_bytes(b"\0" * size)
+    sidecar = entry.with_suffix(".json")
+    record = json.loads(sidecar.read_text())
+    record["crc32"] = zlib.crc32(b"\0" * size)
+    sidecar.write_text(json.dumps(record))
+
+
+def _damage_sidecar(entry: Path) -> None:
+    entry.with_suffix(".json").write_text("{not json")
+
+
+def _remove_sidecar(entry: Path) -> None:
+    entry.with_suffix(".json").unlink()
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [_damage_truncate, _damage_flip_a_byte, _damage_garbage_same_size, _damage_sidecar, _remove_sidecar],
+)
+def test_corrupt_entry_is_rebuilt_not_an_error(damage):
+    xml = ALL_V3_ENVIRONMENTS["reach-v3"]().model_name
+    reference = _bytes(mujoco.MjModel.from_xml_path(xml))
+    load_model(xml)
+    (entry,) = _entries()
+    damage(entry)
+    assert _bytes(load_model(xml)) == reference
+    assert model_cache._read_entry(entry) is not None  # rewritten, valid again
+    assert _bytes(model_cache._read_entry(entry)) == reference
+
+
+def _write_model(folder: Path, include_body: str, mesh_scale: float) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    triangles = [((0, 0, 0), (1, 0, 0), (0, 1, 0)), ((0, 0, 0), (0, 1, 0), (0, 0, 1)),
+                 ((0, 0, 0), (0, 0, 1), (1, 0, 0)), ((1, 0, 0), (0, 0, 1), (0, 1, 0))]  # fmt: skip
+    stl = bytearray(80) + struct.pack("<I", len(triangles))
+    for triangle in triangles:
+        stl += struct.pack("<3f", 0, 0, 0)
+        for vertex in triangle:
+            stl += struct.pack("<3f", *(mesh_scale * c for c in vertex))
+        stl += b"\0\0"
+    (folder / "meshes").mkdir(exist_ok=True)
+    (folder / "meshes" / "tet.stl").write_bytes(bytes(stl))
+    (folder / "part.xml").write_text(f"<mujocoinclude>{include_body}</mujocoinclude>")
+    model = folder / "model.xml"
+    model.write_text(
+        '<mujoco><compiler meshdir="meshes"/><asset><mesh name="tet" file="tet.stl"/></asset>'
+        '<worldbody><include file="part.xml"/><body pos="0 0 1"><freejoint/>'
+        '<geom type="mesh" mesh="tet"/></body></worldbody></mujoco>'
+    )
+    return model
+
+
+def test_key_changes_with_the_xml_its_includes_its_assets_and_mujoco(tmp_path, monkeypatch):
+    box = '<geom type="box" size="1 1 0.1"/>'
+    model = _write_model(tmp_path / "m", box, 0.1)
+    base = model_key(model)
+    assert model_key(model) == base
+    assert model_key(_write_model(tmp_path / "copy", box, 0.1)) == base  # content, not location
+    assert model_key(_write_model(tmp_path / "inc", '<geom type="box" size="1 1 0.2"/>', 0.1)) != base
+    assert model_key(_write_model(tmp_path / "mesh", box, 0.2)) != base
+    edited = _write_model(tmp_path / "xml", box, 0.1)
+    edited.write_text(edited.read_text().replace('pos="0 0 1"', 'pos="0 0 2"'))
+    assert model_key(edited) != base
+    monkeypatch.setattr(mujoco, "__version__", "0.0.0")
+    assert model_key(model) != base
+
+
+def test_stale_inputs_select_a_new_entry_and_both_load(tmp_path):
+    model = _write_model(tmp_path / "m", '<geom type="box" size="1 1 0.1"/>', 0.1)
+    first = _bytes(load_model(model))
+    _write_model(tmp_path / "m", '<geom type="box" size="1 1 0.3"/>', 0.1)
+    second = _bytes(load_model(model))
+    assert first != second
+    assert second == _bytes(mujoco.MjModel.from_xml_path(str(model)))
+    assert len(_entries()) == 2
+
+
+def test_unwritable_cache_warns_and_still_loads(tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("BCMDP_CACHE_DIR", str(blocker))
+    model = _write_model(tmp_path / "m", '<geom type="box" size="1 1 0.1"/>', 0.1)
+    with pytest.warns(UserWarning, match="BCMDP_CACHE_DIR"):
+        loaded = load_model(model)
+    assert _bytes(loaded) == _bytes(mujoco.MjModel.from_xml_path(str(model)))
