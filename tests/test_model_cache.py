@@ -24,6 +24,7 @@ from bcmdp.io import cache_root
 @pytest.fixture(autouse=True)
 def private_cache(tmp_path, monkeypatch) -> Path:
     monkeypatch.setenv("BCMDP_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs warnings about damaged files to ./MUJOCO_LOG.TXT
     return tmp_path / "cache"
 
 
