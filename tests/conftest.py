@@ -2,9 +2,25 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_bcmdp_cache(tmp_path_factory) -> Iterator[Path]:
+    """Every test (and every subprocess a test starts) caches under this run's temporary folder, never
+    the user's. pytest-xdist workers share it (entries are written atomically); pytest deletes old runs.
+    """
+    run_root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        run_root = run_root.parent  # beside the workers' own roots
+    folder = run_root / "bcmdp-cache"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("BCMDP_CACHE_DIR", str(folder))
+        yield folder
 
 
 @pytest.fixture(scope="session")
