@@ -12,7 +12,8 @@ a small JSON sidecar with its size and CRC-32; a missing, truncated, unreadable 
 compiled again and rewritten, never an error. Writes are atomic (:func:`bcmdp.io.atomic_write`); a
 cache folder that cannot be written is warned about once and the compiled model is used as is.
 A model loaded from an entry is MuJoCo's own serialisation of the compiled model: the same numbers,
-so the same trajectories, as the XML (``tests/test_model_cache.py``).
+so the same trajectories, as the XML (``tests/envs/test_model_cache.py``). A Meta-World entry takes
+20 to 27 MB (meshes, textures), MT50's 1.1 GB; ``BCMDP_MODEL_CACHE=0`` turns the cache off.
 """
 
 from __future__ import annotations
@@ -44,8 +45,9 @@ def cache_folder() -> Path:
 def load_model(xml_path: str | os.PathLike[str]) -> mujoco.MjModel:
     """The compiled model of ``xml_path``: from a valid cache entry, else compiled (and cached)."""
     xml_path = Path(xml_path).resolve()
-    folder = cache_folder()
-    entry = folder / f"{model_key(xml_path)}.mjb"
+    if os.environ.get("BCMDP_MODEL_CACHE", "1") == "0":
+        return mujoco.MjModel.from_xml_path(str(xml_path))
+    entry = cache_folder() / f"{model_key(xml_path)}.mjb"
     model = _read_entry(entry)
     if model is None:
         model = mujoco.MjModel.from_xml_path(str(xml_path))

@@ -172,3 +172,10 @@ def test_unwritable_cache_warns_and_still_loads(tmp_path, monkeypatch):
     with pytest.warns(UserWarning, match="BCMDP_CACHE_DIR"):
         loaded = load_model(model)
     assert _bytes(loaded) == _bytes(mujoco.MjModel.from_xml_path(str(model)))
+
+
+def test_cache_can_be_turned_off(monkeypatch):
+    monkeypatch.setenv("BCMDP_MODEL_CACHE", "0")
+    xml = ALL_V3_ENVIRONMENTS["reach-v3"]().model_name
+    assert _bytes(load_model(xml)) == _bytes(mujoco.MjModel.from_xml_path(xml))
+    assert not _entries()

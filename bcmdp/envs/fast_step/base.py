@@ -59,6 +59,7 @@ class Task:
         self._left_pad, self._right_pad = self.id("body", "leftpad"), self.id("body", "rightpad")
         self._pad_geoms = (self.id("geom", "leftpad_geom"), self.id("geom", "rightpad_geom"))
         self._writers = [self._slot_writer(slot, 4 + 7 * i) for i, slot in enumerate(self.objects)]
+        self._tcp: np.ndarray | None = None
 
     # -- ids and views -------------------------------------------------------------------------------
     def id(self, kind: str, name: str) -> int:
@@ -122,13 +123,20 @@ class Task:
         for write in self._writers:
             write(obs)
 
+    def evaluate(self, action: np.ndarray, obs: np.ndarray) -> tuple[Any, dict[str, Any]]:
+        """This step's reward and info (from the clipped observation ``obs``)."""
+        self._tcp = None
+        return self.reward(action, obs)
+
     def reward(self, action: np.ndarray, obs: np.ndarray) -> tuple[Any, dict[str, Any]]:
         raise NotImplementedError
 
     # -- gripper geometry ----------------------------------------------------------------------------
     def tcp(self) -> np.ndarray:
-        """Midpoint of the two finger tips (Meta-World's ``tcp_center``)."""
-        return (self.site_xpos[self._right_tip] + self.site_xpos[self._left_tip]) / 2.0
+        """Midpoint of the two finger tips (Meta-World's ``tcp_center``), computed once per step."""
+        if self._tcp is None:
+            self._tcp = (self.site_xpos[self._right_tip] + self.site_xpos[self._left_tip]) / 2.0
+        return self._tcp
 
     def left_pad(self) -> np.ndarray:
         return self.xpos[self._left_pad]
@@ -186,8 +194,8 @@ class Task:
 
         tcp = self.tcp()
         init_tcp = self.env["init_tcp"]
-        xz_margin = norm(_xz(init_obj) - _xz(init_tcp)) - xz_thresh
-        caging_xz = long_tail(norm(_xz(tcp) - _xz(obj)), 0, xz_thresh, xz_margin)
+        xz_margin = norm(_xz_difference(init_obj, init_tcp)) - xz_thresh
+        caging_xz = long_tail(norm(_xz_difference(tcp, obj)), 0, xz_thresh, xz_margin)
 
         effort = action[-1]
         closed = min(max(0, effort), desired_gripper_effort) / desired_gripper_effort
@@ -230,8 +238,9 @@ class Task:
         return (caged + gripping) / 2
 
 
-def _xz(v: np.ndarray) -> np.ndarray:
-    return v[[0, 2]]
+def _xz_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a[[0, 2]] - b[[0, 2]]`` (same dtype), without fancy indexing."""
+    return np.array((a[0] - b[0], a[2] - b[2]))
 
 
 def xz_distance(a: np.ndarray, b: np.ndarray) -> float:

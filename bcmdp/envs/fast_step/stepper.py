@@ -24,6 +24,14 @@ _MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0])
 """The hand orientation Meta-World holds the mocap body at every step."""
 
 
+def clip(x: float, low: float, high: float) -> float:
+    """``np.clip`` of one float: NaN stays NaN; else ``x if x > low else low``, then the same for ``high``."""
+    if x != x:
+        return x
+    x = x if x > low else low
+    return x if x < high else high
+
+
 def supported(env_name: str) -> bool:
     """Whether :class:`FastStepper` knows the Meta-World task ``env_name`` (e.g. ``"reach-v3"``)."""
     return env_name in TASKS
@@ -49,12 +57,20 @@ class FastStepper:
         self.model, self.data, self.env = model, data, env
         self.task: Task = TASKS[env_name](model, data, env)
         self._frame_skip = int(env["frame_skip"])
-        self._action_scale = np.float32(env["action_scale"])  # Meta-World scales float32 actions
-        self._mocap_low = np.asarray(env["mocap_low"], dtype=np.float64)
-        self._mocap_high = np.asarray(env["mocap_high"], dtype=np.float64)
+        # Meta-World multiplies the float32 action by its scale in float32: the scale as a float32,
+        # the exact product of two float32 values then rounded to float32 (by storing it in _delta).
+        self._action_scale = float(np.float32(env["action_scale"]))
+        self._mocap_box = list(
+            zip(
+                np.asarray(env["mocap_low"], dtype=np.float64).tolist(),
+                np.asarray(env["mocap_high"], dtype=np.float64).tolist(),
+            )
+        )
         body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
         self._hand, self._right_claw, self._left_claw = body("hand"), body("rightclaw"), body("leftclaw")
         self._delta = np.empty(3, dtype=np.float32)
+        self._mocap_pos, self._mocap_quat, self._ctrl = data.mocap_pos, data.mocap_quat, data.ctrl
+        self._xpos = data.xpos
         self._obs_low: np.ndarray | None = None
         self._obs_high: np.ndarray | None = None
 
@@ -79,31 +95,30 @@ class FastStepper:
         env["curr_path_length"] += 1
 
         obs = self._observe()
-        reward, info = self.task.reward(action, obs)
+        reward, info = self.task.evaluate(action, obs)
         return obs, reward, False, False, info
 
     def _apply_action(self, action: np.ndarray) -> None:
         # Hand: the mocap target moves by the clipped xyz action times the scale, in float32 as in
         # Meta-World, and stays in the mocap box. Gripper: the raw last component, mirrored.
+        x, y, z, grip = action.tolist()
+        scale = self._action_scale
         delta = self._delta
-        np.clip(action[:3], -1, 1, out=delta)
-        np.multiply(delta, self._action_scale, out=delta)
-        target = self.data.mocap_pos[0] + delta
-        self.data.mocap_pos[0] = np.clip(target, self._mocap_low, self._mocap_high)
-        self.data.mocap_quat[0] = _MOCAP_QUAT
-        grip = action[3]
-        self.data.ctrl[0] = grip
-        self.data.ctrl[1] = -grip
+        delta[:] = (clip(x, -1.0, 1.0) * scale, clip(y, -1.0, 1.0) * scale, clip(z, -1.0, 1.0) * scale)
+        position = self._mocap_pos[0].tolist()
+        self._mocap_pos[0] = [
+            clip(p + d, low, high) for p, d, (low, high) in zip(position, delta.tolist(), self._mocap_box)
+        ]
+        self._mocap_quat[0] = _MOCAP_QUAT
+        self._ctrl[:] = (grip, -grip)
 
     def _observe(self) -> np.ndarray:
         """The 39-d observation: hand, gripper opening, objects, the previous frame's 18, goal; clipped."""
-        data, env = self.data, self.env
-        xpos = data.xpos
+        env, xpos = self.env, self._xpos
         obs = np.zeros(OBS_DIM)
         obs[0:3] = xpos[self._hand]
         fingers = xpos[self._right_claw] - xpos[self._left_claw]
-        opening = math.sqrt(fingers.dot(fingers)) / 0.1
-        obs[3] = 0.0 if opening < 0.0 else (1.0 if opening > 1.0 else opening)
+        obs[3] = clip(math.sqrt(fingers.dot(fingers)) / 0.1, 0.0, 1.0)
         self.task.write_objects(obs)
         obs[18:36] = env["_prev_obs"]
         obs[36:39] = env["_target_pos"]
