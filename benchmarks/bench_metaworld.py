@@ -1,134 +1,241 @@
-"""Build and step speed of bcmdp's Meta-World envs against Meta-World's own, measured in one run.
+"""Step and build speed of bcmdp's Meta-World envs against Meta-World's own and the physics floor, in one run.
 
-    python benchmarks/bench_metaworld.py                 # everything (about 3 minutes on 2 cores)
-    python benchmarks/bench_metaworld.py --skip-build    # stepping only
+    python benchmarks/bench_metaworld.py                    # everything (about 10 minutes on 2 busy cores)
+    python benchmarks/bench_metaworld.py --skip-build       # stepping only
+    python benchmarks/bench_metaworld.py --suites MT10 --skip-build --breakdown
+    python benchmarks/bench_metaworld.py --profile pick-place   # cProfile of both step paths on one task
 
-Prints: MT50 build time (all 50 sub-envs, reset once) for ``gym.make_vec("bcmdp/MT50-v0")`` and
-``gym.make_vec("Meta-World/MT50")`` with the bcmdp cost broken down; MT10 sync vector-env throughput of
-both with the same random actions (rounds interleaved, median reported); bcmdp MT10 async vs sync.
+Stepping (per suite, sync vector envs, the same uniform random actions, rounds interleaved, median):
+``gym.make_vec("bcmdp/<suite>-v0")`` (the fast step, on by default), the same with ``fast_step=False``
+(Meta-World's own step inside bcmdp), ``gym.make_vec("Meta-World/<suite>")``, and the physics floor:
+bcmdp's own simulators driven by the same actions, timing only ``mj_step`` with Meta-World's frame skip
+(5). Prints env steps/s, bcmdp over Meta-World, and bcmdp's step time as a multiple of the floor's
+(the issue's goals: at least 2.5x Meta-World on MT10, within 3x of the floor on the task mix).
+
+``--breakdown``: microseconds per env step of the fast step's parts (action, ``mj_step``,
+``mj_forward``, observation, reward) and of Meta-World's step, per task, in the same process.
+
+Build (unless ``--skip-build``): all 50 MT50 sub-envs built and reset once, each variant in a fresh
+process, in this order: bcmdp with an empty compiled-model cache (cold: compiles and fills it), bcmdp
+with that cache (warm), bcmdp with the cache off (``BCMDP_MODEL_CACHE=0``: the path before the
+cache), and ``gym.make_vec("Meta-World/MT50")``. The cache lives in a temporary folder that is deleted
+afterwards (it takes about 1.1 GB). Goals: warm at least 20x faster than Meta-World, cold no slower than
+the cache off.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import json
+import os
+import pstats
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 import bcmdp  # noqa: F401  (registers bcmdp ids)
+from bcmdp.envs.metaworld import MetaWorldBCMDP
+from bcmdp.suites import SUITES
 
 
-def timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - start
-
-
-def build_mt50() -> dict[str, float]:
-    import metaworld  # noqa: F401
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-    from bcmdp.context import TaskContexts
-    from bcmdp.envs.metaworld import variation_table
-    from bcmdp.suites import SUITES
-
-    results = {}
-
-    def bcmdp_build():
-        envs = gym.make_vec("bcmdp/MT50-v0")
-        envs.reset(seed=0)
-        return envs
-
-    envs, results["bcmdp MT50 build + reset"] = timed(bcmdp_build)  # cold: first use of the tables
-    envs.close()
-
-    def compile_only():
-        sims = [cls() for cls in ALL_V3_ENVIRONMENTS.values()]
-        for s in sims:
-            s.close()
-
-    variation_table.cache_clear()
-    _, results["  of which: variation table load"] = timed(variation_table)
-    _, results["  of which: contexts (embedding table lookup)"] = timed(lambda: TaskContexts(SUITES["MT50"]))
-    _, results["  of which: constructing the 50 MuJoCo envs (compile)"] = timed(compile_only)
-    accounted = sum(v for k, v in results.items() if k.startswith("  of which"))
-    results["  of which: the rest (50 resets, vector env, wrappers)"] = (
-        results["bcmdp MT50 build + reset"] - accounted
-    )
-
-    def async_build():
-        envs = gym.make_vec("bcmdp/MT50-v0", vector_strategy="async")
-        envs.reset(seed=0)
-        return envs
-
-    envs, results["bcmdp MT50 build + reset, async"] = timed(async_build)
-    envs.close()
-
-    def metaworld_build():
-        envs = gym.make_vec("Meta-World/MT50", seed=0)
-        envs.reset(seed=0)
-        return envs
-
-    envs, results["Meta-World MT50 build + reset"] = timed(metaworld_build)
-    envs.close()
-    return results
-
-
-def steps_per_second(envs, actions: np.ndarray) -> float:
+def vector_rate(envs: gym.vector.VectorEnv, actions: np.ndarray) -> float:
+    """Env steps per second of ``envs`` stepped with ``actions`` (vector steps, sub-envs, 4) after a reset."""
     envs.reset(seed=0)
     start = time.perf_counter()
-    for a in actions:
-        envs.step(a)
+    for action in actions:
+        envs.step(action)
     return actions.shape[0] * actions.shape[1] / (time.perf_counter() - start)
 
 
-def step_mt10(n_steps: int, rounds: int) -> dict[str, float]:
-    ours = gym.make_vec("bcmdp/MT10-v0")
-    theirs = gym.make_vec("Meta-World/MT10", seed=0)
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(n_steps, 10, 4)).astype(np.float32)
-    a, b = [], []
+def floor_rate(envs: gym.vector.VectorEnv, actions: np.ndarray) -> float:
+    """Env steps per second of physics alone: each sub-env's simulator moved by the same actions as
+    Meta-World moves it (mocap target, gripper), timing only ``mj_step(model, data, frame_skip)``."""
+    envs.reset(seed=0)
+    sims = []
+    for env in envs.envs:
+        bcmdp_env = env.unwrapped
+        sims.append(bcmdp_env._sims[bcmdp_env.task])
+    physics = 0.0
+    for step_actions in actions:
+        for sim, action in zip(sims, step_actions):
+            delta = np.clip(action[:3], -1, 1) * sim.action_scale
+            sim.data.mocap_pos[0] = np.clip(sim.data.mocap_pos[0] + delta, sim.mocap_low, sim.mocap_high)
+            sim.data.ctrl[:] = (action[3], -action[3])
+            start = time.perf_counter()
+            mujoco.mj_step(sim.model, sim.data, nstep=sim.frame_skip)
+            physics += time.perf_counter() - start
+    return actions.shape[0] * actions.shape[1] / physics
+
+
+def stepping(suite: str, n_steps: int, rounds: int) -> dict[str, float]:
+    fast = gym.make_vec(f"bcmdp/{suite}-v0")
+    slow = gym.make_vec(f"bcmdp/{suite}-v0", fast_step=False)
+    theirs = gym.make_vec(f"Meta-World/{suite}", seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(n_steps, fast.num_envs, 4)).astype(np.float32)
+    rates: dict[str, list[float]] = {"bcmdp": [], "bcmdp fast_step=False": [], "Meta-World": [], "floor": []}
     for _ in range(rounds):
-        a.append(steps_per_second(ours, actions))
-        b.append(steps_per_second(theirs, actions))
-    ours.close()
-    theirs.close()
-    async_envs = gym.make_vec("bcmdp/MT10-v0", vector_strategy="async")
-    c = [steps_per_second(async_envs, actions) for _ in range(rounds)]
-    async_envs.close()
-    return {
-        "bcmdp MT10 sync": statistics.median(a),
-        "Meta-World MT10 sync": statistics.median(b),
-        "bcmdp MT10 async": statistics.median(c),
-    }
+        rates["bcmdp"].append(vector_rate(fast, actions))
+        rates["bcmdp fast_step=False"].append(vector_rate(slow, actions))
+        rates["Meta-World"].append(vector_rate(theirs, actions))
+        rates["floor"].append(floor_rate(fast, actions))
+    for envs in (fast, slow, theirs):
+        envs.close()
+    return {name: statistics.median(values) for name, values in rates.items()}
+
+
+def breakdown(tasks: tuple[str, ...], n_steps: int) -> dict[str, np.ndarray]:
+    """Per task: microseconds per step of the fast step's parts and of Meta-World's own step."""
+    parts = ("action", "mj_step", "mj_forward", "observation", "reward", "total", "Meta-World step")
+    out = {}
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(n_steps, 4)).astype(np.float32)
+    clock = time.perf_counter
+    for task in tasks:
+        env = MetaWorldBCMDP(suite="MT50", task=task)
+        env.reset(seed=0, options={"variation": 0})
+        stepper, sim = env._steppers[task], env._sims[task]
+        spent = np.zeros(len(parts))
+        for action in actions:
+            t0 = clock()
+            stepper._apply_action(action)
+            t1 = clock()
+            mujoco.mj_step(sim.model, sim.data, nstep=sim.frame_skip)
+            t2 = clock()
+            mujoco.mj_forward(sim.model, sim.data)
+            t3 = clock()
+            obs = stepper._observe()
+            t4 = clock()
+            stepper.task.evaluate(action, obs)
+            t5 = clock()
+            spent[:5] += (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)
+        env.reset(seed=0, options={"variation": 0})
+        start = clock()
+        for action in actions:
+            stepper.step(action)
+        spent[5] = clock() - start
+        env.reset(seed=0, options={"variation": 0})
+        start = clock()
+        for action in actions:
+            sim.step(action)
+        spent[6] = clock() - start
+        out[task] = spent / n_steps * 1e6
+        env.close()
+    return {"parts": parts, **out}
+
+
+def profile(task: str, n_steps: int) -> None:
+    actions = np.random.default_rng(2).uniform(-1, 1, size=(n_steps, 4)).astype(np.float32)
+    for fast_step in (False, True):
+        env = MetaWorldBCMDP(suite="MT50", task=task, fast_step=fast_step)
+        env.reset(seed=0)
+        profiler = cProfile.Profile()
+        profiler.enable()
+        for action in actions:
+            env.step(action)
+        profiler.disable()
+        print(f"\n=== cProfile, {task}, {n_steps} steps, fast_step={fast_step} (times include profiling overhead)")
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(14)
+
+
+BUILD_VARIANTS = {
+    "bcmdp, cache cold": {},
+    "bcmdp, cache warm": {},
+    "bcmdp, cache off": {"BCMDP_MODEL_CACHE": "0"},
+    "Meta-World": {},
+}
+
+
+def build_one(variant: str) -> float:
+    """Seconds to build and reset MT50 (runs in its own process)."""
+    start = time.perf_counter()
+    if variant == "Meta-World":
+        envs = gym.make_vec("Meta-World/MT50", seed=0)
+    else:
+        envs = gym.make_vec("bcmdp/MT50-v0")
+    envs.reset(seed=0)
+    elapsed = time.perf_counter() - start
+    envs.close()
+    return elapsed
+
+
+def build_mt50() -> dict[str, float]:
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="bcmdp-bench-cache-") as cache:
+        for variant, extra in BUILD_VARIANTS.items():
+            env = {**os.environ, "BCMDP_CACHE_DIR": cache, **extra}
+            out = subprocess.run(
+                [sys.executable, __file__, "--build-one", variant],
+                env=env,
+                check=True,
+                capture_output=True,
+                text=True,
+            ).stdout
+            results[variant] = json.loads(out.strip().splitlines()[-1])["seconds"]
+            print(f"  {variant:30s} {results[variant]:7.2f} s", flush=True)
+    return results
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--skip-build", action="store_true")
-    parser.add_argument("--steps", type=int, default=500, help="vector steps per round")
+    parser.add_argument("--suites", nargs="+", default=["MT10", "MT50"], choices=["MT10", "MT50"])
+    parser.add_argument("--steps", type=int, default=200, help="vector steps per round")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--skip-build", action="store_true")
+    parser.add_argument("--breakdown", action="store_true", help="per-task breakdown of a step (us)")
+    parser.add_argument("--breakdown-steps", type=int, default=300)
+    parser.add_argument("--profile", metavar="TASK", help="cProfile both step paths on TASK, then exit")
+    parser.add_argument("--build-one", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
-    if not args.skip_build:
-        build = build_mt50()
-        print("MT50 build (all 50 sub-envs, reset once), seconds:")
-        for k, v in build.items():
-            print(f"  {k:55s} {v:7.2f}")
-        ratio = build["Meta-World MT50 build + reset"] / build["bcmdp MT50 build + reset"]
-        print(f"  speed-up over Meta-World (sync): {ratio:.1f}x")
-        ratio = build["Meta-World MT50 build + reset"] / build["bcmdp MT50 build + reset, async"]
-        print(f"  speed-up over Meta-World (bcmdp async): {ratio:.1f}x")
+    if args.build_one:
+        print(json.dumps({"seconds": build_one(args.build_one)}))
+        return
+    if args.profile:
+        profile(args.profile, args.breakdown_steps)
+        return
 
-    step = step_mt10(args.steps, args.rounds)
-    print(
-        f"MT10 random-action throughput, env steps/s (median of {args.rounds} rounds of {args.steps} x 10):"
-    )
-    for k, v in step.items():
-        print(f"  {k:55s} {v:9.0f}")
-    print(f"  bcmdp / Meta-World (sync): {step['bcmdp MT10 sync'] / step['Meta-World MT10 sync']:.2f}")
-    print(f"  bcmdp async / sync:        {step['bcmdp MT10 async'] / step['bcmdp MT10 sync']:.2f}")
+    print(f"CPU: {_cpu_name()}; MuJoCo {mujoco.__version__}")
+    for suite in args.suites:
+        rates = stepping(suite, args.steps, args.rounds)
+        print(f"\n{suite} sync stepping, env steps/s (median of {args.rounds} rounds of {args.steps} vector steps):")
+        for name, rate in rates.items():
+            print(f"  {name:30s} {rate:9.0f}   ({1e6 / rate:6.1f} us per env step)")
+        print(f"  bcmdp / Meta-World:             {rates['bcmdp'] / rates['Meta-World']:.2f}x")
+        print(f"  bcmdp / bcmdp fast_step=False:  {rates['bcmdp'] / rates['bcmdp fast_step=False']:.2f}x")
+        print(f"  bcmdp step time / physics floor: {rates['floor'] / rates['bcmdp']:.2f}x")
+        if args.breakdown:
+            table = breakdown(SUITES[suite].tasks, args.breakdown_steps)
+            parts = table.pop("parts")
+            print(f"\n{suite} per-step breakdown, us ({args.breakdown_steps} steps per task):")
+            print("  " + f"{'task':26s}" + "".join(f"{p:>14s}" for p in parts))
+            for task, row in table.items():
+                print("  " + f"{task:26s}" + "".join(f"{v:14.1f}" for v in row))
+            mean = np.mean(list(table.values()), axis=0)
+            print("  " + f"{'mean':26s}" + "".join(f"{v:14.1f}" for v in mean))
+
+    if not args.skip_build:
+        print("\nMT50 build + reset (all 50 sub-envs, reset once), each in a fresh process:")
+        build = build_mt50()
+        print(f"  warm vs Meta-World:  {build['Meta-World'] / build['bcmdp, cache warm']:.1f}x faster")
+        print(f"  cold vs cache off:   {build['bcmdp, cache cold'] / build['bcmdp, cache off']:.2f}x the time")
+        print(f"  cache off vs Meta-World: {build['Meta-World'] / build['bcmdp, cache off']:.1f}x faster")
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        flags = open("/proc/cpuinfo").read()
+        features = [f for f in ("avx2", "avx512f", "amx_tile") if f" {f}" in flags]
+        return f"{names[0]} x{len(names)} ({', '.join(features)})"
+    except (OSError, IndexError):
+        return "unknown"
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ _KINDS = {
     "geom": mujoco.mjtObj.mjOBJ_GEOM,
     "joint": mujoco.mjtObj.mjOBJ_JOINT,
 }
-Writer = Callable[[np.ndarray], None]
+Reader = Callable[[], list[float]]
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,9 @@ class Task:
         )
         self._left_pad, self._right_pad = self.id("body", "leftpad"), self.id("body", "rightpad")
         self._pad_geoms = (self.id("geom", "leftpad_geom"), self.id("geom", "rightpad_geom"))
-        self._writers = [self._slot_writer(slot, 4 + 7 * i) for i, slot in enumerate(self.objects)]
+        self._readers = [self._slot_reader(slot) for slot in self.objects]
+        self._live = (data.xpos, data.xipos, data.site_xpos, data.geom_xpos, data.qpos, data.mocap_pos)
+        self._episode_constants: dict[Any, Any] = {}
         self._tcp: np.ndarray | None = None
 
     # -- ids and views -------------------------------------------------------------------------------
@@ -74,54 +76,64 @@ class Task:
     def _position_array(self, kind: str) -> np.ndarray:
         return {"body": self.xpos, "site": self.site_xpos, "geom": self.geom_xpos}[kind]
 
-    def _slot_writer(self, slot: Slot, start: int) -> Writer:
+    def _slot_reader(self, slot: Slot) -> Reader:
+        """A function giving the slot's 7 numbers (position, quaternion) from MuJoCo's current arrays."""
         kind, name, *offset = slot.pos
         rows, index = self._position_array(kind), self.id(kind, name)
-        pos = slice(start, start + 3)
-        quat = slice(start + 3, start + 7)
         if offset:
-            shift = np.asarray(offset[0], dtype=np.float64)
+            shift = tuple(float(v) for v in offset[0])
 
-            def write_pos(obs: np.ndarray) -> None:
-                np.add(rows[index], shift, out=obs[pos])
+            def position() -> list[float]:
+                return [p + o for p, o in zip(rows[index].tolist(), shift)]
         else:
 
-            def write_pos(obs: np.ndarray) -> None:
-                obs[pos] = rows[index]
+            def position() -> list[float]:
+                return rows[index].tolist()
 
         source = slot.quat
         if source[0] == "body":
             body = self.id("body", source[1])
 
-            def write_quat(obs: np.ndarray) -> None:
-                obs[quat] = self.xquat[body]
+            def read() -> list[float]:
+                return position() + self.xquat[body].tolist()
         elif isinstance(source[0], str):
             frame_kind = source[0].removesuffix("_mat")
             mats = {"body": self.xmat, "geom": self.geom_xmat, "site": self.site_xmat}[frame_kind]
             frame = self.id(frame_kind, source[1])
 
-            def write_quat(obs: np.ndarray) -> None:
-                obs[quat] = matrix_to_quat(mats[frame].tolist())
+            def read() -> list[float]:
+                return position() + list(matrix_to_quat(mats[frame].tolist()))
         else:
-            constant = np.asarray(source, dtype=np.float64)
+            constant = [float(v) for v in source]
 
-            def write_quat(obs: np.ndarray) -> None:
-                obs[quat] = constant
+            def read() -> list[float]:
+                return position() + constant
 
-        def write(obs: np.ndarray) -> None:
-            write_pos(obs)
-            write_quat(obs)
-
-        return write
+        return read
 
     # -- per step ------------------------------------------------------------------------------------
     def begin_episode(self) -> None:
-        """After Meta-World's reset; a task caches per-episode constants here."""
+        """After Meta-World's reset: forget the last episode's constants."""
+        self._episode_constants.clear()
 
-    def write_objects(self, obs: np.ndarray) -> None:
-        """Fill ``obs[4:18]`` (already zero) with the task's objects."""
-        for write in self._writers:
-            write(obs)
+    def episode_constant(self, key: Any, compute: Callable[[], Any], *inputs: np.ndarray) -> Any:
+        """``compute()``, remembered for the episode unless an input is a live view of MuJoCo's state.
+
+        Meta-World keeps some reset values as views of ``MjData`` arrays (they move with the sim);
+        those are recomputed every step, the others once.
+        """
+        constants = self._episode_constants
+        if key in constants:
+            return constants[key]
+        value = compute()
+        if not any(np.shares_memory(array, live) for array in inputs for live in self._live):
+            constants[key] = value
+        return value
+
+    def object_values(self) -> list[float]:
+        """``obs[4:18]``: each object's position and quaternion, zero-padded to two objects."""
+        values = [v for read in self._readers for v in read()]
+        return values + [0.0] * (14 - len(values))
 
     def evaluate(self, action: np.ndarray, obs: np.ndarray) -> tuple[Any, dict[str, Any]]:
         """This step's reward and info (from the clipped observation ``obs``)."""
@@ -194,7 +206,10 @@ class Task:
 
         tcp = self.tcp()
         init_tcp = self.env["init_tcp"]
-        xz_margin = norm(_xz_difference(init_obj, init_tcp)) - xz_thresh
+        xz_start = self.episode_constant(
+            ("xz start", start), lambda: norm(_xz_difference(init_obj, init_tcp)), init_obj, init_tcp
+        )
+        xz_margin = xz_start - xz_thresh
         caging_xz = long_tail(norm(_xz_difference(tcp, obj)), 0, xz_thresh, xz_margin)
 
         effort = action[-1]
@@ -205,7 +220,10 @@ class Task:
         if high_density:
             result = (result + caged) / 2
         if medium_density:
-            reach_margin = abs(norm(init_obj - init_tcp) - object_reach_radius)
+            start_distance = self.episode_constant(
+                ("start", start), lambda: norm(init_obj - init_tcp), init_obj, init_tcp
+            )
+            reach_margin = abs(start_distance - object_reach_radius)
             reach = long_tail(norm(obj - tcp), 0, object_reach_radius, reach_margin)
             result = (result + reach) / 2
         return result

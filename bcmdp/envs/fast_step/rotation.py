@@ -53,14 +53,17 @@ def matrix_to_quat(m: Sequence[float]) -> tuple[float, float, float, float]:
 
 
 def _clearly_orthogonal(m: Sequence[float]) -> bool:
-    r0, r1, r2 = m[0:3], m[3:6], m[6:9]
-    for a, b in ((r0, r1), (r0, r2), (r1, r2)):
-        if not abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) < _OFF_DIAGONAL_SURE:
-            return False
-    for a in (r0, r1, r2):
-        if not abs(a[0] * a[0] + a[1] * a[1] + a[2] * a[2] - 1.0) < _DIAGONAL_SURE:
-            return False
-    return True
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    off, on = _OFF_DIAGONAL_SURE, _DIAGONAL_SURE
+    # Every comparison is False for NaN, so a matrix with NaN takes SciPy's own path.
+    return (
+        abs(m00 * m10 + m01 * m11 + m02 * m12) < off
+        and abs(m00 * m20 + m01 * m21 + m02 * m22) < off
+        and abs(m10 * m20 + m11 * m21 + m12 * m22) < off
+        and abs(m00 * m00 + m01 * m01 + m02 * m02 - 1.0) < on
+        and abs(m10 * m10 + m11 * m11 + m12 * m12 - 1.0) < on
+        and abs(m20 * m20 + m21 * m21 + m22 * m22 - 1.0) < on
+    )
 
 
 def _orthogonalised(m: Sequence[float]) -> list[float]:

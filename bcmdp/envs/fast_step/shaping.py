@@ -23,9 +23,11 @@ from typing import Any
 import numpy as np
 
 _VALUE_AT_MARGIN = 0.1
-# NumPy scalars on purpose: Meta-World's scales are, and they decide the precision of a float32 input.
-_LONG_TAIL_SCALE = np.sqrt(1 / _VALUE_AT_MARGIN - 1)
-_GAUSSIAN_SCALE = np.sqrt(-2 * np.log(_VALUE_AT_MARGIN))
+# Meta-World's scales are NumPy float64 scalars (computed here the same way), so they promote a float32
+# distance to float64, where a Python float would keep it float32; for any other input both agree.
+_LONG_TAIL_SCALE_64 = np.sqrt(1 / _VALUE_AT_MARGIN - 1)
+_GAUSSIAN_SCALE_64 = np.sqrt(-2 * np.log(_VALUE_AT_MARGIN))
+_LONG_TAIL_SCALE, _GAUSSIAN_SCALE = float(_LONG_TAIL_SCALE_64), float(_GAUSSIAN_SCALE_64)
 
 
 def norm(v: np.ndarray) -> float:
@@ -34,7 +36,7 @@ def norm(v: np.ndarray) -> float:
 
 
 def _margins_out(x: Any, lower: float, upper: float, margin: Any) -> Any:
-    """How many margins ``x`` lies outside ``[lower, upper]``; None inside (or, for margin 0, 0 outside)."""
+    """How many margins ``x`` lies outside ``[lower, upper]``: None inside, 0 outside a zero margin."""
     if margin < 0:
         raise ValueError(f"`margin` must be non-negative. Current value: {margin}")
     if lower <= x <= upper:
@@ -47,21 +49,19 @@ def _margins_out(x: Any, lower: float, upper: float, margin: Any) -> Any:
 def long_tail(x: Any, lower: float, upper: float, margin: Any) -> float:
     """1 inside ``[lower, upper]``, else ``1 / ((3 d)^2 + 1)``, ``d`` margins outside (0 for margin 0)."""
     d = _margins_out(x, lower, upper, margin)
-    if d is None:
-        return 1.0
-    if margin == 0:
-        return 0.0
-    return float(1 / ((d * _LONG_TAIL_SCALE) ** 2 + 1))
+    if d is None or margin == 0:
+        return 1.0 if d is None else 0.0
+    scaled = d * (_LONG_TAIL_SCALE_64 if isinstance(d, np.float32) else _LONG_TAIL_SCALE)
+    return float(1 / (scaled**2 + 1))
 
 
 def gaussian(x: Any, lower: float, upper: float, margin: Any) -> float:
-    """1 inside ``[lower, upper]``, else ``exp(-(s d)^2 / 2)``, 0.1 at one margin out (0 if margin is 0)."""
+    """1 inside ``[lower, upper]``, else ``exp(-(s d)^2 / 2)``, 0.1 at one margin out (0 for margin 0)."""
     d = _margins_out(x, lower, upper, margin)
-    if d is None:
-        return 1.0
-    if margin == 0:
-        return 0.0
-    return float(np.exp(-0.5 * (d * _GAUSSIAN_SCALE) ** 2))
+    if d is None or margin == 0:
+        return 1.0 if d is None else 0.0
+    scaled = d * (_GAUSSIAN_SCALE_64 if isinstance(d, np.float32) else _GAUSSIAN_SCALE)
+    return float(np.exp(-0.5 * scaled**2))
 
 
 def hamacher(a: Any, b: Any) -> Any:

@@ -19,7 +19,6 @@ import numpy as np
 
 from bcmdp.envs.fast_step.tasks import TASKS, Task
 
-OBS_DIM = 39
 _MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0])
 """The hand orientation Meta-World holds the mocap body at every step."""
 
@@ -71,20 +70,20 @@ class FastStepper:
         self._delta = np.empty(3, dtype=np.float32)
         self._mocap_pos, self._mocap_quat, self._ctrl = data.mocap_pos, data.mocap_quat, data.ctrl
         self._xpos = data.xpos
-        self._obs_low: np.ndarray | None = None
-        self._obs_high: np.ndarray | None = None
+        self._bounded: list[tuple[int, float, float]] | None = None
 
     def begin_episode(self, obs_low: np.ndarray, obs_high: np.ndarray) -> None:
         """After Meta-World's reset: the bounds it clips step observations to (its observation space)."""
         if self.env["_partially_observable"]:
             raise ValueError("the fast step serves fully observable tasks (goal in the observation)")
-        self._obs_low = np.asarray(obs_low, dtype=np.float64)
-        self._obs_high = np.asarray(obs_high, dtype=np.float64)
+        low, high = np.asarray(obs_low, dtype=np.float64), np.asarray(obs_high, dtype=np.float64)
+        finite = np.isfinite(low) | np.isfinite(high)
+        self._bounded = [(int(i), float(low[i]), float(high[i])) for i in np.flatnonzero(finite)]
         self.task.begin_episode()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         """Meta-World's ``step(action)`` for a float32 ``action`` of shape (4,)."""
-        if self._obs_low is None:
+        if self._bounded is None:
             raise RuntimeError("call begin_episode() after the env's reset, before step()")
         model, data, env = self.model, self.data, self.env
         self._apply_action(action)
@@ -113,16 +112,20 @@ class FastStepper:
         self._ctrl[:] = (grip, -grip)
 
     def _observe(self) -> np.ndarray:
-        """The 39-d observation: hand, gripper opening, objects, the previous frame's 18, goal; clipped."""
+        """The 39-d observation: hand, gripper opening, objects, the previous frame's 18, goal; clipped.
+
+        The previous frame is kept unclipped, as Meta-World keeps it; only the entries with finite
+        bounds (hand, gripper, goal) can change when clipped.
+        """
         env, xpos = self.env, self._xpos
-        obs = np.zeros(OBS_DIM)
-        obs[0:3] = xpos[self._hand]
         fingers = xpos[self._right_claw] - xpos[self._left_claw]
-        obs[3] = clip(math.sqrt(fingers.dot(fingers)) / 0.1, 0.0, 1.0)
-        self.task.write_objects(obs)
-        obs[18:36] = env["_prev_obs"]
-        obs[36:39] = env["_target_pos"]
-        env["_prev_obs"] = obs[0:18].copy()
-        np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        current = xpos[self._hand].tolist()
+        current.append(clip(math.sqrt(fingers.dot(fingers)) / 0.1, 0.0, 1.0))
+        current += self.task.object_values()
+        values = current + env["_prev_obs"].tolist() + env["_target_pos"].tolist()
+        env["_prev_obs"] = np.array(current)
+        for i, low, high in self._bounded:
+            values[i] = clip(values[i], low, high)
+        obs = np.array(values)
         env["_last_stable_obs"] = obs
         return obs

@@ -1064,9 +1064,8 @@ class DialTurn(Task):
         offset *= 0.05
         return self.xpos[self._dial].copy() + offset
 
-    def write_objects(self, obs):
-        super().write_objects(obs)
-        obs[4:7] = self._dial_point()
+    def object_values(self):
+        return self._dial_point().tolist() + super().object_values()[3:]
 
     def reward(self, action, obs):
         env = self.env
