@@ -61,7 +61,13 @@ VARIATION_TABLE = Path(__file__).resolve().parents[1] / "data" / "variations" / 
 REWARD_VERSIONS = ("v2", "v1")
 GOAL_SLICE = slice(36, 39)
 _FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
-_SIM_EPISODE_ATTRS = ("_prev_obs", "curr_path_length", "_last_stable_obs", "_did_see_sim_exception")
+_SIM_EPISODE_ATTRS = (
+    "_prev_obs",
+    "curr_path_length",
+    "_last_stable_obs",
+    "_did_see_sim_exception",
+    "_target_to_obj_init",  # bin-picking: its reward's margin, set at an episode's first step
+)
 """What a Meta-World env changes while stepping besides the physics (restored when unpickling)."""
 
 
@@ -345,7 +351,7 @@ class MetaWorldBCMDP(gym.Env):
             sim = sims[self.task]
             physics = np.empty(mujoco.mj_stateSize(sim.model, _FULL_STATE))
             mujoco.mj_getState(sim.model, sim.data, physics, _FULL_STATE)
-            attrs = {k: copy.deepcopy(getattr(sim, k)) for k in _SIM_EPISODE_ATTRS}
+            attrs = {k: copy.deepcopy(getattr(sim, k)) for k in _SIM_EPISODE_ATTRS if hasattr(sim, k)}
             state["_sim_state"] = (physics, attrs)
         return state
 

@@ -9,6 +9,7 @@ type, resets included, and so must the physics state at the end of each episode.
 
 from __future__ import annotations
 
+import pickle
 import struct
 from typing import Any
 
@@ -125,6 +126,30 @@ def test_fast_step_equals_metaworld_long(task):
     problems, counts = compare_task(task, episodes=10, steps=500, seed=1)
     assert not problems, "\n".join(problems)
     assert counts["steps"] == 5000
+
+
+PICKLE_TASKS = ("bin-picking", "pick-place", "door-lock", "basketball", "dial-turn", "stick-pull")
+"""Those with state beyond physics or live views of MuJoCo's arrays; every task under ``-m slow``."""
+
+
+@pytest.mark.parametrize(
+    "task",
+    [*PICKLE_TASKS, *(pytest.param(t, marks=pytest.mark.slow) for t in ALL_TASKS if t not in PICKLE_TASKS)],
+)
+def test_unpickled_env_continues_exactly(task):
+    """Mid-episode pickling restores the physics and what the rewards remember (bin-picking's margin)."""
+    env = MetaWorldBCMDP(suite="MT50", task=task)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
+    for action in actions[:20]:
+        env.step(action)
+    clone = pickle.loads(pickle.dumps(env))
+    for t, action in enumerate(actions[20:]):
+        original, copy = env.step(action), clone.step(action)
+        problems = _compare_step(
+            f"{task} step {20 + t}", (original[0], original[1], original[4]), (copy[0], copy[1], copy[4])
+        )
+        assert not problems, "\n".join(problems)
 
 
 def test_fast_step_is_on_by_default_and_off_on_request():
