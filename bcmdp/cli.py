@@ -117,6 +117,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             goals=args.goals,
             envs_per_task=args.envs_per_task,
             vector_strategy=args.vector_strategy,
+            workers=args.workers,
             env_kwargs=env_kwargs,
             out_of_range=args.out_of_range,
             method=args.method,
@@ -209,7 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--envs-per-task", type=int, default=1, help="sub-envs per task (episodes run in parallel)"
     )
     p.add_argument(
-        "--vector-strategy", default=None, help="'sync' or 'async' (default: async for Meta-World)"
+        "--vector-strategy",
+        default=None,
+        help="'sync' or 'async' vector env (default: sync; giving one means one process unless --workers)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes running episodes; the record is the same for any number (default: one per core "
+        "for Meta-World)",
     )
     p.add_argument(
         "--out-of-range",

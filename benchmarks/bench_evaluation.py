@@ -1,88 +1,90 @@
-"""Speed of ``bcmdp.evaluation.evaluate`` against the raw vector env it drives, measured in one run.
+"""Wall time of the evaluation protocol: one process against worker processes, the fast step against
+Meta-World's own step, measured in one run.
 
-    python benchmarks/bench_evaluation.py                       # the full metaworld protocol on MT10
-    python benchmarks/bench_evaluation.py --episodes 5          # 5 episodes per task (a tenth of it)
-    python benchmarks/bench_evaluation.py --strategy sync async # compare vector strategies
+    python benchmarks/bench_evaluation.py                            # full metaworld protocol on MT10
+    python benchmarks/bench_evaluation.py --suites MT10 MT50 --old-episodes 5
+    python benchmarks/bench_evaluation.py --episodes 5               # a tenth of the protocol
 
-For each vector strategy: the raw throughput of ``gym.make_vec(ENV)`` stepped with zero actions in
-lockstep episodes of ``--steps`` steps (reset between episodes, as the evaluation does), measured before
-and after the evaluation; then the ``metaworld`` protocol (``--episodes`` per task, default 50, x
-``--steps`` steps, default 500) for the trivial all-zeros policy. Prints env steps per second of both,
-their ratio, and the evaluation's wall time (and, for fewer episodes, the projected full-protocol time).
+For each suite, ``bcmdp.evaluation.evaluate("zeros", ..., protocol="metaworld")`` (``--episodes`` per
+task, default the protocol's 50, x 500 steps) in four ways:
+
+- new, 1 process: the fast step, ``workers=1``;
+- new, N workers: the fast step, ``workers=N`` (default: the machine's cores);
+- old, 1 process: ``fast_step=False`` (Meta-World's step), one sync vector env: the path before;
+- old, async: ``fast_step=False`` with Gymnasium's async vector env (a process per sub-env), the
+  previous default on a multi-core machine.
+
+Prints each wall time (worker start, env build and close included), env steps per second, the full
+protocol's time projected from the measured rate when fewer episodes ran, the speed-up of the workers
+over one process (the goal: at least 1.8x on 2 cores) and of new over old, and whether the records are
+identical (``comparable()``: the fast step gives Meta-World's numbers, workers the sequential record).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
-import gymnasium as gym
-import numpy as np
+from _machine import cpu_description
 
 import bcmdp  # noqa: F401  (registers the ids)
 from bcmdp.evaluation import evaluate
 
 
-def raw_throughput(env_id: str, strategy: str, steps: int, episodes: int, seed: int) -> float:
-    """Env steps per second of the bare vector env: ``episodes`` lockstep episodes of zero actions."""
-    envs = gym.make_vec(
-        env_id,
-        max_episode_steps=steps,
-        vector_strategy=strategy,
-        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-    )
-    actions = np.zeros(envs.action_space.shape, dtype=np.float32)
-    envs.reset(seed=seed)
+def timed_evaluation(env_id: str, episodes: int, seed: int, **kwargs):
     start = time.perf_counter()
-    for episode in range(episodes):
-        if episode:
-            envs.reset()
-        for _ in range(steps):
-            envs.step(actions)
-    elapsed = time.perf_counter() - start
-    n = envs.num_envs
-    envs.close()
-    return n * steps * episodes / elapsed
+    result = evaluate("zeros", env_id, protocol="metaworld", episodes_per_task=episodes, seed=seed, **kwargs)
+    return result, time.perf_counter() - start
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="bcmdp/MT10-v0")
+    parser.add_argument("--suites", nargs="+", default=["MT10"], choices=["MT10", "MT50"])
     parser.add_argument("--episodes", type=int, default=50, help="episodes per task (the protocol: 50)")
-    parser.add_argument("--steps", type=int, default=500, help="steps per episode (the protocol: 500)")
-    parser.add_argument("--raw-episodes", type=int, default=2, help="episodes per raw-throughput measurement")
-    parser.add_argument("--strategy", nargs="+", default=["async"], choices=["sync", "async"])
+    parser.add_argument(
+        "--old-episodes", type=int, default=None, help="episodes for the old path (default: --episodes)"
+    )
+    parser.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    old_episodes = args.old_episodes or args.episodes
+    print(f"CPU: {cpu_description()}; {args.workers} workers")
 
-    print(
-        f"{args.env}: metaworld protocol, zeros policy, {args.episodes} episodes/task x {args.steps} steps "
-        f"(full protocol: 50 x 500)"
-    )
-    for strategy in args.strategy:
-        before = raw_throughput(args.env, strategy, args.steps, args.raw_episodes, args.seed)
-        start = time.perf_counter()
-        result = evaluate(
-            "zeros",
-            args.env,
-            protocol="metaworld",
-            episodes_per_task=args.episodes,
-            max_episode_steps=args.steps,
-            vector_strategy=strategy,
-            seed=args.seed,
+    for suite in args.suites:
+        env_id = f"bcmdp/{suite}-v0"
+        variants = {
+            "new, 1 process": (args.episodes, {"workers": 1}),
+            f"new, {args.workers} workers": (args.episodes, {"workers": args.workers}),
+            "old, 1 process": (old_episodes, {"vector_strategy": "sync", "env_kwargs": {"fast_step": False}}),
+            "old, async": (old_episodes, {"vector_strategy": "async", "env_kwargs": {"fast_step": False}}),
+        }
+        print(
+            f"\n{suite}, metaworld protocol, zeros policy ({args.episodes} episodes x 500 steps per task; "
+            f"old path {old_episodes}):"
         )
-        wall = time.perf_counter() - start
-        after = raw_throughput(args.env, strategy, args.steps, args.raw_episodes, args.seed)
-        raw = (before + after) / 2
-        run = result["run"]
-        eval_rate = run["env_steps"] / run["wall_s"]
-        print(f"\n[{strategy}] {result['overall']['n_tasks']} sub-envs, {run['env_steps']} env steps")
-        print(f"  raw vector env          {raw:9.0f} env steps/s  (before {before:.0f}, after {after:.0f})")
-        print(f"  evaluate() loop         {eval_rate:9.0f} env steps/s  = {eval_rate / raw:.2f} x raw")
-        print(f"  evaluate() wall time    {wall:9.1f} s (env build and close included)")
-        if args.episodes != 50 or args.steps != 500:
-            full = result["overall"]["n_tasks"] * 50 * 500 / eval_rate
-            print(f"  projected full protocol {full:9.1f} s (50 x 500 per task at the loop's rate)")
+        results, walls = {}, {}
+        for name, (episodes, kwargs) in variants.items():
+            result, wall = timed_evaluation(env_id, episodes, args.seed, **kwargs)
+            results[name], walls[name] = result, wall
+            steps = result["run"]["env_steps"]
+            projected = ""
+            if episodes != 50:  # the measured rate, start-up included, over the full protocol's steps
+                walls[name] = wall * 50 / episodes
+                projected = f", full protocol at this rate {walls[name]:7.0f} s"
+            print(f"  {name:22s} {wall:8.1f} s  {steps / wall:7.0f} env steps/s{projected}", flush=True)
+        one, many = walls["new, 1 process"], walls[f"new, {args.workers} workers"]
+        print(f"  workers / 1 process:      {one / many:.2f}x faster")
+        print(f"  new 1 process / old 1 process: {walls['old, 1 process'] / one:.2f}x faster")
+        print(f"  new workers / old async:  {walls['old, async'] / many:.2f}x faster")
+        same = results["new, 1 process"].comparable() == results[f"new, {args.workers} workers"].comparable()
+        print(f"  records identical, 1 process vs workers: {same}")
+        if old_episodes == args.episodes:
+            old_same = all(
+                results[k].comparable()["tasks"] == results["new, 1 process"].comparable()["tasks"]
+                for k in variants
+            )
+            print(f"  per-task results identical, new vs old: {old_same}")
 
 
 if __name__ == "__main__":

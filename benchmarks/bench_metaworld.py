@@ -39,6 +39,7 @@ import time
 import gymnasium as gym
 import mujoco
 import numpy as np
+from _machine import cpu_description
 
 import bcmdp  # noqa: F401  (registers bcmdp ids)
 from bcmdp.envs.metaworld import MetaWorldBCMDP
@@ -139,7 +140,9 @@ def profile(task: str, n_steps: int) -> None:
         for action in actions:
             env.step(action)
         profiler.disable()
-        print(f"\n=== cProfile, {task}, {n_steps} steps, fast_step={fast_step} (times include profiling overhead)")
+        print(
+            f"\n=== cProfile, {task}, {n_steps} steps, fast_step={fast_step} (times include the profiler's)"
+        )
         pstats.Stats(profiler).sort_stats("tottime").print_stats(14)
 
 
@@ -200,10 +203,12 @@ def main() -> None:
         profile(args.profile, args.breakdown_steps)
         return
 
-    print(f"CPU: {_cpu_name()}; MuJoCo {mujoco.__version__}")
+    print(f"CPU: {cpu_description()}; MuJoCo {mujoco.__version__}")
     for suite in args.suites:
         rates = stepping(suite, args.steps, args.rounds)
-        print(f"\n{suite} sync stepping, env steps/s (median of {args.rounds} rounds of {args.steps} vector steps):")
+        print(
+            f"\n{suite} sync stepping, env steps/s (median, {args.rounds} x {args.steps} vector steps):"
+        )
         for name, rate in rates.items():
             print(f"  {name:30s} {rate:9.0f}   ({1e6 / rate:6.1f} us per env step)")
         print(f"  bcmdp / Meta-World:             {rates['bcmdp'] / rates['Meta-World']:.2f}x")
@@ -223,19 +228,10 @@ def main() -> None:
         print("\nMT50 build + reset (all 50 sub-envs, reset once), each in a fresh process:")
         build = build_mt50()
         print(f"  warm vs Meta-World:  {build['Meta-World'] / build['bcmdp, cache warm']:.1f}x faster")
-        print(f"  cold vs cache off:   {build['bcmdp, cache cold'] / build['bcmdp, cache off']:.2f}x the time")
+        print(
+            f"  cold vs cache off:   {build['bcmdp, cache cold'] / build['bcmdp, cache off']:.2f}x the time"
+        )
         print(f"  cache off vs Meta-World: {build['Meta-World'] / build['bcmdp, cache off']:.1f}x faster")
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        flags = open("/proc/cpuinfo").read()
-        features = [f for f in ("avx2", "avx512f", "amx_tile") if f" {f}" in flags]
-        return f"{names[0]} x{len(names)} ({', '.join(features)})"
-    except (OSError, IndexError):
-        return "unknown"
 
 
 if __name__ == "__main__":

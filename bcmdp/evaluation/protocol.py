@@ -6,15 +6,27 @@ any of its steps (Meta-World's convention). Goal variations are assigned by :fun
 with ``goals="resample"`` each task's 50 variations are covered without replacement (50 episodes cover
 each once; fewer take a seeded subset; more cycle through fresh permutations); with ``goals="fixed"``
 every episode of a task uses the one variation the seed picks for it (the CARE paper's setting).
+
+Episodes run in worker processes when that pays (``workers``; default: one per core for Meta-World):
+the tasks are split into contiguous groups, each worker runs whole episodes of its group's sub-envs in
+its own sync vector env and no step crosses a process boundary. Every worker calls the policy on the
+whole batch, exactly as a single process would, with its own rows filled in and the others copied from
+them; the same calls in the same order give a policy's own rows the same actions (a batched random
+generator included), so the record equals the sequential one. This holds for any policy that computes
+each row from that row's observation alone, which the built-in and the bundled policies do.
 """
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
 import os
+import pickle
 import sys
 import time
+import traceback
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -22,12 +34,13 @@ import gymnasium as gym
 import numpy as np
 
 from bcmdp._errors import unknown
-from bcmdp.envs.common import N_VARIATIONS, check_goals, fixed_variation
+from bcmdp.envs.common import N_VARIATIONS, check_goals, fixed_variation, per_task_vector_env
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import EvaluationResult, build_record
 from bcmdp.registration import TOY_EPISODE_STEPS, resolve_id, suite_of
 
 OUT_OF_RANGE = ("clip", "raise")
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 _SCHEDULE_SALT = 0x5EED
 
 
@@ -84,9 +97,7 @@ def get_protocol(name: str | EvaluationProtocol) -> EvaluationProtocol:
     return PROTOCOLS[name]
 
 
-def variation_schedule(
-    task_ids: Any, episodes: int, seed: int, goals: str = "resample"
-) -> np.ndarray:
+def variation_schedule(task_ids: Any, episodes: int, seed: int, goals: str = "resample") -> np.ndarray:
     """The goal variation of every evaluation episode: an ``(n_tasks, episodes)`` int array.
 
     Row ``i`` depends only on ``(seed, task_ids[i])``, so a task's schedule is the same whichever split it
@@ -107,9 +118,28 @@ def variation_schedule(
     return out
 
 
-def _default_strategy(family: str, n_envs: int) -> str:
-    """Async (a process per sub-env) for Meta-World when there is more than one core to use."""
-    return "async" if family == "metaworld" and n_envs > 1 and (os.cpu_count() or 1) > 1 else "sync"
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _worker_count(workers: int | None, family: str, n_tasks: int, vector_strategy: str | None) -> int:
+    """How many processes run episodes: ``workers`` if given, else one per core (at most one per task)
+    for Meta-World, one for the toy (too fast to gain) or when a vector strategy was chosen explicitly."""
+    if workers is not None:
+        if int(workers) < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        if int(workers) > 1 and vector_strategy == "async":
+            raise ValueError(
+                "workers > 1 runs a sync vector env in each worker; leave vector_strategy unset (or 'sync') "
+                "to use workers, or pass workers=1 for one async vector env"
+            )
+        return min(int(workers), n_tasks)
+    if family != "metaworld" or vector_strategy is not None:
+        return 1
+    return max(1, min(_cores(), n_tasks))
 
 
 def evaluate(
@@ -124,6 +154,7 @@ def evaluate(
     goals: str | None = None,
     envs_per_task: int = 1,
     vector_strategy: str | None = None,
+    workers: int | None = None,
     env_kwargs: Mapping[str, Any] | None = None,
     out_of_range: str = "clip",
     method: str | None = None,
@@ -141,7 +172,11 @@ def evaluate(
         seed: seeds the variation schedule, the envs (sub-env ``i`` gets ``seed + i``) and built-in policies.
         protocol: ``"metaworld"`` (default) or ``"care"``, see :data:`PROTOCOLS`.
         envs_per_task: sub-envs per task (episodes run that many at a time; a multiple of rounds is best).
-        vector_strategy: ``"sync"`` or ``"async"`` (default: async for Meta-World on a multi-core machine).
+        vector_strategy: ``"sync"`` or ``"async"`` for the vector env (default: sync); giving one
+            explicitly means one process unless ``workers`` says otherwise.
+        workers: processes running episodes, each a sync vector env over a group of the tasks (default:
+            one per core, at most one per task, for Meta-World; 1 for the toy). The record is the same
+            for any number; a policy that cannot be pickled runs in one process, with a warning.
         env_kwargs: further keywords for ``gymnasium.make_vec`` (``context``, ``embedding_model``, ...).
         out_of_range: ``"clip"`` (default: clip into the action space, warn once, count them in the record)
             or ``"raise"`` (a :class:`PolicyError`).
@@ -188,7 +223,8 @@ def evaluate(
     tasks = suite.split(split)
     task_ids = [suite.task_id(t) for t in tasks]
     n_tasks = len(tasks)
-    strategy = vector_strategy or _default_strategy(suite.family, n_tasks * envs_per_task)
+    n_workers = _worker_count(workers, suite.family, n_tasks, vector_strategy)
+    strategy = vector_strategy or "sync"
     make_kwargs = {
         "split": split,
         "max_episode_steps": steps,
@@ -198,35 +234,43 @@ def evaluate(
     }
     if envs_per_task > 1:
         make_kwargs["num_envs"] = n_tasks * envs_per_task
+    episode_plan = _EpisodePlan(
+        tasks=tuple(tasks),
+        task_ids=tuple(task_ids),
+        episodes=episodes,
+        steps=steps,
+        goals=goals,
+        seed=int(seed),
+        copies=envs_per_task,
+        out_of_range=out_of_range,
+    )
 
+    # Sub-envs build their simulators on first reset, so this env is cheap; it gives the policy its
+    # context, and the policy is loaded here even when workers run it, so a bad spec fails at once.
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
     try:
-        sub_tasks = tuple(envs.tasks)
         settings = dict(envs.settings)
-        context = PolicyContext(
-            observation_space=envs.single_observation_space,
-            action_space=envs.single_action_space,
-            env_id=env_id,
-            tasks=sub_tasks,
-            seed=int(seed),
-        )
+        context = _policy_context(envs, env_id, int(seed))
         policy_name = policy if isinstance(policy, str) else _object_name(policy)
-        policy = load_policy(policy, context)
-        run = _run(
-            policy,
-            envs,
-            tasks=tasks,
-            task_ids=task_ids,
-            episodes=episodes,
-            steps=steps,
-            goals=goals,
-            seed=int(seed),
-            copies=envs_per_task,
-            out_of_range=out_of_range,
-            progress=progress,
-        )
+        loaded = load_policy(policy, context)
+        job = _worker_job(env_id, make_kwargs, policy, episode_plan) if n_workers > 1 else None
+        if n_workers > 1 and job is None:
+            n_workers = 1
+        if n_workers == 1:
+            run = _run(loaded, envs, episode_plan, progress=progress)
     finally:
         envs.close()
+    if n_workers > 1:
+        run = _run_in_workers(job, n_workers, envs_per_task, episode_plan, progress)
+        if run is None:  # the workers could not start the policy: one process, as the warning said
+            n_workers = 1
+            envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
+            try:
+                loaded = load_policy(policy, _policy_context(envs, env_id, int(seed)))
+                run = _run(loaded, envs, episode_plan, progress=progress)
+            finally:
+                envs.close()
+    run["workers"] = n_workers
 
     protocol_section = {
         "name": preset.name,
@@ -284,28 +328,77 @@ def _progress_bar(progress: Any, total: int) -> tuple[Callable[[int], None], Cal
     return lambda n: None, lambda: None
 
 
+@dataclass(frozen=True)
+class _EpisodePlan:
+    """What an evaluation runs, whichever process runs it."""
+
+    tasks: tuple[str, ...]
+    task_ids: tuple[int, ...]
+    episodes: int
+    steps: int
+    goals: str
+    seed: int
+    copies: int
+    out_of_range: str
+
+
+def _policy_context(envs: gym.vector.VectorEnv, env_id: str, seed: int) -> PolicyContext:
+    return PolicyContext(
+        observation_space=envs.single_observation_space,
+        action_space=envs.single_action_space,
+        env_id=env_id,
+        tasks=tuple(envs.tasks),
+        seed=seed,
+    )
+
+
+def _sub_vector_env(envs: gym.vector.VectorEnv, rows: np.ndarray) -> gym.vector.VectorEnv:
+    """A sync per-task vector env over the sub-envs ``rows`` of ``envs`` (the same env objects)."""
+    chosen = [envs.envs[i] for i in rows]
+    return per_task_vector_env(
+        "sync",
+        [lambda env=env: env for env in chosen],
+        [envs.tasks[i] for i in rows],
+        envs.task_ids[rows],
+        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+    )
+
+
+def _whole_batch(obs: Any, fill: np.ndarray) -> Any:
+    """``obs`` of some sub-envs spread to the whole batch: row ``i`` is ``obs`` row ``fill[i]``."""
+    if isinstance(obs, Mapping):
+        return {k: _whole_batch(v, fill) for k, v in obs.items()}
+    if isinstance(obs, np.ndarray):
+        return obs[fill]
+    return type(obs)(obs[i] for i in fill)  # a tuple of texts
+
+
 def _run(
     policy: Any,
     envs: gym.vector.VectorEnv,
+    plan: _EpisodePlan,
     *,
-    tasks: tuple[str, ...],
-    task_ids: list[int],
-    episodes: int,
-    steps: int,
-    goals: str,
-    seed: int,
-    copies: int,
-    out_of_range: str,
     progress: Any,
+    rows: np.ndarray | None = None,
 ) -> dict[str, Any]:
+    """Run the plan's episodes on the sub-envs ``rows`` of ``envs`` (default: all).
+
+    The policy always sees the whole batch, in the order of ``envs``; with ``rows`` given, the rows of
+    the other sub-envs are copies of this process's first row and their actions are dropped.
+    """
+    tasks, copies, episodes, steps = plan.tasks, plan.copies, plan.episodes, plan.steps
     n_tasks = len(tasks)
     n = envs.num_envs
     sub_tasks = tuple(envs.tasks)
     if n != n_tasks * copies or any(sub_tasks[i * copies] != t for i, t in enumerate(tasks)):
         raise RuntimeError(f"the vector env's sub-envs {sub_tasks} do not match the split's tasks {tasks}")
+    own = np.arange(n) if rows is None else np.asarray(rows)
+    runner = envs if rows is None else _sub_vector_env(envs, own)
+    fill = np.zeros(n, dtype=np.int64)
+    fill[own] = np.arange(len(own))
     row = np.repeat(np.arange(n_tasks), copies)  # sub-env -> task row
     copy = np.tile(np.arange(copies), n_tasks)  # sub-env -> copy index
-    schedule = variation_schedule(task_ids, episodes, seed, goals)
+    schedule = variation_schedule(plan.task_ids, episodes, plan.seed, plan.goals)
     action_space = envs.single_action_space
     shape = (n, *action_space.shape)
     low, high = action_space.low, action_space.high
@@ -314,7 +407,7 @@ def _run(
     returns = np.zeros((n_tasks, episodes))
     lengths = np.zeros((n_tasks, episodes), dtype=np.int64)
     clipped = np.zeros(n_tasks, dtype=np.int64)
-    warned = False
+    clip_warning = None
     rounds = -(-episodes // copies)
     advance, close_bar = _progress_bar(progress, n_tasks * episodes)
     env_steps = 0
@@ -326,67 +419,73 @@ def _run(
             ep = np.minimum(episode, episodes - 1)
             wanted = schedule[row, ep]
             obs = info = None
-            # A full reset gives every sub-env copy 0's variations (and the seed, in round 0); copy j > 0 is
-            # then reset again alone, since {task: variation} cannot tell copies of one task apart.
+            # A full reset gives every sub-env copy 0's variations (and the seeds, in round 0: sub-env i
+            # gets seed + i, every one the goal seed); copy j > 0 is then reset again alone, since
+            # {task: variation} cannot tell copies of one task apart.
             for j in range(copies):
                 options: dict[str, Any] = {
                     "variation": {tasks[k]: int(wanted[k * copies + j]) for k in range(n_tasks)}
                 }
+                seeds = None
+                if r == 0 and j == 0:
+                    seeds = [plan.seed + int(i) for i in own]
+                    options["goal_seed"] = plan.seed
                 if j > 0:
-                    options["reset_mask"] = copy == j
-                obs, info = envs.reset(seed=seed if r == 0 and j == 0 else None, options=options)
+                    options["reset_mask"] = copy[own] == j
+                obs, info = runner.reset(seed=seeds, options=options)
                 if "variation" in info:
                     got = np.asarray(info["variation"])
-                    mask = copy == j
-                    if not np.array_equal(got[mask], wanted[mask]):
+                    mask = copy[own] == j
+                    if not np.array_equal(got[mask], wanted[own][mask]):
                         raise RuntimeError(
-                            f"the env ignored options['variation']: asked for {wanted[mask].tolist()}, got "
-                            f"{got[mask].tolist()}"
+                            f"the env ignored options['variation']: asked for {wanted[own][mask].tolist()}, "
+                            f"got {got[mask].tolist()}"
                         )
             if hasattr(policy, "reset"):
                 policy.reset(np.ones(n, dtype=bool))
-            ret = np.zeros(n)
-            hit = np.zeros(n, dtype=bool)
-            length = np.zeros(n, dtype=np.int64)
+            ret = np.zeros(len(own))
+            hit = np.zeros(len(own), dtype=bool)
+            length = np.zeros(len(own), dtype=np.int64)
             for t in range(steps):
-                actions = _check_actions(policy(obs), shape, sub_tasks, t, r, copies)
+                batch = obs if rows is None else _whole_batch(obs, fill)
+                actions = _check_actions(policy(batch), shape, sub_tasks, t, r, copies, own)[own]
                 outside = (actions < low) | (actions > high)
                 if outside.any():
-                    bad = outside.reshape(n, -1).any(axis=1)
+                    bad = outside.reshape(len(own), -1).any(axis=1)
                     first = int(np.flatnonzero(bad)[0])
                     message = (
-                        f"policy action {actions[first].tolist()} for task {sub_tasks[first]!r} at step {t} "
-                        f"is outside the action space [{low.min()}, {high.max()}]"
+                        f"policy action {actions[first].tolist()} for task {sub_tasks[own[first]]!r} at step "
+                        f"{t} is outside the action space [{low.min()}, {high.max()}]"
                     )
-                    if out_of_range == "raise":
+                    if plan.out_of_range == "raise":
                         raise PolicyError(message + " (out_of_range='raise'; use 'clip' to clip instead)")
-                    if not warned:
-                        warnings.warn(
+                    if clip_warning is None:
+                        clip_warning = (
                             message + "; clipped into it (counted in the record's 'clipped_actions'; pass "
-                            "out_of_range='raise' to fail instead)",
-                            ActionClippedWarning,
-                            stacklevel=3,
+                            "out_of_range='raise' to fail instead)"
                         )
-                        warned = True
-                    np.add.at(clipped, row[bad & valid], 1)
+                        if rows is None:
+                            warnings.warn(clip_warning, ActionClippedWarning, stacklevel=3)
+                    np.add.at(clipped, row[own][bad & valid[own]], 1)
                     actions = np.clip(actions, low, high)
-                obs, _, terminated, truncated, info = envs.step(actions.astype(action_space.dtype))
-                env_steps += n
+                obs, _, terminated, truncated, info = runner.step(actions.astype(action_space.dtype))
+                env_steps += len(own)
                 ret += info["raw_reward"]  # the simulator's reward, whether or not the env normalises
                 length += 1
                 hit |= np.asarray(info["success"], dtype=np.float64) > 0
                 done = np.asarray(terminated) | np.asarray(truncated)
                 if t < steps - 1 and done.any():
-                    i = int(np.flatnonzero(done)[0])
+                    i = int(own[np.flatnonzero(done)[0]])
                     raise RuntimeError(
                         f"task {sub_tasks[i]!r} ended its episode at step {t + 1} of {steps}; evaluation "
                         "runs every sub-env in lockstep and needs episodes that end by the time limit"
                     )
-            rows, eps = row[valid], episode[valid]
-            successes[rows, eps] = hit[valid]
-            returns[rows, eps] = ret[valid]
-            lengths[rows, eps] = length[valid]
-            advance(int(valid.sum()))
+            counted = valid[own]
+            rows_, eps = row[own][counted], episode[own][counted]
+            successes[rows_, eps] = hit[counted]
+            returns[rows_, eps] = ret[counted]
+            lengths[rows_, eps] = length[counted]
+            advance(int(counted.sum()))
     finally:
         close_bar()
     return {
@@ -397,11 +496,157 @@ def _run(
         "clipped": clipped,
         "env_steps": env_steps,
         "wall_s": time.perf_counter() - start,
+        "task_rows": np.unique(row[own]),
+        "clip_warning": clip_warning,
     }
 
 
+# -- worker processes -----------------------------------------------------------------------------------
+@dataclass
+class _WorkerJob:
+    env_id: str
+    make_kwargs: dict[str, Any]
+    policy: bytes
+    """The policy spec as given to evaluate() (a name, a factory or an object), pickled."""
+    plan: _EpisodePlan
+
+
+def _worker_job(
+    env_id: str, make_kwargs: dict[str, Any], policy: Any, plan: _EpisodePlan
+) -> _WorkerJob | None:
+    """The job for the workers, or None (with a warning) when the policy cannot be sent to them."""
+    try:
+        payload = pickle.dumps(policy)
+    except Exception as err:  # anything pickle refuses: lambdas, local classes, open handles, ...
+        warnings.warn(
+            f"the policy cannot be pickled for worker processes ({type(err).__name__}: {err}); evaluating "
+            "in one process. Pass a policy name or an importable factory ('module:attribute') to use "
+            "several cores, or workers=1 to silence this.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    return _WorkerJob(env_id, dict(make_kwargs), payload, plan)
+
+
+def _task_groups(n_tasks: int, n_workers: int) -> list[np.ndarray]:
+    """Contiguous groups of task rows, as even as possible."""
+    return [g for g in np.array_split(np.arange(n_tasks), n_workers) if len(g)]
+
+
+def _run_in_workers(
+    job: _WorkerJob, n_workers: int, copies: int, plan: _EpisodePlan, progress: Any
+) -> dict[str, Any] | None:
+    """Run the plan in ``n_workers`` spawned processes and merge their outcomes; None if the workers
+    could not load the policy (then the caller runs it in one process, after a warning)."""
+    context = multiprocessing.get_context("spawn")  # fresh interpreters: safe with threads (torch) and
+    messages = context.Queue()  # the same on every platform
+    groups = _task_groups(len(plan.tasks), n_workers)
+    processes = []
+    with _one_thread_each():
+        for index, group in enumerate(groups):
+            rows = (group[:, None] * copies + np.arange(copies)).reshape(-1)
+            process = context.Process(target=_worker_main, args=(index, job, rows, messages), daemon=True)
+            process.start()
+            processes.append(process)
+    advance, close_bar = _progress_bar(progress, len(plan.tasks) * plan.episodes)
+    outcomes: dict[int, dict[str, Any]] = {}
+    start = time.perf_counter()
+    try:
+        while len(outcomes) < len(processes):
+            try:
+                kind, index, payload = messages.get(timeout=1.0)
+            except Exception:  # queue.Empty: check that every worker is still alive
+                dead = [i for i, p in enumerate(processes) if not p.is_alive() and i not in outcomes]
+                if dead:
+                    raise RuntimeError(
+                        f"evaluation worker {dead[0]} exited (code {processes[dead[0]].exitcode}) without "
+                        "a result; a script that calls evaluate() with workers needs an "
+                        '`if __name__ == "__main__":` guard, or pass workers=1'
+                    ) from None
+                continue
+            if kind == "progress":
+                advance(payload)
+            elif kind == "done":
+                outcomes[index] = payload
+            elif kind == "setup":
+                warnings.warn(
+                    f"the evaluation workers could not load the policy ({payload}); evaluating in one "
+                    "process. Pass workers=1 to silence this.",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                return None
+            else:  # "error": what went wrong while running, as the sequential run would have raised it
+                raise payload
+    finally:
+        close_bar()
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+            process.join()
+    return _merge(list(outcomes.values()), time.perf_counter() - start)
+
+
+@contextlib.contextmanager
+def _one_thread_each() -> Iterator[None]:
+    """Start workers with one BLAS/OpenMP thread each (unless set): the workers are the parallelism."""
+    added = [k for k in _THREAD_VARIABLES if k not in os.environ]
+    os.environ.update({k: "1" for k in added})
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+def _merge(outcomes: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
+    merged = {k: outcomes[0][k].copy() for k in ("successes", "returns", "lengths", "clipped")}
+    for outcome in outcomes[1:]:
+        rows = outcome["task_rows"]
+        for key in merged:
+            merged[key][rows] = outcome[key][rows]
+    warning = next((o["clip_warning"] for o in outcomes if o["clip_warning"]), None)
+    if warning:
+        warnings.warn(warning, ActionClippedWarning, stacklevel=4)
+    return {
+        **merged,
+        "variations": outcomes[0]["variations"],
+        "env_steps": sum(o["env_steps"] for o in outcomes),
+        "wall_s": wall_s,
+    }
+
+
+def _worker_main(index: int, job: _WorkerJob, rows: np.ndarray, messages: Any) -> None:
+    """One worker: build the env, load the policy, run the episodes of ``rows``, send the outcome."""
+    try:
+        spec = pickle.loads(job.policy)
+        envs = gym.make_vec(job.env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **job.make_kwargs)
+        policy = load_policy(spec, _policy_context(envs, job.env_id, job.plan.seed))
+    except Exception as err:
+        messages.put(("setup", index, f"{type(err).__name__}: {err}"))
+        return
+    try:
+        outcome = _run(policy, envs, job.plan, progress=lambda done, total: None, rows=rows)
+        messages.put(("done", index, outcome))
+    except Exception as err:
+        try:
+            pickle.dumps(err)
+        except Exception:
+            err = RuntimeError(f"evaluation worker {index} failed:\n{traceback.format_exc()}")
+        messages.put(("error", index, err))
+    finally:
+        envs.close()
+
+
 def _check_actions(
-    actions: Any, shape: tuple[int, ...], tasks: tuple[str, ...], step: int, round_: int, copies: int
+    actions: Any,
+    shape: tuple[int, ...],
+    tasks: tuple[str, ...],
+    step: int,
+    round_: int,
+    copies: int,
+    rows: np.ndarray,
 ) -> np.ndarray:
     """The policy's output as a float array of ``shape``, or a :class:`PolicyError` saying what is wrong."""
     try:
@@ -417,7 +662,8 @@ def _check_actions(
             f"{', ...' if len(tasks) > 4 else ''}); expected {shape}: one row per sub-env, in the order of "
             "obs['task_id']"
         )
-    finite = np.isfinite(arr).reshape(shape[0], -1).all(axis=1)
+    finite = np.ones(shape[0], dtype=bool)
+    finite[rows] = np.isfinite(arr[rows]).reshape(len(rows), -1).all(axis=1)  # other rows are copies
     if not finite.all():
         i = int(np.flatnonzero(~finite)[0])
         episode = round_ * copies + (i % copies)

@@ -312,9 +312,10 @@ def build_record(
     outcome: Mapping[str, Any],
 ) -> EvaluationResult:
     """The validated record of one evaluation from what it ran (``outcome``: per task and episode
-    ``successes``, ``returns``, ``lengths``, ``variations``; per task ``clipped``; ``env_steps`` and
-    ``wall_s``) and how (the protocol section, the env keywords, the embedding model, and the env's own
-    ``settings``: rewards, normalisation, context; what decides whether two numbers are comparable)."""
+    ``successes``, ``returns``, ``lengths``, ``variations``; per task ``clipped``; ``env_steps``,
+    ``wall_s``, the number of ``workers`` that ran it) and how (the protocol section, the env keywords,
+    the embedding model, and the env's own ``settings``: rewards, normalisation, context; what decides
+    whether two numbers are comparable)."""
     per_task = []
     for i, (task, task_id) in enumerate(zip(tasks, task_ids)):
         successes, returns = np.asarray(outcome["successes"][i]), np.asarray(outcome["returns"][i])
@@ -362,6 +363,7 @@ def build_record(
             "wall_s": round(wall, 3),
             "env_steps": int(outcome["env_steps"]),
             "env_steps_per_s": round(int(outcome["env_steps"]) / max(wall, 1e-9), 1),
+            "workers": int(outcome.get("workers", 1)),
             "platform": platform.platform(),
         },
     }

@@ -194,6 +194,102 @@ def test_metaworld_oracle_on_the_held_out_pair() -> None:
     assert [t["variations"] for t in result["tasks"]] == expect.tolist()
 
 
+# -- worker processes -------------------------------------------------------------------------------------
+def nan_for_window_open(obs):
+    """A picklable policy that fails on one task (for the error path of workers)."""
+    actions = np.zeros((len(obs["observation"]), 4), dtype=np.float32)
+    actions[np.asarray(obs["task_id"]) == 8] = np.nan  # window-open's MT10 task id
+    return actions
+
+
+def too_large(obs):
+    return np.full((len(obs["observation"]), 4), 2.0, dtype=np.float32)
+
+
+@pytest.mark.parametrize(
+    ("policy", "env_id", "kwargs"),
+    [
+        ("random", "bcmdp/MT10-v0", {"episodes_per_task": 2, "max_episode_steps": 30}),
+        ("oracle", "bcmdp/MT10-v0", {"episodes_per_task": 2, "max_episode_steps": 30}),
+        (
+            "random",
+            "bcmdp/MT10-ZS-v0",
+            {
+                "split": "test",
+                "protocol": "care",
+                "episodes_per_task": 3,
+                "max_episode_steps": 20,
+                "envs_per_task": 2,
+            },
+        ),
+    ],
+)
+def test_workers_give_the_sequential_record(policy, env_id, kwargs) -> None:
+    """A process per group of tasks, each policy call on the whole batch: the same record as one process
+    (the random policy's batched draws included)."""
+    one = evaluate(policy, env_id, seed=3, workers=1, **kwargs)
+    two = evaluate(policy, env_id, seed=3, workers=2, **kwargs)
+    assert (one["run"]["workers"], two["run"]["workers"]) == (1, 2)
+    assert two.comparable() == one.comparable()
+    assert two["run"]["env_steps"] == one["run"]["env_steps"]
+
+
+def test_meta_world_uses_one_worker_per_core_by_default(monkeypatch) -> None:
+    monkeypatch.setattr("bcmdp.evaluation.protocol._cores", lambda: 2)
+    result = evaluate("zeros", "bcmdp/MT10-ZS-v0", split="test", episodes_per_task=1, max_episode_steps=5)
+    assert result["run"]["workers"] == 2
+    toy = evaluate("zeros", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)
+    assert toy["run"]["workers"] == 1
+    chosen = evaluate(
+        "zeros",
+        "bcmdp/MT10-ZS-v0",
+        split="test",
+        episodes_per_task=1,
+        max_episode_steps=5,
+        vector_strategy="sync",
+    )
+    assert chosen["run"]["workers"] == 1
+
+
+def test_unpicklable_policy_runs_in_one_process_with_a_warning() -> None:
+    kwargs = {"split": "test", "episodes_per_task": 1, "max_episode_steps": 10}
+    with pytest.warns(RuntimeWarning, match="cannot be pickled"):
+        result = evaluate(
+            lambda obs: np.zeros((len(obs["observation"]), 4)), "bcmdp/MT10-ZS-v0", workers=2, **kwargs
+        )
+    assert result["run"]["workers"] == 1
+    assert result.comparable()["tasks"] == evaluate("zeros", "bcmdp/MT10-ZS-v0", workers=1, **kwargs)["tasks"]
+
+
+def test_a_worker_policy_error_is_raised_with_its_task() -> None:
+    with pytest.raises(PolicyError, match="window-open"):
+        evaluate(
+            f"{__name__}:nan_for_window_open",
+            "bcmdp/MT10-ZS-v0",
+            split="test",
+            episodes_per_task=1,
+            max_episode_steps=5,
+            workers=2,
+        )
+
+
+def test_workers_clip_and_warn_like_one_process() -> None:
+    kwargs = {"split": "test", "episodes_per_task": 1, "max_episode_steps": 5}
+    with pytest.warns(ActionClippedWarning):
+        two = evaluate(f"{__name__}:too_large", "bcmdp/MT10-ZS-v0", workers=2, **kwargs)
+    with pytest.warns(ActionClippedWarning):
+        one = evaluate(f"{__name__}:too_large", "bcmdp/MT10-ZS-v0", workers=1, **kwargs)
+    assert two.comparable() == one.comparable()
+    assert two["overall"]["clipped_actions"] == 2 * 5
+
+
+def test_workers_need_a_sync_vector_env() -> None:
+    with pytest.raises(ValueError, match="workers=1"):
+        evaluate(
+            "zeros", "bcmdp/MT10-ZS-v0", split="test", episodes_per_task=1, workers=2, vector_strategy="async"
+        )
+
+
 # -- policies and adapters ------------------------------------------------------------------------------
 
 
@@ -262,4 +358,3 @@ def test_unknown_env_id_and_split_name_the_closest() -> None:
 
 
 # -- records ---------------------------------------------------------------------------------------------
-
