@@ -19,6 +19,7 @@ import pytest
 
 from bcmdp.envs.fast_step import FastStepper, supported
 from bcmdp.envs.fast_step.rotation import matrix_to_quat
+from bcmdp.envs.fast_step.shaping import gaussian, hamacher, long_tail
 from bcmdp.envs.metaworld import MetaWorldBCMDP, scripted_action
 from bcmdp.suites import SUITES
 from bcmdp.tasks import get_task
@@ -160,6 +161,26 @@ def test_fast_step_is_on_by_default_and_off_on_request():
     on = MetaWorldBCMDP(suite="MT10")
     on.reset(seed=0, options={"task": "reach"})
     assert isinstance(on._steppers["reach"], FastStepper)
+
+
+def test_shaping_equals_metaworlds_reward_utils_for_every_argument_type():
+    from metaworld.utils import reward_utils
+
+    rng = np.random.default_rng(0)
+    for i in range(20000):
+        x, lower = rng.uniform(-0.5, 1.0), rng.choice([0.0, 0.01, 0.02])
+        upper, margin = lower + rng.choice([0.0, 0.005, 0.05]), rng.choice([0.0, rng.uniform(0, 0.5)])
+        for convert in (float, np.float64, np.float32):
+            args = (convert(x), lower, upper, convert(margin) if i % 2 else margin)
+            for sigmoid, ours in (("long_tail", long_tail), ("gaussian", gaussian)):
+                ref = reward_utils.tolerance(args[0], bounds=args[1:3], margin=args[3], sigmoid=sigmoid)
+                got = ours(*args)
+                assert _same(got, ref), (sigmoid, args, got, ref)
+        a, b = rng.uniform(0, 1, 2)
+        for pair in ((a, b), (np.float64(a), b), (a, np.float32(b)), (0, b), (0.0, 0.0)):
+            assert _same(hamacher(*pair), reward_utils.hamacher_product(*pair)), pair
+    with pytest.raises(ValueError, match="margin"):
+        long_tail(0.5, 0, 0.1, -1.0)
 
 
 def test_matrix_to_quat_equals_scipy_including_ties_and_non_orthogonal():
