@@ -65,8 +65,10 @@ class FastStepper:
                 np.asarray(env["mocap_high"], dtype=np.float64).tolist(),
             )
         )
-        body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
-        self._hand, self._right_claw, self._left_claw = body("hand"), body("rightclaw"), body("leftclaw")
+        body = mujoco.mjtObj.mjOBJ_BODY
+        self._hand, self._right_claw, self._left_claw = (
+            mujoco.mj_name2id(model, body, name) for name in ("hand", "rightclaw", "leftclaw")
+        )
         self._delta = np.empty(3, dtype=np.float32)
         self._mocap_pos, self._mocap_quat, self._ctrl = data.mocap_pos, data.mocap_quat, data.ctrl
         self._xpos = data.xpos

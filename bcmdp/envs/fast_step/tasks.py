@@ -1113,6 +1113,8 @@ class _Window(Task):
     """Slide a window along x by its handle; the reward only asks to reach the handle and move it."""
 
     handle_site = ""
+    start = ""
+    """The env attribute whose x is the handle's start (Meta-World's two tasks read different ones)."""
     reach = staticmethod(long_tail)
 
     def __init__(self, model, data, env):
@@ -1125,7 +1127,7 @@ class _Window(Task):
         target = env["_target_pos"]
         start = env["window_handle_pos_init"]
         to_target = _scalar_norm(handle[0] - target[0])
-        in_place = long_tail(to_target, 0, 0.05, abs(_scalar_norm(self._start_x() - target[0]) - 0.05))
+        in_place = long_tail(to_target, 0, 0.05, abs(_scalar_norm(env[self.start][0] - target[0]) - 0.05))
         tcp_to_obj = norm(handle - self.tcp())
         reach = self.reach(tcp_to_obj, 0, 0.02, abs(norm(start - env["init_tcp"]) - 0.02))
         reward = 10 * hamacher(reach, in_place)
@@ -1133,29 +1135,24 @@ class _Window(Task):
             float(to_target <= 0.05), float(tcp_to_obj <= 0.05), 1.0, reach, in_place, to_target, reward
         )
 
-    def _start_x(self):
-        raise NotImplementedError
-
 
 class WindowOpen(_Window):
     objects = (Slot(("site", "handleOpenStart"), _ZERO_QUAT),)
     handle_site = "handleOpenStart"
-
-    def _start_x(self):
-        return self.env["obj_init_pos"][0]
+    start = "obj_init_pos"
 
 
 class WindowClose(_Window):
     objects = (Slot(("site", "handleCloseStart"), _ZERO_QUAT),)
     handle_site = "handleCloseStart"
+    start = "window_handle_pos_init"
     reach = staticmethod(gaussian)
-
-    def _start_x(self):
-        return self.env["window_handle_pos_init"][0]
 
 
 class _Handle(Task):
     objects = (Slot(("site", "handleStart"), _ZERO_QUAT),)
+    distance_type: type = float
+    """The type Meta-World's task gives the handle's height error (it differs between the two)."""
 
     def __init__(self, model, data, env):
         super().__init__(model, data, env)
@@ -1166,7 +1163,7 @@ class _Handle(Task):
         handle = self.site_xpos[self._handle].copy()
         start = env["_handle_init_pos"]
         target = env["_target_pos"]
-        to_target = self._height_error(handle[2] - target[2])
+        to_target = self.distance_type(_scalar_norm(handle[2] - target[2]))
         in_place = long_tail(to_target, 0, 0.02, abs(np.float64(_scalar_norm(start[2] - target[2])) - 0.02))
         tcp_to_obj = norm(handle - self.tcp())
         reach = long_tail(tcp_to_obj, 0, 0.02, abs(norm(start - env["init_tcp"]) - 0.02))
@@ -1177,26 +1174,16 @@ class _Handle(Task):
             float(to_target <= 0.02), float(tcp_to_obj <= 0.05), 1.0, reach, in_place, to_target, reward
         )
 
-    @staticmethod
-    def _height_error(dz):
-        raise NotImplementedError
-
 
 class HandlePress(_Handle):
-    @staticmethod
-    def _height_error(dz):
-        return np.float64(_scalar_norm(dz))
+    distance_type = np.float64
 
 
 class HandlePressSide(_Handle):
-    @staticmethod
-    def _height_error(dz):
-        return _scalar_norm(dz)
+    distance_type = float
 
 
 class _HandlePull(Task):
-    objects: tuple[Slot, ...] = ()
-
     def _finish(
         self, action, obs, to_target, start_to_target, pad_thresh, obj_radius, lift_axis, success_distance
     ):
