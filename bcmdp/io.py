@@ -11,11 +11,13 @@ from typing import IO
 
 
 @contextmanager
-def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]:
+def atomic_write(path: str | os.PathLike[str], mode: str = "wb", *, durable: bool = True) -> Iterator[IO]:
     """Open a temporary file beside ``path``; when the block ends without error, flush it to disk and
     rename it over ``path`` (``os.replace``), else delete it.
 
     A crash or Ctrl-C at any moment leaves either the old file or the new one, never a partial one.
+    ``durable=False`` skips the ``fsync`` before the rename: after a power cut the file may then be
+    empty or stale, which suits caches whose readers check what they read (and is much faster).
 
     >>> import tempfile, pathlib
     >>> target = pathlib.Path(tempfile.mkdtemp()) / "out.txt"
@@ -31,7 +33,8 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; these are plain data files
         os.replace(tmp, path)
     except BaseException:

@@ -6,7 +6,8 @@
     python benchmarks/bench_metaworld.py --profile pick-place   # cProfile of both step paths on one task
 
 Stepping (per suite, sync vector envs, the same uniform random actions, rounds interleaved, median):
-``gym.make_vec("bcmdp/<suite>-v0")`` (the fast step, on by default), the same with ``fast_step=False``
+``gym.make_vec("bcmdp/<suite>-v0")`` (the fast step, on by default), its sub-envs stepped one by one
+(what the vector env adds), the same with ``fast_step=False``
 (Meta-World's own step inside bcmdp), ``gym.make_vec("Meta-World/<suite>")``, and the physics floor:
 bcmdp's own simulators driven by the same actions, timing only ``mj_step`` with Meta-World's frame skip
 (5). Prints env steps/s, bcmdp over Meta-World, and bcmdp's step time as a multiple of the floor's
@@ -55,6 +56,16 @@ def vector_rate(envs: gym.vector.VectorEnv, actions: np.ndarray) -> float:
     return actions.shape[0] * actions.shape[1] / (time.perf_counter() - start)
 
 
+def sub_env_rate(envs: gym.vector.VectorEnv, actions: np.ndarray) -> float:
+    """Env steps per second of ``envs``' sub-envs stepped one by one, without the vector env around them."""
+    envs.reset(seed=0)
+    start = time.perf_counter()
+    for step_actions in actions:
+        for env, action in zip(envs.envs, step_actions):
+            env.step(action)
+    return actions.shape[0] * actions.shape[1] / (time.perf_counter() - start)
+
+
 def floor_rate(envs: gym.vector.VectorEnv, actions: np.ndarray) -> float:
     """Env steps per second of physics alone: each sub-env's simulator moved by the same actions as
     Meta-World moves it (mocap target, gripper), timing only ``mj_step(model, data, frame_skip)``."""
@@ -80,9 +91,16 @@ def stepping(suite: str, n_steps: int, rounds: int) -> dict[str, float]:
     slow = gym.make_vec(f"bcmdp/{suite}-v0", fast_step=False)
     theirs = gym.make_vec(f"Meta-World/{suite}", seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, size=(n_steps, fast.num_envs, 4)).astype(np.float32)
-    rates: dict[str, list[float]] = {"bcmdp": [], "bcmdp fast_step=False": [], "Meta-World": [], "floor": []}
+    rates: dict[str, list[float]] = {
+        "bcmdp": [],
+        "bcmdp sub-envs, no vector env": [],
+        "bcmdp fast_step=False": [],
+        "Meta-World": [],
+        "floor": [],
+    }
     for _ in range(rounds):
         rates["bcmdp"].append(vector_rate(fast, actions))
+        rates["bcmdp sub-envs, no vector env"].append(sub_env_rate(fast, actions))
         rates["bcmdp fast_step=False"].append(vector_rate(slow, actions))
         rates["Meta-World"].append(vector_rate(theirs, actions))
         rates["floor"].append(floor_rate(fast, actions))
@@ -190,6 +208,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="vector steps per round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--skip-build", action="store_true")
+    parser.add_argument("--build-only", action="store_true", help="only the MT50 build comparison")
     parser.add_argument("--breakdown", action="store_true", help="per-task breakdown of a step (us)")
     parser.add_argument("--breakdown-steps", type=int, default=300)
     parser.add_argument("--profile", metavar="TASK", help="cProfile both step paths on TASK, then exit")
@@ -204,7 +223,7 @@ def main() -> None:
         return
 
     print(f"CPU: {cpu_description()}; MuJoCo {mujoco.__version__}")
-    for suite in args.suites:
+    for suite in [] if args.build_only else args.suites:
         rates = stepping(suite, args.steps, args.rounds)
         print(
             f"\n{suite} sync stepping, env steps/s (median, {args.rounds} x {args.steps} vector steps):"

@@ -71,9 +71,9 @@ def _model_files(xml_path: Path) -> dict[str, str]:
     compiler's ``meshdir``/``texturedir``/``assetdir``). Every candidate that exists is hashed, the
     including file's folder too, so either reading of a nested reference is covered.
     """
-    root = xml_path.parent
-    documents: list[tuple[Path, ElementTree.ElementTree]] = []
-    pending, seen = [xml_path], set()
+    root = str(xml_path.parent)
+    documents: list[tuple[str, ElementTree.ElementTree]] = []
+    pending, seen = [str(xml_path)], set()
     while pending:  # the XML files: the model and what it includes, recursively
         path = pending.pop()
         if path in seen:
@@ -82,7 +82,7 @@ def _model_files(xml_path: Path) -> dict[str, str]:
         tree = ElementTree.parse(path)
         documents.append((path, tree))
         for element in tree.iter("include"):
-            pending += [c for c in _candidates(root, path, element.get("file", ""), [""]) if c.is_file()]
+            pending += _existing(root, path, element.get("file", ""), [""])
     prefixes = {"meshdir": [""], "texturedir": [""]}
     for _, tree in documents:
         for compiler in tree.iter("compiler"):
@@ -97,26 +97,28 @@ def _model_files(xml_path: Path) -> dict[str, str]:
             if reference is None or element.tag == "include":
                 continue
             kind = "texturedir" if element.tag == "texture" else "meshdir"
-            found = [c for c in _candidates(root, path, reference, prefixes[kind]) if c.is_file()]
+            found = _existing(root, path, reference, prefixes[kind])
             if not found:
                 files[f"missing:{reference}"] = ""
-            files.update((os.path.relpath(c, root), _digest(c)) for c in found)
+            files.update((os.path.relpath(f, root), _digest(f)) for f in found)
     return files
 
 
-def _candidates(root: Path, including: Path, reference: str, prefixes: list[str]) -> set[Path]:
-    paths = {(root / prefix / reference).resolve() for prefix in prefixes}
-    paths.add((including.parent / reference).resolve())
-    return paths
+def _existing(root: str, including: str, reference: str, prefixes: list[str]) -> list[str]:
+    """The files ``reference`` may name: under ``root`` (plus each prefix) or the including file's folder."""
+    candidates = {os.path.normpath(os.path.join(root, prefix, reference)) for prefix in prefixes}
+    candidates.add(os.path.normpath(os.path.join(os.path.dirname(including), reference)))
+    return sorted(c for c in candidates if os.path.isfile(c))
 
 
-def _digest(path: Path) -> str:
+def _digest(path: str) -> str:
     """SHA-256 of a file's bytes, remembered per (path, modification time, size) for this process."""
-    stat = path.stat()
-    key = (str(path), stat.st_mtime_ns, stat.st_size)
+    stat = os.stat(path)
+    key = (path, stat.st_mtime_ns, stat.st_size)
     digest = _file_digests.get(key)
     if digest is None:
-        digest = _file_digests[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        with open(path, "rb") as f:
+            digest = _file_digests[key] = hashlib.sha256(f.read()).hexdigest()
     return digest
 
 
