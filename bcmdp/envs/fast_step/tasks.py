@@ -82,6 +82,14 @@ class _Touching(Task):
     def touching_main(self) -> bool:
         return self.touching(self._main)
 
+    def grasp_info(self, obs, reward, to_target, tcp_to_obj, grasped, in_place, radius=0.07) -> Info:
+        """The info of the pick, push and place tasks: success within ``radius`` of the target,
+        near within 3 cm, and a grasp when both pads touch the object with the gripper open and the
+        object 2 cm above its start."""
+        grasp = float(self.touching_main() and obs[3] > 0 and obs[6] - 0.02 > self.env["obj_init_pos"][2])
+        near = float(tcp_to_obj <= 0.03)
+        return _info(float(to_target <= radius), near, grasp, grasped, in_place, to_target, reward)
+
 
 # -- reaching ----------------------------------------------------------------------------------------
 class Reach(Task):
@@ -121,10 +129,7 @@ class Push(_Touching):
             reward += 1.0 + reward + 5.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.05), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place, radius=0.05)
 
 
 class PushWall(_Touching):
@@ -149,10 +154,7 @@ class PushWall(_Touching):
                 reward = 2 * grasped + 1.0 + 4.0 + 3.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.07), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place)
 
 
 class PushBack(_Touching):
@@ -171,10 +173,7 @@ class PushBack(_Touching):
             reward += 1.0 + 5.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.07), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place)
 
 
 class PickPlace(_Touching):
@@ -211,10 +210,7 @@ class PickPlace(_Touching):
             reward += 1.0 + 5.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.07), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place)
 
 
 class PickPlaceWall(_Touching):
@@ -240,10 +236,7 @@ class PickPlaceWall(_Touching):
                 reward = grasped_mid + 1.0 + 4.0 + 3.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.07), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place)
 
 
 class PickOutOfHole(Task):
@@ -360,10 +353,7 @@ class ShelfPlace(_Touching):
             reward += 1.0 + 5.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.07), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place)
 
 
 class HandInsert(_Touching):
@@ -381,10 +371,7 @@ class HandInsert(_Touching):
             reward += 1.0 + 7.0 * in_place
         if to_target < 0.05:
             reward = 10.0
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.05), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place, radius=0.05)
 
 
 class PegInsertSide(Task):
@@ -512,7 +499,7 @@ class Soccer(_Touching):
 
     def reward(self, action, obs):
         env = self.env
-        obj, opened, target, init = obs[4:7], obs[3], env["_target_pos"], env["obj_init_pos"]
+        obj, target, init = obs[4:7], env["_target_pos"], env["obj_init_pos"]
         tcp_to_obj = norm(obj - self.tcp())
         scaled_to_target = norm((obj - target) * self._SCALE)
         in_place = long_tail(scaled_to_target, 0, 0.07, norm((obj - init) * self._SCALE))
@@ -524,10 +511,7 @@ class Soccer(_Touching):
         if scaled_to_target < 0.07:
             reward = 10.0
         to_target = norm(obj - target)
-        grasp = float(self.touching_main() and opened > 0 and obj[2] - 0.02 > init[2])
-        return reward, _info(
-            float(to_target <= 0.07), float(tcp_to_obj <= 0.03), grasp, grasped, in_place, to_target, reward
-        )
+        return reward, self.grasp_info(obs, reward, to_target, tcp_to_obj, grasped, in_place)
 
 
 class PlateSlide(Task):
