@@ -18,11 +18,16 @@ Prints each wall time (worker start, env build and close included), env steps pe
 protocol's time projected from the measured rate when fewer episodes ran, the speed-up of the workers
 over one process (the goal: at least 1.8x on 2 cores) and of new over old, and whether the records are
 identical (``comparable()``: the fast step gives Meta-World's numbers, workers the sequential record).
+
+On a shared machine the workers can only be as parallel as the cores other jobs leave free, so the
+script first prints how much faster the machine runs N copies of a CPU-bound loop in N processes than
+one after another (N on idle cores), and repeats it after each suite.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import time
 
@@ -38,6 +43,29 @@ def timed_evaluation(env_id: str, episodes: int, seed: int, **kwargs):
     return result, time.perf_counter() - start
 
 
+def _spin(n: int = 3_000_000) -> int:
+    total = 0
+    for i in range(n):
+        total += i
+    return total
+
+
+def available_parallelism(workers: int) -> float:
+    """How much faster ``workers`` copies of a pure-Python loop run in as many processes than in turn."""
+    start = time.perf_counter()
+    for _ in range(workers):
+        _spin()
+    one_by_one = time.perf_counter() - start
+    context = multiprocessing.get_context("spawn")
+    processes = [context.Process(target=_spin) for _ in range(workers)]
+    start = time.perf_counter()
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join()
+    return one_by_one / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suites", nargs="+", default=["MT10"], choices=["MT10", "MT50"])
@@ -50,6 +78,7 @@ def main() -> None:
     args = parser.parse_args()
     old_episodes = args.old_episodes or args.episodes
     print(f"CPU: {cpu_description()}; {args.workers} workers")
+    print(f"available parallelism now: {available_parallelism(args.workers):.2f}x (ideal {args.workers}x)")
 
     for suite in args.suites:
         env_id = f"bcmdp/{suite}-v0"
@@ -79,6 +108,7 @@ def main() -> None:
         print(f"  new workers / old async:  {walls['old, async'] / many:.2f}x faster")
         same = results["new, 1 process"].comparable() == results[f"new, {args.workers} workers"].comparable()
         print(f"  records identical, 1 process vs workers: {same}")
+        print(f"  available parallelism after: {available_parallelism(args.workers):.2f}x")
         if old_episodes == args.episodes:
             old_same = all(
                 results[k].comparable()["tasks"] == results["new, 1 process"].comparable()["tasks"]

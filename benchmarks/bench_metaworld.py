@@ -225,9 +225,7 @@ def main() -> None:
     print(f"CPU: {cpu_description()}; MuJoCo {mujoco.__version__}")
     for suite in [] if args.build_only else args.suites:
         rates = stepping(suite, args.steps, args.rounds)
-        print(
-            f"\n{suite} sync stepping, env steps/s (median, {args.rounds} x {args.steps} vector steps):"
-        )
+        print(f"\n{suite} sync stepping, env steps/s (median, {args.rounds} x {args.steps} vector steps):")
         for name, rate in rates.items():
             print(f"  {name:30s} {rate:9.0f}   ({1e6 / rate:6.1f} us per env step)")
         print(f"  bcmdp / Meta-World:             {rates['bcmdp'] / rates['Meta-World']:.2f}x")

@@ -182,6 +182,7 @@ def _stderr(x: np.ndarray) -> float:
 def learning(seeds: list[int], steps: int) -> None:
     """Toy-suite return and success of CARE after the same number of vector steps through the trainer,
     fp32 vs bf16, with the same seeds (and uniform random actions for reference)."""
+
     def score(policy, seed: int) -> tuple[float, float]:
         rec = evaluate(policy, "bcmdp/Toy-v0", episodes_per_task=10, seed=seed, goals="resample")
         return float(rec["overall"]["mean_return"]), rec.success
