@@ -163,6 +163,9 @@ class MetaWorldBCMDP(gym.Env):
     ``settings`` (a read-only dict that ``json.dumps`` takes) names everything that decides whether two
     numbers are comparable: reward version, normalisation, goals, context keys, descriptions source and
     hash, embedding model, transform and the served table's hash.
+    ``fast_step=True`` (default) steps with :mod:`bcmdp.envs.fast_step`: Meta-World's numbers bit for
+    bit at a fraction of the cost (v2 rewards; ``"v1"`` always runs Meta-World's code), so it is not a
+    setting; ``fast_step=False`` calls Meta-World's own ``step``.
     """
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
