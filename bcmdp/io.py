@@ -1,4 +1,4 @@
-"""Writing files so that nothing half-written is ever left behind."""
+"""Files on disk: where bcmdp caches things, and writing so that nothing half-written is left behind."""
 
 from __future__ import annotations
 
@@ -14,11 +14,13 @@ TEMP_SUFFIX = ".tmp"
 
 
 @contextmanager
-def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]:
+def atomic_write(path: str | os.PathLike[str], mode: str = "wb", *, durable: bool = True) -> Iterator[IO]:
     """Open a temporary file beside ``path``; when the block ends without error, flush it to disk and
     rename it over ``path`` (``os.replace``), else delete it.
 
     A crash or Ctrl-C at any moment leaves either the old file or the new one, never a partial one.
+    ``durable=False`` skips the ``fsync`` before the rename: after a power cut the file may then be
+    empty or stale, which suits caches whose readers check what they read (and is much faster).
 
     >>> import tempfile, pathlib
     >>> target = pathlib.Path(tempfile.mkdtemp()) / "out.txt"
@@ -34,7 +36,8 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; these are plain data files
         os.replace(tmp, path)
     except BaseException:
@@ -76,3 +79,10 @@ def check_writable(path: str | os.PathLike[str]) -> Path:
     except OSError as err:
         raise OSError(f"cannot write {path}: {err.strerror or err}") from None
     return path
+def cache_root() -> Path:
+    """bcmdp's cache folder: ``$BCMDP_CACHE_DIR``, else ``$XDG_CACHE_HOME/bcmdp``, else ``~/.cache/bcmdp``."""
+    explicit = os.environ.get("BCMDP_CACHE_DIR")
+    if explicit:
+        return Path(explicit).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path("~/.cache").expanduser()) / "bcmdp"

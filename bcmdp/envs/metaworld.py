@@ -55,6 +55,8 @@ from bcmdp.envs.common import (
     sub_env_tasks,
     task_in_suite,
 )
+from bcmdp.envs.fast_step import FastStepper, supported
+from bcmdp.envs.model_cache import load_model
 from bcmdp.suites import Suite, get_suite
 from bcmdp.tasks import get_task
 
@@ -62,7 +64,13 @@ VARIATION_TABLE = Path(__file__).resolve().parents[1] / "data" / "variations" / 
 REWARD_VERSIONS = ("v2", "v1")
 GOAL_SLICE = slice(36, 39)
 _FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
-_SIM_EPISODE_ATTRS = ("_prev_obs", "curr_path_length", "_last_stable_obs", "_did_see_sim_exception")
+_SIM_EPISODE_ATTRS = (
+    "_prev_obs",
+    "curr_path_length",
+    "_last_stable_obs",
+    "_did_see_sim_exception",
+    "_target_to_obj_init",  # bin-picking: its reward's margin, set at an episode's first step
+)
 """What a Meta-World env changes while stepping besides the physics (restored when unpickling)."""
 
 
@@ -155,6 +163,28 @@ def _choose_offscreen_backend() -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", backend)
 
 
+def build_sim(env_cls: type[SawyerXYZEnv], **kwargs: Any) -> SawyerXYZEnv:
+    """``env_cls(**kwargs)`` with its MuJoCo model from the compiled-model cache (:mod:`.model_cache`).
+
+    Gymnasium's ``MujocoEnv.__init__`` gets its model and data from ``self._initialize_simulation()``;
+    an instance attribute of that name, set before ``__init__`` runs, answers instead of the method.
+    """
+    sim = env_cls.__new__(env_cls)
+    sim._initialize_simulation = functools.partial(_cached_simulation, sim)
+    env_cls.__init__(sim, **kwargs)
+    del sim._initialize_simulation
+    return sim
+
+
+def _cached_simulation(sim: SawyerXYZEnv) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """What ``MujocoEnv._initialize_simulation`` returns, the model coming from the cache: the
+    offscreen framebuffer grown (never shrunk) to the render size, and fresh data."""
+    model = load_model(sim.fullpath)
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, sim.width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, sim.height)
+    return model, mujoco.MjData(model)
+
+
 class MetaWorldBCMDP(gym.Env):
     """A Meta-World suite (or one of its splits) as a single environment, one task per episode.
 
@@ -174,6 +204,9 @@ class MetaWorldBCMDP(gym.Env):
     ``settings`` (a read-only dict that ``json.dumps`` takes) names everything that decides whether two
     numbers are comparable: reward version, normalisation, goals, context keys, descriptions source and
     hash, embedding model, transform and the served table's hash.
+    ``fast_step=True`` (default) steps with :mod:`bcmdp.envs.fast_step`: Meta-World's numbers bit for
+    bit at a fraction of the cost (v2 rewards; ``"v1"`` always runs Meta-World's code), so it is not a
+    setting; ``fast_step=False`` calls Meta-World's own ``step``.
     """
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 80}
@@ -197,6 +230,7 @@ class MetaWorldBCMDP(gym.Env):
         camera_name: str | None = None,
         width: int = 480,
         height: int = 480,
+        fast_step: bool = True,
         _contexts: TaskContexts | None = None,
     ) -> None:
         self.suite: Suite = get_suite(suite, task=task)
@@ -209,6 +243,7 @@ class MetaWorldBCMDP(gym.Env):
         if render_mode is not None:
             _choose_offscreen_backend()
         self.reward_version = reward_version
+        self.fast_step = fast_step
         self.render_mode = render_mode
         self._render_kwargs = {"camera_name": camera_name, "width": width, "height": height}
         self.sampler = TaskSampler(self.tasks, task_sampling)
@@ -222,6 +257,7 @@ class MetaWorldBCMDP(gym.Env):
         self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._sims: dict[str, SawyerXYZEnv] = {}
+        self._steppers: dict[str, FastStepper] = {}
         self._goal_seed: int | None = None
         self.task: str | None = None
         self.task_id: int | None = None
@@ -232,7 +268,8 @@ class MetaWorldBCMDP(gym.Env):
         sim = self._sims.get(task)
         if sim is None:
             env_cls = ALL_V3_ENVIRONMENTS[get_task(task).env_name]
-            sim = env_cls(
+            sim = build_sim(
+                env_cls,
                 reward_function_version=self.reward_version,
                 render_mode=self.render_mode,
                 **self._render_kwargs,
@@ -240,7 +277,22 @@ class MetaWorldBCMDP(gym.Env):
             # Episode length is the TimeLimit's job; Meta-World's own limit would raise past 500 steps.
             sim.max_path_length = sys.maxsize
             self._sims[task] = sim
+            env_name = get_task(task).env_name
+            # The fast step reproduces the v2 rewards; v1 stays on Meta-World's own code.
+            if self.fast_step and self.reward_version == "v2" and supported(env_name):
+                self._steppers[task] = FastStepper(env_name, sim.model, sim.data, vars(sim))
         return sim
+
+    def _start_episode(self, task: str, variation: int) -> tuple[np.ndarray, dict[str, Any]]:
+        """Meta-World's reset of ``task``'s simulator on goal ``variation``."""
+        sim = self._sim(task)
+        self._set_variation(sim, task, variation)
+        state, sim_info = sim.reset()
+        stepper = self._steppers.get(task)
+        if stepper is not None:
+            space = sim.sawyer_observation_space
+            stepper.begin_episode(space.low, space.high)
+        return state, sim_info
 
     @staticmethod
     def _set_variation(sim: SawyerXYZEnv, task: str, variation: int) -> None:
@@ -266,9 +318,7 @@ class MetaWorldBCMDP(gym.Env):
                 else fixed_variation(self._goal_seed, self.suite.task_id(task))
             )
 
-        sim = self._sim(task)
-        self._set_variation(sim, task, variation)
-        state, sim_info = sim.reset()
+        state, sim_info = self._start_episode(task, variation)
         self.task, self.task_id, self.variation = task, self.suite.task_id(task), int(variation)
         info = {**sim_info, **self._task_info()}
         return self.contexts.observation(state, self.task_id), info
@@ -277,7 +327,8 @@ class MetaWorldBCMDP(gym.Env):
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         action = check_action(action, self.action_space.shape)
-        state, reward, _, _, sim_info = self._sims[self.task].step(action)
+        stepper = self._steppers.get(self.task)
+        state, reward, _, _, sim_info = (stepper or self._sims[self.task]).step(action)
         info = {**sim_info, **self._task_info(), "raw_reward": float(reward)}
         if self.reward_normalizer is not None:
             reward = self.reward_normalizer(self.task_id, float(reward))
@@ -342,12 +393,13 @@ class MetaWorldBCMDP(gym.Env):
         state = self.__dict__.copy()
         sims = state.pop("_sims")
         state["_sims"] = {}
+        state["_steppers"] = {}
         state["_sim_state"] = None
         if self.task is not None:
             sim = sims[self.task]
             physics = np.empty(mujoco.mj_stateSize(sim.model, _FULL_STATE))
             mujoco.mj_getState(sim.model, sim.data, physics, _FULL_STATE)
-            attrs = {k: copy.deepcopy(getattr(sim, k)) for k in _SIM_EPISODE_ATTRS}
+            attrs = {k: copy.deepcopy(getattr(sim, k)) for k in _SIM_EPISODE_ATTRS if hasattr(sim, k)}
             state["_sim_state"] = (physics, attrs)
         return state
 
@@ -356,9 +408,8 @@ class MetaWorldBCMDP(gym.Env):
         self.__dict__.update(state)
         if sim_state is not None:
             physics, attrs = sim_state
-            sim = self._sim(self.task)
-            self._set_variation(sim, self.task, self.variation)
-            sim.reset()
+            self._start_episode(self.task, self.variation)
+            sim = self._sims[self.task]
             mujoco.mj_setState(sim.model, sim.data, physics, _FULL_STATE)
             mujoco.mj_forward(sim.model, sim.data)
             mujoco.mj_setState(sim.model, sim.data, physics, _FULL_STATE)
@@ -370,6 +421,7 @@ class MetaWorldBCMDP(gym.Env):
             sim.close()
             _RENDERING.discard(sim)
         self._sims.clear()
+        self._steppers.clear()
 
 
 @checked_keywords(MetaWorldBCMDP, name="make_vec")
