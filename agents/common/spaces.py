@@ -34,8 +34,9 @@ def _single(space: spaces.Space, key: str) -> spaces.Space:
     return space.spaces[key]
 
 
-def obs_spec(observation_space: spaces.Space, action_space: spaces.Space) -> ObsSpec:
-    """Read the sizes from spaces; accepts the single spaces or a vector env's batched ones."""
+def observation_sizes(observation_space: spaces.Space) -> tuple[int, int, int]:
+    """``(state_dim, n_tasks, embedding_dim)`` of a bcmdp observation space (single or batched);
+    ``embedding_dim`` is 0 when the observation holds no embedding."""
     state = _single(observation_space, "observation")
     task = _single(observation_space, "task_id")
     if isinstance(task, spaces.Discrete):
@@ -44,10 +45,14 @@ def obs_spec(observation_space: spaces.Space, action_space: spaces.Space) -> Obs
         n_tasks = int(np.max(task.nvec))
     else:
         raise ValueError(f"'task_id' must be Discrete or MultiDiscrete, got {task}")
-    batched = isinstance(task, spaces.MultiDiscrete)
-    state_dim = int(state.shape[-1])
     emb = observation_space.spaces.get("embedding")
-    embedding_dim = int(emb.shape[-1]) if emb is not None else 0
+    return int(state.shape[-1]), n_tasks, int(emb.shape[-1]) if emb is not None else 0
+
+
+def obs_spec(observation_space: spaces.Space, action_space: spaces.Space) -> ObsSpec:
+    """Read the sizes from spaces; accepts the single spaces or a vector env's batched ones."""
+    state_dim, n_tasks, embedding_dim = observation_sizes(observation_space)
+    batched = isinstance(_single(observation_space, "task_id"), spaces.MultiDiscrete)
     if not isinstance(action_space, gym.spaces.Box):
         raise ValueError(f"the agents need a Box action space, got {action_space}")
     low, high = action_space.low, action_space.high
