@@ -77,21 +77,35 @@ def interpret(
     if hasattr(encoder, "context_representations"):
         z = encoder.context_representations(table)
         out["context_similarity"] = cosine_similarity(z).tolist()
-    if hasattr(encoder, "attention_weights"):
-        states = states or {}
-        pooled = np.concatenate(list(states.values())) if states else None
-        if pooled is not None and len(pooled) > MAX_STATES:
-            pooled = pooled[np.linspace(0, len(pooled) - 1, MAX_STATES).astype(np.int64)]
-        rows = []
-        for task_id in range(len(suite.tasks)):
-            s = states.get(task_id, pooled)
-            s = None if s is None else s[None]
-            rows.append(encoder.attention_weights(table[task_id : task_id + 1], s)[0])
-        out["attention"] = np.stack(rows).tolist()
+    attention = attention_map(agent, table, states)
+    if attention is not None:
+        out["attention"] = attention.tolist()
         out["attention_states"] = (
             "replay states of each task (pooled for tasks without data)" if states else "zero state"
         )
     return out
+
+
+def attention_map(
+    agent: Any, table: np.ndarray, states: dict[int, np.ndarray] | None = None
+) -> np.ndarray | None:
+    """Each task's attention over the k encoders, ``(n_tasks, k)``, for the rows of the embedding
+    ``table`` (:func:`suite_embeddings`), averaged over ``states`` of that task (``{task_id: (M, S)}``;
+    tasks without states use states pooled over all tasks, or the zero state when there are none);
+    ``None`` for an agent without attention."""
+    encoder = agent.encoder
+    if not hasattr(encoder, "attention_weights"):
+        return None
+    states = states or {}
+    pooled = np.concatenate(list(states.values())) if states else None
+    if pooled is not None and len(pooled) > MAX_STATES:
+        pooled = pooled[np.linspace(0, len(pooled) - 1, MAX_STATES).astype(np.int64)]
+    rows = []
+    for task_id in range(len(table)):
+        s = states.get(task_id, pooled)
+        s = None if s is None else s[None]
+        rows.append(encoder.attention_weights(table[task_id : task_id + 1], s)[0])
+    return np.stack(rows)
 
 
 LABELLED_CELLS = 150
@@ -159,23 +173,43 @@ def write_figures(
         written.append(out_dir / "similarity.png")
 
     if "attention" in data:
-        att = np.asarray(data["attention"])
-        fig, ax = plt.subplots(figsize=(0.7 * att.shape[1] + 3, 0.35 * len(tasks) + 1.5))
-        im = _heatmap(
-            ax,
-            att,
-            tasks,
-            [f"enc {j}" for j in range(att.shape[1])],
-            "attention over the k encoders",
-            vmin=0,
-            vmax=1,
-        )
-        fig.colorbar(im, ax=ax)
+        fig = attention_figure(np.asarray(data["attention"]), tasks)
         with atomic_write(out_dir / "attention.png") as fh:
             fig.savefig(fh, format="png", dpi=120, bbox_inches="tight")
         plt.close(fig)
         written.append(out_dir / "attention.png")
     return written
+
+
+def attention_image(attention: np.ndarray, tasks: Sequence[str], title: str) -> np.ndarray:
+    """:func:`attention_figure` drawn to an ``(H, W, 3)`` uint8 RGB array (for TensorBoard and W&B)."""
+    fig = attention_figure(attention, tasks, title)  # selects the Agg backend before pyplot is imported
+    import matplotlib.pyplot as plt
+
+    try:
+        fig.tight_layout()  # room for the task labels (savefig's bbox_inches="tight" does this for files)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    finally:
+        plt.close(fig)
+
+
+def attention_figure(
+    attention: np.ndarray, tasks: Sequence[str], title: str = "attention over the k encoders"
+):
+    """The ``(n_tasks, k)`` attention heatmap as a matplotlib figure (``attention.png``, and the image the
+    run logger sends to TensorBoard and W&B at each evaluation)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(0.7 * attention.shape[1] + 3, 0.35 * len(tasks) + 1.5))
+    im = _heatmap(
+        ax, attention, tasks, [f"enc {j}" for j in range(attention.shape[1])], title, vmin=0, vmax=1
+    )
+    fig.colorbar(im, ax=ax)
+    return fig
 
 
 def main(argv: Sequence[str] | None = None) -> int:

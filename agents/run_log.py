@@ -1,9 +1,13 @@
-"""Run logs: CSV files and TensorBoard scalars in the run folder, and the hyperparameter table.
+"""Run logs: CSV files, TensorBoard and (opt-in) Weights & Biases in the run folder, and the
+hyperparameter table.
 
 A run folder holds ``train.csv`` (one row per training episode: steps, success, returns, losses,
 throughput), ``eval.csv`` (one row per evaluation and split), ``hparams.md`` (the table printed at
-start) and ``tb/`` (TensorBoard event files, when ``tensorboard`` is installed). CSV rows are plain
-numbers, so ``pandas.read_csv`` or the ``csv`` module read them back.
+start), ``tb/`` (TensorBoard event files, when ``tensorboard`` is installed) and, with ``wandb`` set to
+``offline`` or ``online``, ``wandb/`` (the W&B run; ``wandb sync`` uploads an offline one later). CSV
+rows are plain numbers, so ``pandas.read_csv`` or the ``csv`` module read them back. TensorBoard and
+W&B get the same scalars under the same tags, with the env step per task as their x axis, and at each
+evaluation of a CARE agent the attention weights (a scalar per task and encoder, and a heatmap image).
 """
 
 from __future__ import annotations
@@ -14,12 +18,19 @@ import io
 import math
 import time
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from agents.common.config import field_docs
+from agents.interpret import attention_image
 from bcmdp.io import atomic_write
+
+WANDB_MODES = ("off", "offline", "online")
+"""``off``: no W&B; ``offline``: a local W&B run under ``run_dir/wandb`` (no network, no account);
+``online``: stream to the W&B server (needs ``wandb login``)."""
 
 
 def hparam_rows(sections: Mapping[str, Any]) -> list[tuple[str, str, str, str]]:
@@ -140,13 +151,22 @@ def _cell(value: Any) -> str:
 
 
 class RunLogger:
-    """CSV files (one per stream) plus TensorBoard scalars under ``run_dir``.
+    """CSV files (one per stream) plus TensorBoard scalars under ``run_dir`` and, opt-in, a W&B run.
 
-    ``log("train", step, {...})`` appends a row to ``train.csv`` and writes each number as the
-    TensorBoard scalar ``train/<name>`` at ``step`` (env steps per task).
+    ``log("train", step, {...})`` appends a row to ``train.csv`` and writes each number as the scalar
+    ``train/<name>`` at ``step`` (env steps per task) to TensorBoard and W&B; :meth:`scalars` writes
+    scalars only; :meth:`attention` the attention weights of an evaluation.
     """
 
-    def __init__(self, run_dir: str | Path, tensorboard: bool = True, purge_step: int | None = None) -> None:
+    def __init__(
+        self,
+        run_dir: str | Path,
+        tensorboard: bool = True,
+        purge_step: int | None = None,
+        wandb: str = "off",
+        wandb_project: str = "bcmdp",
+        quiet: bool = False,
+    ) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._csv: dict[str, CSVLog] = {}
@@ -159,6 +179,10 @@ class RunLogger:
             else:
                 # purge_step: a resumed run drops the events a killed run wrote after its checkpoint
                 self.writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=purge_step)
+        self.wandb = (
+            None if wandb == "off" else WandbRun(self.run_dir, wandb, wandb_project, purge_step, quiet)
+        )
+        self._images = True
 
     def csv(self, stream: str) -> CSVLog:
         if stream not in self._csv:
@@ -167,11 +191,51 @@ class RunLogger:
 
     def log(self, stream: str, step: int, metrics: Mapping[str, Any], prefix: str | None = None) -> None:
         self.csv(stream).write(metrics)
+        self.scalars(prefix or stream, step, {k: v for k, v in metrics.items() if k != "step"})
+
+    def scalars(self, prefix: str, step: int, metrics: Mapping[str, Any]) -> None:
+        """Each number of ``metrics`` as the scalar ``<prefix>/<name>`` at ``step``."""
+        numbers = {
+            f"{prefix}/{k}": float(v)
+            for k, v in metrics.items()
+            if isinstance(v, int | float | np.number) and not isinstance(v, bool)
+        }
         if self.writer is not None:
-            tag = prefix or stream
-            for key, value in metrics.items():
-                if isinstance(value, int | float) and not isinstance(value, bool) and key != "step":
-                    self.writer.add_scalar(f"{tag}/{key}", value, step)
+            for tag, value in numbers.items():
+                self.writer.add_scalar(tag, value, step)
+        if self.wandb is not None:
+            self.wandb.log(step, numbers)
+
+    def attention(self, step: int, tasks: Sequence[str], weights: np.ndarray) -> None:
+        """The ``(n_tasks, k)`` attention weights at ``step``: the scalars ``attention/<task>/enc<j>`` and
+        the heatmap image ``attention`` (the image needs matplotlib; without it, scalars only)."""
+        weights = np.asarray(weights)
+        self.scalars(
+            "attention",
+            step,
+            {
+                f"{task}/enc{j}": weights[i, j]
+                for i, task in enumerate(tasks)
+                for j in range(weights.shape[1])
+            },
+        )
+        if not self._images or (self.writer is None and self.wandb is None):
+            return
+        try:
+            image = attention_image(weights, tasks, f"attention over the k encoders, step {step:,}")
+        except ImportError:
+            warnings.warn("matplotlib is not installed; attention logged as scalars only", stacklevel=2)
+            self._images = False
+            return
+        if self.writer is not None:
+            self.writer.add_image("attention", image, step, dataformats="HWC")
+        if self.wandb is not None:
+            self.wandb.image(step, "attention", image)
+
+    def config(self, payload: Mapping[str, Any]) -> None:
+        """The run's configuration (``config.json``'s content) for W&B's run config."""
+        if self.wandb is not None:
+            self.wandb.config(payload)
 
     def text(self, tag: str, text: str, step: int = 0) -> None:
         if self.writer is not None:
@@ -190,3 +254,52 @@ class RunLogger:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+        if self.wandb is not None:
+            self.wandb.close()
+            self.wandb = None
+
+
+class WandbRun:
+    """A Weights & Biases run under ``run_dir/wandb`` whose x axis is ``env_step`` (env steps per task).
+
+    ``mode="offline"`` needs neither network nor account (``wandb sync run_dir/wandb/offline-run-*``
+    uploads it later). A resumed run (``resumed_from``) starts a new W&B run in the same group, named
+    after the run folder and the step it resumed at.
+    """
+
+    def __init__(
+        self, run_dir: Path, mode: str, project: str, resumed_from: int | None = None, quiet: bool = False
+    ) -> None:
+        if mode not in WANDB_MODES[1:]:
+            raise ValueError(f"wandb must be one of {WANDB_MODES}, got {mode!r}")
+        try:
+            import wandb
+        except ImportError as err:
+            raise ImportError(
+                f"--wandb {mode} needs the wandb package: pip install 'bcmdp[wandb]' (or pip install wandb)"
+            ) from err
+        self._wandb = wandb
+        name = run_dir.name if resumed_from is None else f"{run_dir.name}-resumed-{resumed_from}"
+        self.run = wandb.init(
+            mode=mode,
+            dir=str(run_dir),
+            project=project,
+            name=name,
+            group=run_dir.name,
+            settings=wandb.Settings(console="off", silent=quiet),
+        )
+        self.run.define_metric("env_step")
+        self.run.define_metric("*", step_metric="env_step")
+
+    def log(self, step: int, values: Mapping[str, Any]) -> None:
+        if values:
+            self.run.log({"env_step": step, **values})
+
+    def image(self, step: int, tag: str, image: np.ndarray) -> None:
+        self.log(step, {tag: self._wandb.Image(image)})
+
+    def config(self, payload: Mapping[str, Any]) -> None:
+        self.run.config.update(dict(payload), allow_val_change=True)
+
+    def close(self) -> None:
+        self.run.finish()

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -51,7 +51,7 @@ from agents.envs import (
     make_train_envs,
     train_suite,
 )
-from agents.interpret import buffer_states, write_figures
+from agents.interpret import attention_map, buffer_states, suite_embeddings, write_figures
 from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
 from agents.run_log import RunLogger, hparam_table
@@ -129,6 +129,12 @@ class TrainConfig(Config):
     """Write the attention and similarity figures at the end (CARE agents)."""
     tensorboard: bool = True
     """Also log to TensorBoard (``run_dir/tb``) when tensorboard is installed."""
+    wandb: Literal["off", "offline", "online"] = "off"
+    """Also log to Weights & Biases (``run_dir/wandb``, the ``wandb`` extra): ``offline`` writes a local
+    run (no network or account; ``wandb sync`` uploads it later), ``online`` streams it (needs ``wandb
+    login``)."""
+    wandb_project: str = "bcmdp"
+    """The W&B project of the run (with ``--wandb``)."""
     progress: bool = True
     """Show a tqdm progress bar (env steps/s, updates/s, latest success)."""
     agent_overrides: Annotated[
@@ -209,7 +215,15 @@ class NonFiniteTransition(FloatingPointError):
     where, and that the last checkpoint is intact."""
 
 
-RESUMABLE_CHANGES = ("run_dir", "steps_per_task", "progress", "interpret", "tensorboard")
+RESUMABLE_CHANGES = (
+    "run_dir",
+    "steps_per_task",
+    "progress",
+    "interpret",
+    "tensorboard",
+    "wandb",
+    "wandb_project",
+)
 """TrainConfig fields a resumed run may change (the run folder, the budget and display switches)."""
 
 RUN_FILES = (
@@ -223,7 +237,9 @@ RUN_FILES = (
     "similarity.png",
     "checkpoint.pt",
 )
-"""What a run writes into its folder (besides ``eval-<split>.json`` and ``tb/``)."""
+"""What a run writes into its folder (besides ``eval-<split>.json``, ``tb/`` and ``wandb/``)."""
+LOG_DIRS = ("tb", "wandb")
+"""The run folder's TensorBoard and W&B folders."""
 
 
 class StopRequest:
@@ -347,7 +363,14 @@ class Trainer:
         self.resumed_from: int | None = None
         if state is not None:
             self._restore(state)
-        self.logger = RunLogger(self.run_dir, tensorboard=cfg.tensorboard, purge_step=self.resumed_from)
+        self.logger = RunLogger(
+            self.run_dir,
+            tensorboard=cfg.tensorboard,
+            purge_step=self.resumed_from,
+            wandb=cfg.wandb,
+            wandb_project=cfg.wandb_project,
+            quiet=quiet,
+        )
         if self.resumed_from is not None:
             self.logger.truncate_after(self.resumed_from)
 
@@ -450,12 +473,14 @@ class Trainer:
             for key, value in metrics.items():
                 row[f"{split}/{key}"] = value
             row[f"{split}/wall_s"] = time.perf_counter() - t0
-            if self.logger.writer is not None:
-                for key, value in metrics.items():
-                    self.logger.writer.add_scalar(f"{prefix}/{key}", value, self.step)
+            self.logger.scalars(prefix, self.step, metrics)
             if split == self.split:
                 self.latest_success = record.success
         self.logger.csv("eval").write(row)
+        table = suite_embeddings(self.suite, self.cfg.env_kwargs())
+        attention = attention_map(self.agent, table, buffer_states(self.buffer.state, self.buffer.size))
+        if attention is not None:
+            self.logger.attention(self.step, self.suite.tasks, attention)
         self._write_records()
 
     def _write_records(self) -> None:
@@ -563,6 +588,7 @@ class Trainer:
                 "env_settings": dict(self.envs.settings),
             }
             fh.write(json.dumps(payload, indent=1))
+        self.logger.config(payload)
         table = self.hparams()
         with atomic_write(self.run_dir / "hparams.md", "w") as fh:
             fh.write(table + "\n")
@@ -701,7 +727,7 @@ def _claim_run_dir(run_dir: Path, overwrite: bool) -> None:
     if not run_dir.is_dir():
         return
     old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
-    old += sorted(run_dir.glob("eval-*.json")) + ([run_dir / "tb"] if (run_dir / "tb").is_dir() else [])
+    old += sorted(run_dir.glob("eval-*.json")) + [run_dir / d for d in LOG_DIRS if (run_dir / d).is_dir()]
     if not old:
         return
     if not overwrite:

@@ -122,7 +122,8 @@ class CAREEncoder(Encoder):
     # -- interpretability -------------------------------------------------------------------------
     def _table(self, task_embeddings: np.ndarray) -> torch.Tensor:
         device = next(self.parameters()).device
-        return torch.as_tensor(np.asarray(task_embeddings), dtype=torch.float32, device=device)
+        # a copy: tables served by bcmdp are read-only arrays, which torch warns about
+        return torch.tensor(np.asarray(task_embeddings), dtype=torch.float32, device=device)
 
     @torch.no_grad()
     def context_representations(self, task_embeddings: np.ndarray) -> np.ndarray:
