@@ -55,7 +55,7 @@ from agents.interpret import attention_map, buffer_states, suite_embeddings, wri
 from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
 from agents.run_log import RunLogger, hparam_table
-from bcmdp.evaluation import check_settings, evaluate, save_result, training_record
+from bcmdp.evaluation import check_settings, check_video_dependencies, evaluate, save_result, training_record
 from bcmdp.experiments import DEFAULT_EXPERIMENT, env_kwargs_for, get_experiment
 from bcmdp.experiments import ENV_KEYWORDS as EXPERIMENT_ENV_KEYWORDS
 from bcmdp.io import atomic_write, remove_temp_files
@@ -135,6 +135,11 @@ class TrainConfig(Config):
     login``)."""
     wandb_project: str = "bcmdp"
     """The W&B project of the run (with ``--wandb``)."""
+    video_every: int = 0
+    """Record videos at the first evaluation at or after each multiple of this many env steps per task
+    (step 0 included) into ``run_dir/videos/step-<step>/<split>/`` (the ``video`` extra); 0: never."""
+    video_episodes: int = 1
+    """Episodes recorded per task when videos are recorded (one MP4 each)."""
     progress: bool = True
     """Show a tqdm progress bar (env steps/s, updates/s, latest success)."""
     agent_overrides: Annotated[
@@ -190,6 +195,8 @@ def check_config(cfg: TrainConfig) -> None:
         ("eval_episodes", cfg.eval_episodes, 1),
         ("checkpoint_every", cfg.checkpoint_every, 1),
         ("max_episode_steps", cfg.max_episode_steps, 1),
+        ("video_every", cfg.video_every, 0),
+        ("video_episodes", cfg.video_episodes, 1),
     ):
         if value is None and name == "max_episode_steps":
             continue
@@ -207,6 +214,13 @@ def check_config(cfg: TrainConfig) -> None:
     )
     if cfg.eval_vector_strategy is not None:
         check_settings(vector_strategy=cfg.eval_vector_strategy)
+    if cfg.video_every:
+        if cfg.eval_vector_strategy == "async":
+            raise ValueError(
+                "videos are rendered in the evaluating process: use --eval-vector-strategy sync (or leave it "
+                "unset) with --video-every"
+            )
+        check_video_dependencies()
     resolve_device(cfg.device)
 
 
@@ -223,6 +237,8 @@ RESUMABLE_CHANGES = (
     "tensorboard",
     "wandb",
     "wandb_project",
+    "video_every",
+    "video_episodes",
 )
 """TrainConfig fields a resumed run may change (the run folder, the budget and display switches)."""
 
@@ -237,9 +253,9 @@ RUN_FILES = (
     "similarity.png",
     "checkpoint.pt",
 )
-"""What a run writes into its folder (besides ``eval-<split>.json``, ``tb/`` and ``wandb/``)."""
-LOG_DIRS = ("tb", "wandb")
-"""The run folder's TensorBoard and W&B folders."""
+"""What a run writes into its folder (besides ``eval-<split>.json`` and :data:`RUN_FOLDERS`)."""
+RUN_FOLDERS = ("tb", "wandb", "videos")
+"""The run folder's TensorBoard, W&B and video folders."""
 
 
 class StopRequest:
@@ -452,10 +468,20 @@ class Trainer:
         self.saved_step = self.step
 
     # -- evaluation ----------------------------------------------------------------------------------
+    def _video_dir(self) -> Path | None:
+        """Where this evaluation's videos go, if it is the first at or after a multiple of
+        ``video_every`` (decided from the previous evaluation's step, so a resumed run keeps the rule)."""
+        every = self.cfg.video_every
+        previous = (self.evaluations.get(self.split) or [(None, None)])[-1][0]
+        if every <= 0 or (previous is not None and self.step // every <= previous // every):
+            return None
+        return self.run_dir / "videos" / f"step-{self.step}"
+
     def evaluate(self) -> None:
         policy = AgentPolicy(self.agent, name=self.preset)
         splits = [self.split] + ([self.held_out] if self.held_out else [])
         row: dict[str, Any] = {"step": self.step}
+        videos = self._video_dir()
         for split in splits:
             t0 = time.perf_counter()
             record = evaluate(
@@ -465,6 +491,8 @@ class Trainer:
                 vector_strategy=self.cfg.eval_vector_strategy,
                 method=f"{self.preset} (agents.train)",
                 **evaluation_settings(self.cfg.to_dict()),
+                video_dir=None if videos is None else videos / split,
+                video_episodes=self.cfg.video_episodes,
             )
             self.evaluations.setdefault(split, []).append((self.step, dict(record)))
             prefix = "eval" if split == self.split else f"eval_{split}"
@@ -727,7 +755,7 @@ def _claim_run_dir(run_dir: Path, overwrite: bool) -> None:
     if not run_dir.is_dir():
         return
     old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
-    old += sorted(run_dir.glob("eval-*.json")) + [run_dir / d for d in LOG_DIRS if (run_dir / d).is_dir()]
+    old += sorted(run_dir.glob("eval-*.json")) + [run_dir / d for d in RUN_FOLDERS if (run_dir / d).is_dir()]
     if not old:
         return
     if not overwrite:

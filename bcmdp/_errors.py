@@ -23,3 +23,8 @@ def closest(name: object, valid: Iterable[str]) -> str | None:
     """The valid value closest to ``name`` (``difflib``), or None when none is close."""
     close = difflib.get_close_matches(str(name), list(valid), n=1, cutoff=0.5)
     return close[0] if close else None
+
+
+class RenderingUnavailable(RuntimeError):
+    """Offscreen rendering could not start: no usable OpenGL library for the ``MUJOCO_GL`` backend (the
+    message names the package to install)."""

@@ -16,8 +16,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from bcmdp._errors import RenderingUnavailable
 from bcmdp.embeddings import DEFAULT_MODEL, EmbeddingError, embed_tasks, embedding_dim
-from bcmdp.evaluation import DEFAULT_PROTOCOL, PolicyFailure, evaluate, policy_defaults, save_result
+from bcmdp.evaluation import (
+    DEFAULT_PROTOCOL,
+    PolicyFailure,
+    evaluate,
+    policy_defaults,
+    save_result,
+    video_name,
+)
 from bcmdp.evaluation.report import write_report
 from bcmdp.io import check_writable, remove_temp_files
 from bcmdp.registration import all_ids, resolve_id, suite_of
@@ -190,6 +198,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             progress=not args.no_progress,
             trust_pickle=args.trust_pickle,
             policy_options=policy_options,
+            video_dir=args.video,
+            video_episodes=args.video_episodes,
         )
     except KeyboardInterrupt:
         print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
@@ -211,6 +221,10 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         f"mean success {result.success:.3f} over {len(result['tasks'])} tasks; "
         f"{run['env_steps_per_s']:.0f} env steps/s; wrote {path}"
     )
+    if args.video:
+        n = min(args.video_episodes, result["protocol"]["episodes_per_task"])
+        names = [video_name(t["task"], e) for t in result["tasks"] for e in range(n)]
+        print(f"videos: {len(names)} in {args.video} ({names[0]}, ...)")
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -316,6 +330,14 @@ def build_parser() -> argparse.ArgumentParser:
         "agents' allow_new_embeddings=true",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--video",
+        metavar="DIR",
+        default=None,
+        help="also write an MP4 of each task's first --video-episodes episodes to DIR (the video extra; "
+        "the result is the same with or without videos)",
+    )
+    p.add_argument("--video-episodes", type=int, default=1, help="episodes recorded per task (default 1)")
     p.add_argument("--out", required=True, help="result file to write (JSON, written atomically)")
     p.set_defaults(func=cmd_evaluate)
 
@@ -363,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(_policy_frames(err.__cause__), file=sys.stderr)
         print("(--debug shows the full traceback)", file=sys.stderr)
         return 2
-    except (ValueError, TypeError, OSError, EmbeddingError) as err:
+    except (ValueError, TypeError, OSError, ImportError, EmbeddingError, RenderingUnavailable) as err:
         if args.debug:
             raise
         print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)

@@ -30,7 +30,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from metaworld.types import Task
 
-from bcmdp._errors import unknown
+from bcmdp._errors import RenderingUnavailable, unknown
 from bcmdp.context import CONTEXT_KWARGS, TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
@@ -140,6 +140,16 @@ def _choose_offscreen_backend() -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", backend)
 
 
+def _rendering_error(err: BaseException) -> RenderingUnavailable:
+    backend = os.environ.get("MUJOCO_GL", "unset")
+    return RenderingUnavailable(
+        f"offscreen rendering could not start (MUJOCO_GL={backend}: {type(err).__name__}: {err}). Rendering "
+        "without a display needs an OpenGL library: on Debian or Ubuntu `apt-get install libosmesa6` (CPU "
+        "rendering; with MUJOCO_GL unset bcmdp then picks osmesa itself), or a GPU driver with EGL and "
+        "MUJOCO_GL=egl; MUJOCO_GL=glfw needs a display"
+    )
+
+
 class MetaWorldBCMDP(gym.Env):
     """A Meta-World suite (or one of its splits) as a single environment, one task per episode.
 
@@ -207,6 +217,7 @@ class MetaWorldBCMDP(gym.Env):
         self.observation_space = self.contexts.observation_space(state_space(self.suite.tasks))
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._sims: dict[str, SawyerXYZEnv] = {}
+        self._rendered: set[str] = set()  # tasks whose renderer has started
         self._goal_seed: int | None = None
         self.task: str | None = None
         self.task_id: int | None = None
@@ -282,7 +293,13 @@ class MetaWorldBCMDP(gym.Env):
             return None
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before render()")
-        frame = self._sims[self.task].render()
+        if self.task in self._rendered:
+            return self._sims[self.task].render()
+        try:  # the first frame creates the OpenGL context, which fails without a usable library
+            frame = self._sims[self.task].render()
+        except (ImportError, OSError, RuntimeError, AttributeError, mujoco.FatalError) as err:
+            raise _rendering_error(err) from err
+        self._rendered.add(self.task)
         _track_renderer(self)
         return frame
 
@@ -353,6 +370,7 @@ class MetaWorldBCMDP(gym.Env):
         for sim in self._sims.values():
             sim.close()
         self._sims.clear()
+        self._rendered.clear()
         _RENDERING.discard(self)
 
 

@@ -58,6 +58,7 @@ from bcmdp.evaluation.stats import (
     stratified_bootstrap_ci,
     welch_ttest,
 )
+from bcmdp.evaluation.video import VideoRecorder, check_video_dependencies, video_name
 
 __all__ = [
     "DEFAULT_PROTOCOL",
@@ -79,9 +80,11 @@ __all__ = [
     "RandomPolicy",
     "ResultFileError",
     "SB3Policy",
+    "VideoRecorder",
     "ZeroPolicy",
     "as_policy",
     "check_settings",
+    "check_video_dependencies",
     "comparable",
     "evaluate",
     "final_and_best",
@@ -100,6 +103,7 @@ __all__ = [
     "unregister_policy_loader",
     "validate_record",
     "variation_schedule",
+    "video_name",
     "welch_ttest",
     "with_time_series",
 ]

@@ -25,6 +25,7 @@ from bcmdp._errors import unknown
 from bcmdp.envs.common import N_VARIATIONS, check_goals, check_vector_strategy, fixed_variation
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import EvaluationResult, build_record
+from bcmdp.evaluation.video import VideoRecorder
 from bcmdp.registration import TOY_EPISODE_STEPS, resolve_id, suite_of
 
 OUT_OF_RANGE = ("clip", "raise")
@@ -168,6 +169,8 @@ def evaluate(
     progress: bool | Callable[[int, int], None] = False,
     trust_pickle: bool = False,
     policy_options: Mapping[str, str] | None = None,
+    video_dir: str | os.PathLike[str] | None = None,
+    video_episodes: int = 1,
 ) -> EvaluationResult:
     """Evaluate ``policy`` on every task of ``env_id``'s ``split`` under a protocol; returns the record.
 
@@ -191,6 +194,9 @@ def evaluate(
             file; by default an SB3 archive is loaded from its weights and the env's spaces only.
         policy_options: options for the policy loader (e.g. the bundled agents'
             ``allow_new_embeddings``), recorded in the result's ``policy_options``.
+        video_dir: write ``<task>-episode<e>.mp4`` of the first ``video_episodes`` episodes of every task
+            there (:mod:`bcmdp.evaluation.video`; the ``video`` extra). The record is the same with or
+            without videos; rendering runs in this process, so the vector env is sync.
 
     An exception the policy itself raises becomes a :class:`PolicyFailure` naming the step and episode,
     with the policy's exception (and its traceback) as ``__cause__``.
@@ -242,6 +248,8 @@ def evaluate(
     task_ids = [suite.task_id(t) for t in tasks]
     n_tasks = len(tasks)
     strategy = vector_strategy or _default_strategy(suite.family, n_tasks * envs_per_task)
+    if video_dir is not None:
+        strategy = _video_strategy(vector_strategy, strategy)
     make_kwargs = {
         "split": split,
         "max_episode_steps": steps,
@@ -252,8 +260,12 @@ def evaluate(
     if envs_per_task > 1:
         make_kwargs["num_envs"] = n_tasks * envs_per_task
 
-    envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
+    render = {} if video_dir is None else {"render_mode": "rgb_array"}  # not recorded: numbers stay the same
+    envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs, **render)
+    recorder = None
     try:
+        if video_dir is not None:
+            recorder = VideoRecorder(video_dir, envs, video_episodes)
         # bcmdp's vector envs carry .tasks and .settings (both env families; see bcmdp.envs.common)
         sub_tasks = tuple(envs.tasks)  # type: ignore[attr-defined]
         settings = dict(envs.settings)  # type: ignore[attr-defined]
@@ -281,8 +293,11 @@ def evaluate(
             copies=envs_per_task,
             out_of_range=out_of_range,
             progress=progress,
+            recorder=recorder,
         )
     finally:
+        if recorder is not None:
+            recorder.close()
         envs.close()
 
     protocol_section = {
@@ -314,6 +329,22 @@ def evaluate(
         outcome=run,
         policy_options=context.options,
     )
+
+
+def _video_strategy(asked: str | None, default: str) -> str:
+    """Videos render in this process: a sync vector env, said when the default would have been async."""
+    if asked == "async":
+        raise ValueError(
+            "videos are rendered in the evaluating process and need vector_strategy='sync' (or unset); "
+            "drop video_dir to evaluate with one process per sub-env"
+        )
+    if default == "async":
+        warnings.warn(
+            "recording videos: the evaluation runs its sub-envs in this process (a sync vector env) rather "
+            "than one process per sub-env; the record is the same, only slower",
+            stacklevel=3,
+        )
+    return "sync"
 
 
 def _object_name(obj: Any) -> str:
@@ -355,6 +386,7 @@ def _run(
     copies: int,
     out_of_range: str,
     progress: Any,
+    recorder: VideoRecorder | None = None,
 ) -> dict[str, Any]:
     n_tasks = len(tasks)
     n = envs.num_envs
@@ -408,6 +440,8 @@ def _run(
             ret = np.zeros(n)
             hit = np.zeros(n, dtype=bool)
             length = np.zeros(n, dtype=np.int64)
+            if recorder is not None:
+                recorder.start(episode, valid, steps)
             for t in range(steps):
                 raw = _call_policy(policy, obs, "__call__(obs)", t, r, copies, sub_tasks)
                 actions = _check_actions(raw, shape, sub_tasks, t, r, copies)
@@ -436,6 +470,8 @@ def _run(
                 ret += info["raw_reward"]  # the simulator's reward, whether or not the env normalises
                 length += 1
                 hit |= np.asarray(info["success"], dtype=np.float64) > 0
+                if recorder is not None:
+                    recorder.step(t + 1, hit)
                 done = np.asarray(terminated) | np.asarray(truncated)
                 if t < steps - 1 and done.any():
                     i = int(np.flatnonzero(done)[0])
@@ -443,6 +479,8 @@ def _run(
                         f"task {sub_tasks[i]!r} ended its episode at step {t + 1} of {steps}; evaluation "
                         "runs every sub-env in lockstep and needs episodes that end by the time limit"
                     )
+            if recorder is not None:
+                recorder.finish()
             rows, eps = row[valid], episode[valid]
             successes[rows, eps] = hit[valid]
             returns[rows, eps] = ret[valid]

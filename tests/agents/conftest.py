@@ -11,6 +11,15 @@ torch.set_num_threads(1)  # tests run under pytest-xdist; one thread per worker
 
 STATE, TASKS, EMB, ACT = 6, 4, 8, 2
 
+TINY_CARE = [
+    "--set", "hidden_dim=32",
+    "--set", "batch_per_task=8",
+    "--set", "init_steps=40",
+    "--set", "n_experts=3",
+    "--set", "num_threads=1",
+]  # fmt: skip
+"""``agents.train`` arguments for a CARE run of a few seconds on the toy (k = 3 encoders)."""
+
 
 @pytest.fixture
 def small_spaces():

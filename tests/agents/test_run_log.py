@@ -18,14 +18,8 @@ from wandb.proto import wandb_internal_pb2
 import bcmdp
 from agents.run_log import RunLogger, WandbRun
 from agents.train import main, parse
+from tests.agents.conftest import TINY_CARE
 
-TINY = [
-    "--set", "hidden_dim=32",
-    "--set", "batch_per_task=8",
-    "--set", "init_steps=40",
-    "--set", "n_experts=3",
-    "--set", "num_threads=1",
-]  # fmt: skip
 TASKS = bcmdp.get_suite("Toy").tasks
 EVAL_STEPS = [0, 50, 100]
 
@@ -74,7 +68,7 @@ def run(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("logs") / "run"
     argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "care-toy", "--steps-per-task", "100"]
     argv += ["--eval-every", "50", "--eval-episodes", "1", "--run-dir", str(run), "--no-progress"]
-    argv += ["--no-interpret", "--wandb", "offline", "--wandb-project", "bcmdp-tests", *TINY]
+    argv += ["--no-interpret", "--wandb", "offline", "--wandb-project", "bcmdp-tests", *TINY_CARE]
     assert main(argv) == 0
     return run
 
