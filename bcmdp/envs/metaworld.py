@@ -293,10 +293,15 @@ class MetaWorldBCMDP(gym.Env):
             return None
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before render()")
+        sim = self._sims[self.task]
         if self.task in self._rendered:
-            return self._sims[self.task].render()
+            # Each task's simulator has its own OpenGL context and Gymnasium makes one current only when
+            # it switches between one renderer's own viewers; with several (tasks, sub-envs) in a process
+            # the last one made would stay current and this one would draw with its buffers.
+            sim.mujoco_renderer.viewer.make_context_current()
+            return sim.render()
         try:  # the first frame creates the OpenGL context, which fails without a usable library
-            frame = self._sims[self.task].render()
+            frame = sim.render()
         except (ImportError, OSError, RuntimeError, AttributeError, mujoco.FatalError) as err:
             raise _rendering_error(err) from err
         self._rendered.add(self.task)

@@ -8,10 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
 import pytest
 
+import bcmdp  # noqa: F401  (registers the ids)
 from bcmdp.cli import main
 from bcmdp.evaluation import evaluate, video_name
 from bcmdp.evaluation.protocol import _video_strategy
@@ -60,6 +62,24 @@ def test_metaworld_video_from_offscreen_rendering(tmp_path):
     assert frames.shape == (11, 256, 256, 3)  # 64 x 64 renders enlarged 4x for the text
     assert frames[-1][64:].std() > 10  # a rendered scene, not a blank frame
     assert iio.immeta(tmp_path / "reach-episode0.mp4")["fps"] == 80  # Meta-World's render_fps: real time
+
+
+def test_several_metaworld_envs_in_one_process_each_render_their_own_scene():
+    """Each simulator has its own OpenGL context; rendering one after another made another must still
+    draw its own scene (the sync vector env of a video renders its sub-envs in turn)."""
+    envs = [
+        gym.make("bcmdp/MT1-v0", task=t, render_mode="rgb_array", width=64, height=64)
+        for t in ("drawer-open", "window-open")
+    ]
+    for env in envs:
+        env.reset(seed=0)
+    first = envs[0].render()
+    other = envs[1].render()  # a second context, made current
+    again = envs[0].render()
+    np.testing.assert_array_equal(again, first)
+    assert not np.array_equal(other, first)
+    for env in envs:
+        env.close()
 
 
 def test_cli_writes_videos_and_says_where(tmp_path, capsys):
