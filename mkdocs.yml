@@ -57,6 +57,7 @@ nav:
       - training.md
       - results.md
       - fidelity.md
+      - sb3.md
   - Design decisions: design.md
   - API reference:
       - api/bcmdp.md

@@ -260,7 +260,7 @@ def evaluate(
     if envs_per_task > 1:
         make_kwargs["num_envs"] = n_tasks * envs_per_task
 
-    render = {} if video_dir is None else {"render_mode": "rgb_array"}  # not recorded: numbers stay the same
+    render: dict[str, Any] = {} if video_dir is None else {"render_mode": "rgb_array"}  # not in the record
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs, **render)
     recorder = None
     try:
