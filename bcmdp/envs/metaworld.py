@@ -30,7 +30,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from metaworld.types import Task
 
-from bcmdp._errors import unknown
+from bcmdp._errors import RenderingUnavailable, unknown
 from bcmdp.context import CONTEXT_KWARGS, TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
@@ -183,6 +183,14 @@ def _cached_simulation(sim: SawyerXYZEnv) -> tuple[mujoco.MjModel, mujoco.MjData
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, sim.width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, sim.height)
     return model, mujoco.MjData(model)
+def _rendering_error(err: BaseException) -> RenderingUnavailable:
+    backend = os.environ.get("MUJOCO_GL", "unset")
+    return RenderingUnavailable(
+        f"offscreen rendering could not start (MUJOCO_GL={backend}: {type(err).__name__}: {err}). Rendering "
+        "without a display needs an OpenGL library: on Debian or Ubuntu `apt-get install libosmesa6` (CPU "
+        "rendering; with MUJOCO_GL unset bcmdp then picks osmesa itself), or a GPU driver with EGL and "
+        "MUJOCO_GL=egl; MUJOCO_GL=glfw needs a display"
+    )
 
 
 class MetaWorldBCMDP(gym.Env):
@@ -258,6 +266,7 @@ class MetaWorldBCMDP(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._sims: dict[str, SawyerXYZEnv] = {}
         self._steppers: dict[str, FastStepper] = {}
+        self._rendered: set[str] = set()  # tasks whose renderer has started
         self._goal_seed: int | None = None
         self.task: str | None = None
         self.task_id: int | None = None
@@ -349,7 +358,17 @@ class MetaWorldBCMDP(gym.Env):
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before render()")
         sim = self._sims[self.task]
-        frame = sim.render()
+        if self.task in self._rendered:
+            # Each task's simulator has its own OpenGL context and Gymnasium makes one current only when
+            # it switches between one renderer's own viewers; with several (tasks, sub-envs) in a process
+            # the last one made would stay current and this one would draw with its buffers.
+            sim.mujoco_renderer.viewer.make_context_current()
+            return sim.render()
+        try:  # the first frame creates the OpenGL context, which fails without a usable library
+            frame = sim.render()
+        except (ImportError, OSError, RuntimeError, AttributeError, mujoco.FatalError) as err:
+            raise _rendering_error(err) from err
+        self._rendered.add(self.task)
         _track_renderer(sim)
         return frame
 
@@ -422,6 +441,7 @@ class MetaWorldBCMDP(gym.Env):
             _RENDERING.discard(sim)
         self._sims.clear()
         self._steppers.clear()
+        self._rendered.clear()
 
 
 @checked_keywords(MetaWorldBCMDP, name="make_vec")

@@ -43,6 +43,7 @@ from bcmdp.envs.common import (
 )
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import EvaluationResult, build_record
+from bcmdp.evaluation.video import VideoRecorder
 from bcmdp.registration import TOY_EPISODE_STEPS, resolve_id, suite_of
 
 OUT_OF_RANGE = ("clip", "raise")
@@ -169,6 +170,24 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+def _video_workers(workers: int | None, vector_strategy: str | None, family: str, n_tasks: int) -> int:
+    """Videos render in the evaluating process: one process with a sync vector env; said when the
+    default would have used several workers, refused when workers or async were asked for."""
+    if vector_strategy == "async" or (workers is not None and int(workers) > 1):
+        raise ValueError(
+            "videos are rendered in the evaluating process and need one process with a sync vector env: "
+            "leave workers and vector_strategy unset (or workers=1, vector_strategy='sync'), or drop "
+            "video_dir"
+        )
+    if workers is None and _worker_count(None, family, n_tasks, vector_strategy) > 1:
+        warnings.warn(
+            "recording videos: the evaluation runs in this process rather than in one worker per core; "
+            "the record is the same, only slower",
+            stacklevel=3,
+        )
+    return 1
+
+
 def _worker_count(workers: int | None, family: str, n_tasks: int, vector_strategy: str | None) -> int:
     """How many processes run episodes: ``workers`` if given, else one per core (at most one per task)
     for Meta-World, one for the toy (too fast to gain) or when a vector strategy was chosen explicitly."""
@@ -205,6 +224,8 @@ def evaluate(
     progress: bool | Callable[[int, int], None] = False,
     trust_pickle: bool = False,
     policy_options: Mapping[str, str] | None = None,
+    video_dir: str | os.PathLike[str] | None = None,
+    video_episodes: int = 1,
 ) -> EvaluationResult:
     """Evaluate ``policy`` on every task of ``env_id``'s ``split`` under a protocol; returns the record.
 
@@ -232,6 +253,9 @@ def evaluate(
             file; by default an SB3 archive is loaded from its weights and the env's spaces only.
         policy_options: options for the policy loader (e.g. the bundled agents'
             ``allow_new_embeddings``), recorded in the result's ``policy_options``.
+        video_dir: write ``<task>-episode<e>.mp4`` of the first ``video_episodes`` episodes of every task
+            there (:mod:`bcmdp.evaluation.video`; the ``video`` extra). The record is the same with or
+            without videos; rendering runs in this process, so the vector env is sync.
 
     An exception the policy itself raises becomes a :class:`PolicyFailure` naming the step and episode,
     with the policy's exception (and its traceback) as ``__cause__``.
@@ -282,6 +306,8 @@ def evaluate(
     tasks = suite.split(split)
     task_ids = [suite.task_id(t) for t in tasks]
     n_tasks = len(tasks)
+    if video_dir is not None:  # videos render in this process: one sync vector env
+        workers = _video_workers(workers, vector_strategy, suite.family, n_tasks)
     n_workers = _worker_count(workers, suite.family, n_tasks, vector_strategy)
     strategy = vector_strategy or "sync"
     make_kwargs = {
@@ -309,8 +335,12 @@ def evaluate(
 
     # Sub-envs build their simulators on first reset, so this env is cheap; it gives the policy its
     # context, and the policy is loaded here even when workers run it, so a bad spec fails at once.
-    envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
+    render: dict[str, Any] = {} if video_dir is None else {"render_mode": "rgb_array"}  # not in the record
+    envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs, **render)
+    recorder = None
     try:
+        if video_dir is not None:
+            recorder = VideoRecorder(video_dir, envs, video_episodes)
         settings = dict(envs.settings)  # type: ignore[attr-defined]
         context = _policy_context(envs, env_id, episode_plan)
         policy_name = policy if isinstance(policy, str) else _object_name(policy)
@@ -319,8 +349,10 @@ def evaluate(
         run: dict[str, Any] | None = None
         if job is None:
             n_workers = 1
-            run = _run(loaded, envs, episode_plan, progress=progress)
+            run = _run(loaded, envs, episode_plan, progress=progress, recorder=recorder)
     finally:
+        if recorder is not None:
+            recorder.close()
         envs.close()
     if job is not None:
         run = _run_in_workers(job, n_workers, envs_per_task, episode_plan, progress)
@@ -454,8 +486,10 @@ def _run(
     *,
     progress: Any,
     rows: np.ndarray | None = None,
+    recorder: VideoRecorder | None = None,
 ) -> dict[str, Any]:
-    """Run the plan's episodes on the sub-envs ``rows`` of ``envs`` (default: all).
+    """Run the plan's episodes on the sub-envs ``rows`` of ``envs`` (default: all), filming them with
+    ``recorder`` if given (one process only: ``rows`` None).
 
     The policy always sees the whole batch, in the order of ``envs``; with ``rows`` given, the rows of
     the other sub-envs are copies of this process's first row and their actions are dropped.
@@ -522,6 +556,8 @@ def _run(
             ret = np.zeros(len(own))
             hit = np.zeros(len(own), dtype=bool)
             length = np.zeros(len(own), dtype=np.int64)
+            if recorder is not None:  # only in one process (rows is None)
+                recorder.start(episode, valid, steps)
             for t in range(steps):
                 batch = obs if rows is None else _whole_batch(obs, fill)
                 raw = _call_policy(policy, batch, "__call__(obs)", t, r, copies, sub_tasks)
@@ -550,6 +586,8 @@ def _run(
                 ret += info["raw_reward"]  # the simulator's reward, whether or not the env normalises
                 length += 1
                 hit |= np.asarray(info["success"], dtype=np.float64) > 0
+                if recorder is not None:
+                    recorder.step(t + 1, hit)
                 done = np.asarray(terminated) | np.asarray(truncated)
                 if t < steps - 1 and done.any():
                     i = int(own[np.flatnonzero(done)[0]])
@@ -557,6 +595,8 @@ def _run(
                         f"task {sub_tasks[i]!r} ended its episode at step {t + 1} of {steps}; evaluation "
                         "runs every sub-env in lockstep and needs episodes that end by the time limit"
                     )
+            if recorder is not None:
+                recorder.finish()
             counted = valid[own]
             rows_, eps = row[own][counted], episode[own][counted]
             successes[rows_, eps] = hit[counted]
