@@ -182,12 +182,14 @@ RUN_FILES = (
 
 
 class StopRequest:
-    """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once."""
+    """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once.
+    ``says`` is what the first one prints after the signal's name."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, says: str = "finishing this episode, then writing the checkpoint") -> None:
         self.signum: int | None = None
+        self.says = says
         self._previous: dict[int, Any] = {}
 
     @property
@@ -211,7 +213,7 @@ class StopRequest:
         self.signum = signum
         name = signal.Signals(signum).name
         print(
-            f"\n{name}: finishing this episode, then writing the checkpoint (again aborts at once)",
+            f"\n{name}: {self.says} (again aborts at once)",
             file=sys.stderr,
             flush=True,
         )

@@ -41,6 +41,7 @@ HEAVY = {
     "stable_baselines3",
     "sb3_contrib",
     "scipy",
+    "ray",
 }
 """Third-party packages that may be imported inside a function (slow to import, or optional)."""
 LAZY_INTERNAL = {"bcmdp.envs.metaworld"}

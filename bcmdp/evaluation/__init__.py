@@ -47,6 +47,7 @@ from bcmdp.evaluation.records import (
     validate_record,
     with_time_series,
 )
+from bcmdp.evaluation.report import Comparison, compare, plot_learning_curves, plot_task_heatmap
 from bcmdp.evaluation.stats import (
     final_and_best,
     iqm,
@@ -64,6 +65,7 @@ __all__ = [
     "SCHEMA_FILE",
     "SCHEMA_VERSION",
     "ActionClippedWarning",
+    "Comparison",
     "EvaluationResult",
     "FunctionPolicy",
     "OraclePolicy",
@@ -78,6 +80,7 @@ __all__ = [
     "ZeroPolicy",
     "as_policy",
     "comparable",
+    "compare",
     "evaluate",
     "final_and_best",
     "get_protocol",
@@ -87,6 +90,8 @@ __all__ = [
     "load_sb3_model",
     "mean_stderr",
     "performance_profile",
+    "plot_learning_curves",
+    "plot_task_heatmap",
     "register_policy_loader",
     "save_result",
     "stratified_bootstrap_ci",

@@ -240,6 +240,30 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     return path
 
 
+def plot_task_heatmap(comp: Comparison, path: Path) -> Path:
+    """A methods x tasks grid of final success (mean over seeds), each cell written in."""
+    plt = _pyplot()
+    tasks = comp.rows[0].tasks
+    grid = np.array([row.scores[:, [row.tasks.index(t) for t in tasks]].mean(axis=0) for row in comp.rows])
+    labels = [f"{row.method} ({len(row.records)})" for row in comp.rows]
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.55 * len(tasks) + 3.0), max(2.2, 0.42 * len(labels) + 1.6)))
+    image = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
+    for i in range(grid.shape[0]):
+        for j in range(grid.shape[1]):
+            ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                    color="black" if grid[i, j] > 0.6 else "white")  # fmt: skip
+    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=45, ha="right")
+    ax.set_yticks(np.arange(len(labels)), labels)
+    ax.set_xlabel("task")
+    ax.set_ylabel("method (seeds)")
+    ax.set_title(f"Final success per task: {comp.env_id} ({comp.split})")
+    fig.colorbar(image, ax=ax, label="success rate (mean over seeds)", fraction=0.04, pad=0.02)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_performance_profile(comp: Comparison, path: Path, seed: int = 0) -> Path:
     """Fraction of (seed, task) success rates above each threshold, with 95% stratified-bootstrap bands."""
     plt = _pyplot()

@@ -1,0 +1,5 @@
+import sys
+
+from agents.sweep.cli import main
+
+sys.exit(main())

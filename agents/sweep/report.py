@@ -1,0 +1,268 @@
+"""``python -m agents.sweep report``: the paper's tables from run folders.
+
+Runs are grouped by (env id, evaluated split, budget, experiment), then by evaluation protocol (records
+measured differently never share a table: ``bcmdp.evaluation.compare``); within a table each method is a
+row and each run one seed. A row gives, over seeds, the paper's statistic (the best mean over training:
+the highest mean across evaluation points, with the standard error there) and the final one (each seed's
+last evaluation), each with Welch's t-test against the reference method (the suite's CARE unless told),
+the IQM of the final per-task success with its stratified-bootstrap interval, and the paper's own number
+where the table matches one of the paper's (:mod:`agents.sweep.paper`). Every statistic comes from
+``bcmdp.evaluation`` (one home); this module only arranges them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from agents.sweep.paper import CARE, SYSTEMS, PaperTable, family, paper_row, paper_table
+from agents.sweep.results import ResultsError, Run, find_runs
+from bcmdp.evaluation import Comparison, compare, plot_learning_curves, plot_task_heatmap, welch_ttest
+from bcmdp.io import atomic_write
+
+BETTER, WORSE = "*", "°"
+"""Markers beside a figure: ``*`` the reference is significantly better than this row (the paper's mark);
+``°`` this row is significantly better than the reference."""
+
+
+@dataclass
+class Table:
+    """One table of the report: a comparison of methods at one env, split, budget and experiment."""
+
+    env_id: str
+    split: str
+    budget: int
+    experiment: str
+    comparison: Comparison
+    runs: dict[str, list[Run]]
+    """Method -> its runs (one per seed)."""
+    reference: str | None
+    paper: PaperTable | None
+
+    @property
+    def title(self) -> str:
+        return (
+            f"{self.env_id.removeprefix('bcmdp/')}, split {self.split!r}, {self.budget:,} steps per task, "
+            f"experiment {self.experiment!r}"
+        )
+
+    @property
+    def slug(self) -> str:
+        p = self.comparison.protocol
+        name = (
+            f"{self.env_id.removeprefix('bcmdp/')}_{self.split}_{self.budget}_{self.experiment}_"
+            f"{p['name']}-{p['episodes_per_task']}ep-{p['goals']}"
+        )
+        return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
+
+
+def default_reference(methods: Sequence[str], presets: Mapping[str, str]) -> str | None:
+    """The method the t-tests compare against: the one running the paper's CARE preset family
+    (``care``) if present, else the shortest-named CARE variant, else none."""
+    cares = [m for m in methods if SYSTEMS.get(family(presets[m])) == CARE]
+    exact = [m for m in cares if family(presets[m]) == "care" and m == presets[m]]
+    pool = exact or cares
+    return min(pool, key=lambda m: (len(m), m)) if pool else None
+
+
+def tables(
+    runs: Sequence[Run], reference: str | None = None, include_unfinished: bool = False
+) -> list[Table]:
+    """Group the runs into the report's tables."""
+    groups: dict[tuple, list[tuple[Run, dict[str, Any]]]] = {}
+    for run in runs:
+        if not (run.finished or include_unfinished):
+            continue
+        for split, record in run.records.items():
+            key = (run.env_id, split, run.budget, run.experiment)
+            groups.setdefault(key, []).append((run, record))
+    out = []
+    for (env_id, split, budget, experiment), members in sorted(groups.items()):
+        by_method: dict[str, list[Run]] = {}
+        for run, _ in members:
+            by_method.setdefault(run.method, []).append(run)
+        for method, method_runs in by_method.items():
+            seeds = [r.seed for r in method_runs]
+            if len(set(seeds)) != len(seeds):
+                dup = sorted({s for s in seeds if seeds.count(s) > 1})
+                paths = ", ".join(str(r.path) for r in method_runs if r.seed in dup)
+                raise ResultsError(
+                    f"method {method!r} has several runs of seed(s) {dup} on {env_id} at {budget:,} steps "
+                    f"({paths}); report folders that hold each run once"
+                )
+        records = [{**record, "method": run.method} for run, record in members]
+        presets = {run.method: run.preset for run, _ in members}
+        for comp in compare(records):
+            methods = [row.method for row in comp.rows]
+            ref = reference if reference in methods else default_reference(methods, presets)
+            if reference is not None and reference not in methods:
+                ref = None
+            paper = paper_table(env_id, split, budget)
+            rows = {row.method for row in comp.rows}
+            out.append(
+                Table(
+                    env_id,
+                    split,
+                    budget,
+                    experiment,
+                    comp,
+                    {m: sorted(rs, key=lambda r: r.seed) for m, rs in by_method.items() if m in rows},
+                    ref,
+                    paper,
+                )
+            )
+    return out
+
+
+def _marker(values: Sequence[float], ref_values: Sequence[float] | None) -> tuple[str, float | None]:
+    """The significance marker of ``values`` against the reference's, and the p-value (None: untested)."""
+    if ref_values is None or len(values) < 2 or len(ref_values) < 2:
+        return "", None
+    test = welch_ttest(ref_values, values)
+    if not test.significant():
+        return "", test.pvalue
+    return (BETTER if test.statistic > 0 else WORSE), test.pvalue
+
+
+def _pm(mean: float, se: float, digits: int = 2) -> str:
+    return f"{mean:.{digits}f} ± {se:.{digits + 1}f}" if math.isfinite(se) else f"{mean:.{digits}f} ± n/a"
+
+
+def table_markdown(table: Table) -> list[str]:
+    comp = table.comparison
+    ref_row = next((r for r in comp.rows if r.method == table.reference), None)
+    header = [
+        "method",
+        "seeds",
+        "best mean over training (the paper's statistic)",
+        "at step",
+        "final",
+        "IQM of final per-task success [95% CI]",
+    ]
+    if table.paper is not None:
+        header.append(f"paper (`{table.paper.label}`, 10 seeds)")
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
+    for row in comp.rows:
+        best, final = row.figures["best"], row.figures["final"]
+        is_ref = row is ref_row
+        ref_best = (
+            ref_row.figures["best"]["values"] if ref_row and ref_row.figures["best"] and not is_ref else None
+        )
+        ref_final = ref_row.figures["final"]["values"] if ref_row and not is_ref else None
+        name = f"{row.method} (ref)" if is_ref else row.method
+        cells = [name, str(final["n_seeds"])]
+        if best is not None:
+            mark, _ = _marker(best["values"], ref_best)
+            cells += [
+                _pm(best["mean"], best["stderr"]) + (f" {mark}" if mark else ""),
+                f"{best['steps_per_task']:,}",
+            ]
+        else:
+            cells += ["n/a", ""]
+        mark, _ = _marker(final["values"], ref_final)
+        cells.append(_pm(final["mean"], final["stderr"]) + (f" {mark}" if mark else ""))
+        cells.append(f"{row.iqm:.2f} [{row.iqm_ci[0]:.2f}, {row.iqm_ci[1]:.2f}]")
+        if table.paper is not None:
+            paper = paper_row(table.paper, table.runs[row.method][0].preset)
+            cells.append(
+                f"{_pm(paper.mean, paper.stderr)}{' *' if paper.marked else ''} ({paper.system})"
+                if paper
+                else ""
+            )
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "n/a"
+    h, rest = divmod(int(round(seconds)), 3600)
+    return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
+
+
+def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfinished: Sequence[Run]) -> str:
+    lines = [
+        "# Sweep report",
+        "",
+        "Success is the fraction of evaluation episodes solved at any step, averaged over the split's tasks; "
+        "each run is one seed. **Best mean over training**: the highest mean over seeds across evaluation "
+        "points, with the standard error over seeds at that point (the CARE paper's statistic; optimistic). "
+        "**Final**: mean ± standard error over seeds of each seed's last evaluation. Markers: `*` the "
+        "reference method (ref) is better by Welch's two-sided t-test at p < 0.05 on those per-seed values "
+        f"(the paper's mark), `{WORSE}` this method is better than the reference. **IQM**: interquartile "
+        "mean of all (seed, task) final success rates with a 95% stratified bootstrap interval (Agarwal et "
+        "al. 2021). **Paper**: the paper's best mean ± s.e. over its 10 seeds for the row the preset runs, "
+        "its `*` as printed; its runs used Meta-World v1 (see docs/fidelity.md).",
+    ]
+    for table in tables:
+        comp = table.comparison
+        p = comp.protocol
+        lines += ["", f"## {table.title}", ""]
+        lines += table_markdown(table)
+        lines += [
+            "",
+            f"Protocol `{p['name']}`: {p['episodes_per_task']} episodes per task of {p['max_episode_steps']} "
+            f"steps, goals {p['goals']}"
+            + (f", overrides {p['overrides']}" if p.get("overrides") else "")
+            + ". Wall time per run: "
+            + "; ".join(
+                f"{m} " + ", ".join(f"s{r.seed} {_duration(r.wall_s)}" for r in runs)
+                for m, runs in table.runs.items()
+            )
+            + ".",
+        ]
+        partial = [r for rs in table.runs.values() for r in rs if not r.finished]
+        if partial:
+            lines.append(
+                "Unfinished (included as asked): "
+                + ", ".join(f"{r.method} s{r.seed} at {r.last_step:,} of {r.total_steps:,}" for r in partial)
+                + "."
+            )
+        for name in plots.get(table.slug, ()):
+            lines += ["", f"![{name}]({name})"]
+    if unfinished:
+        lines += ["", "## Runs not reported (short of their budget)", ""]
+        lines += [
+            f"- {r.path}: {r.method} s{r.seed}, step {r.last_step:,} of {r.total_steps:,}" for r in unfinished
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def write_sweep_report(
+    roots: Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    reference: str | None = None,
+    include_unfinished: bool = False,
+    plots: bool = True,
+) -> Path:
+    """Read every run folder under ``roots``; write ``report.md`` and its PNGs into ``out_dir``."""
+    runs = find_runs(*roots)
+    if not runs:
+        raise ResultsError(
+            f"no run folders (config.json with eval-*.json) under {', '.join(map(str, roots))}"
+        )
+    found = tables(runs, reference=reference, include_unfinished=include_unfinished)
+    unfinished = [] if include_unfinished else [r for r in runs if not r.finished]
+    if not found:
+        raise ResultsError(
+            f"none of the {len(runs)} runs has reached its budget yet; pass --include-unfinished to report "
+            "them"
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    made: dict[str, list[str]] = {}
+    if plots:
+        for table in found:
+            names = made.setdefault(table.slug, [])
+            curve = plot_learning_curves(table.comparison, out / f"{table.slug}_curves.png")
+            if curve is not None:
+                names.append(curve.name)
+            names.append(plot_task_heatmap(table.comparison, out / f"{table.slug}_tasks.png").name)
+    md = out / "report.md"
+    with atomic_write(md, "w") as fh:
+        fh.write(markdown(found, made, unfinished))
+    return md

@@ -1,0 +1,196 @@
+"""Run folders as results: found under any folder, read from their own files, exported, adopted.
+
+A run folder is any folder with an ``agents.train`` ``config.json`` and at least one ``eval-<split>.json``
+record; its config says its preset, seed, env, experiment and budget, so runs started by hand, sweep
+cells and exported records are read alike. Nothing here needs the checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import bcmdp
+from agents.sweep.grid import Cell, method_label
+from agents.sweep.state import STATE_FILE, read_json
+from bcmdp.evaluation import ResultFileError, load_result
+from bcmdp.io import atomic_write
+
+EXPORT_FILES = ("config.json", "eval.csv", STATE_FILE)
+"""What :func:`export` copies besides the ``eval-<split>.json`` records (all small text files)."""
+
+
+class ResultsError(ValueError):
+    """Run folders that cannot be read or written as asked; the message names the folder and the fix."""
+
+
+@dataclass
+class Run:
+    """One run folder, read."""
+
+    path: Path
+    config: dict[str, Any]
+    records: dict[str, dict[str, Any]]
+    """``{split: evaluation record with its time series}``."""
+    state: dict[str, Any] = field(default_factory=dict)
+    """The sweep's ``cell.json`` when the run is a sweep cell."""
+
+    @property
+    def train(self) -> dict[str, Any]:
+        return self.config["train"]
+
+    @property
+    def preset(self) -> str:
+        return self.config["preset"]
+
+    @property
+    def method(self) -> str:
+        """The method's name: the sweep cell's label, else the preset with its changes."""
+        return self.state.get("method") or method_label(self.preset, self.train.get("agent_overrides", ()))
+
+    @property
+    def env_id(self) -> str:
+        return self.train["env_id"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.train["seed"])
+
+    @property
+    def experiment(self) -> str:
+        return self.train.get("experiment", "bcmdp")
+
+    @property
+    def budget(self) -> int:
+        return int(self.train["steps_per_task"])
+
+    @property
+    def total_steps(self) -> int:
+        """The budget rounded up to whole episodes (where the trainer stops)."""
+        horizon = int(self.train["max_episode_steps"])
+        return -(-self.budget // horizon) * horizon
+
+    @property
+    def last_step(self) -> int:
+        return max((max(r["time_series"]["steps_per_task"]) for r in self.records.values()), default=0)
+
+    @property
+    def finished(self) -> bool:
+        return self.last_step >= self.total_steps
+
+    @property
+    def wall_s(self) -> float | None:
+        """Wall time of all its attempts (the sweep's record), else the sum of its episodes' and
+        evaluations' times from the CSV logs (which leaves out start-up and checkpoints)."""
+        if "total_wall_s" in self.state:
+            return float(self.state["total_wall_s"])
+        total = 0.0
+        for name, column in (("train.csv", "wall_s"), ("eval.csv", None)):
+            try:
+                with open(self.path / name, newline="") as fh:
+                    for row in csv.DictReader(fh):
+                        keys = [column] if column else [k for k in row if k.endswith("/wall_s")]
+                        total += sum(float(row[k]) for k in keys if row.get(k))
+            except (FileNotFoundError, ValueError):
+                continue
+        return total or None
+
+
+def read_run(path: Path) -> Run | None:
+    """The run in ``path``, or None when the folder holds no trainer run with an evaluation."""
+    config = read_json(path / "config.json")
+    if not isinstance(config, dict) or "train" not in config or "preset" not in config:
+        return None
+    records = {}
+    for rec_path in sorted(path.glob("eval-*.json")):
+        try:
+            record = load_result(rec_path)
+        except ResultFileError as err:
+            raise ResultsError(str(err)) from None
+        if record.get("time_series"):
+            records[record["split"]] = dict(record)
+    if not records:
+        return None
+    return Run(path, config, records, read_json(path / STATE_FILE) or {})
+
+
+def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
+    """Every run folder under ``roots`` (symlinks followed, each folder once however it is reached),
+    in path order."""
+    seen: set[Path] = set()
+    runs = []
+    for root in roots:
+        root = Path(root)
+        if not root.is_dir():
+            raise ResultsError(f"{root} is not a folder")
+        for here, dirs, files in os.walk(root, followlinks=True):
+            dirs.sort()
+            if "config.json" not in files:
+                continue
+            real = Path(here).resolve()
+            if real in seen:
+                continue
+            seen.add(real)
+            run = read_run(Path(here))
+            if run is not None:
+                runs.append(run)
+            dirs[:] = [d for d in dirs if d != "tb"]
+    return runs
+
+
+def export(
+    root: str | os.PathLike[str], dest: str | os.PathLike[str], include_unfinished: bool = False
+) -> list[Path]:
+    """Copy each finished run's small records (``eval-<split>.json``, :data:`EXPORT_FILES`) from under
+    ``root`` to the same relative folder under ``dest``; returns the folders written."""
+    root, dest = Path(root), Path(dest)
+    if dest.resolve() == root.resolve() or root.resolve() in dest.resolve().parents:
+        raise ResultsError(f"export into another folder than the sweep's own ({root})")
+    out = []
+    for run in find_runs(root):
+        if not (run.finished or include_unfinished):
+            continue
+        target = dest / run.path.relative_to(root)
+        names = [p.name for p in sorted(run.path.glob("eval-*.json"))] + [
+            n for n in EXPORT_FILES if (run.path / n).is_file()
+        ]
+        for name in names:
+            with open(run.path / name, "rb") as src, atomic_write(target / name) as dst:
+                shutil.copyfileobj(src, dst)
+        out.append(target)
+    return out
+
+
+def cell_of(config: dict[str, Any]) -> Cell:
+    """The sweep cell a hand-started run is (preset and changes, seed, env, split, budget, experiment)."""
+    train = config["train"]
+    overrides = tuple(o for o in train.get("agent_overrides", ()) if not o.startswith("num_threads="))
+    return Cell(
+        preset=config["preset"],
+        seed=int(train["seed"]),
+        env_id=bcmdp.resolve_id(train["env_id"]),
+        split=train.get("split"),
+        steps_per_task=int(train["steps_per_task"]),
+        experiment=train.get("experiment", "bcmdp"),
+        overrides=overrides,
+    )
+
+
+def adopt(run_dir: str | os.PathLike[str], root: str | os.PathLike[str]) -> Path:
+    """Link ``run_dir`` into the sweep ``root`` at the folder of the cell it is; returns the link."""
+    run_dir = Path(run_dir).resolve()
+    config = read_json(run_dir / "config.json")
+    if not isinstance(config, dict) or "train" not in config:
+        raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
+    link = Path(root) / cell_of(config).path
+    if link.is_symlink() and link.resolve() == run_dir:
+        return link
+    if link.exists() or link.is_symlink():
+        raise ResultsError(f"{link} already exists; the sweep has its own run of that cell")
+    link.parent.mkdir(parents=True, exist_ok=True)
+    link.symlink_to(run_dir, target_is_directory=True)
+    return link

@@ -1,0 +1,235 @@
+"""What a cell's folder says about it, and what the sweep does with it next.
+
+A cell's folder is a normal run folder (``config.json``, ``checkpoint.pt``, ``eval-<split>.json``, ...)
+plus two files of the sweep's: ``cell.json`` (status, exit code, wall time, the tail of the log; written
+atomically at each start and end) and ``cell.log`` (the trainer's output, appended per attempt).
+
+The truth about progress is the checkpoint's counters (what a resume continues from); ``cell.json`` adds
+what the checkpoint cannot say: that the last attempt failed. A folder with no ``cell.json`` (a run
+started by hand, or adopted) is judged by its checkpoint alone.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from agents.checkpoint import CHECKPOINT_NAME
+from agents.sweep.grid import EXECUTION_OVERRIDES, Cell, GridError
+from agents.trainer import RUN_FILES
+from bcmdp.io import atomic_write
+
+STATE_FILE = "cell.json"
+LOG_FILE = "cell.log"
+LOG_TAIL_LINES = 25
+LOG_LINE_CHARS = 300
+
+FINISHED, STOPPED, FAILED, RUNNING = "finished", "stopped", "failed", "running"
+STOP_EXIT_CODES = (130, 143)
+"""``agents.train`` exits 128 + the signal when Ctrl-C or SIGTERM stopped it with a checkpoint."""
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except json.JSONDecodeError as err:
+        raise GridError(
+            f"{path} is not valid JSON ({err}); delete it or the folder to start the cell again"
+        ) from None
+
+
+def read_state(run_dir: Path) -> dict[str, Any] | None:
+    """The cell's ``cell.json``, or None."""
+    return read_json(run_dir / STATE_FILE)
+
+
+def write_state(run_dir: Path, state: Mapping[str, Any]) -> None:
+    with atomic_write(run_dir / STATE_FILE, "w") as fh:
+        fh.write(json.dumps(dict(state), indent=1) + "\n")
+
+
+def log_tail(run_dir: Path, lines: int = LOG_TAIL_LINES, since: int = 0) -> str:
+    """The last ``lines`` lines of ``cell.log`` after byte ``since`` (this attempt's output)."""
+    try:
+        with open(run_dir / LOG_FILE, "rb") as fh:
+            fh.seek(since)
+            text = fh.read().decode(errors="replace")
+    except FileNotFoundError:
+        return ""
+    tail = text.rstrip("\n").splitlines()[-lines:]
+    return "\n".join(line if len(line) <= LOG_LINE_CHARS else line[:LOG_LINE_CHARS] + " ..." for line in tail)
+
+
+def checkpoint_counters(run_dir: Path) -> tuple[int, int] | None:
+    """``(steps per task done, steps per task of the budget)`` from the run's checkpoint, or None when it
+    has none. The file is memory-mapped, so only the counters are read (not the replay buffer)."""
+    path = run_dir / CHECKPOINT_NAME
+    if not path.is_file():
+        return None
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        counters = data["counters"]
+        return int(counters["step"]), int(counters["total_steps"])
+    except Exception as err:  # a truncated or foreign file: the resume will say what is wrong
+        raise UnreadableCheckpoint(f"{path}: {type(err).__name__}: {str(err).splitlines()[0][:160]}") from err
+
+
+class UnreadableCheckpoint(ValueError):
+    """A checkpoint whose counters cannot be read."""
+
+
+def holds_run(run_dir: Path) -> bool:
+    """Whether the folder holds any file of a trainer run."""
+    return run_dir.is_dir() and (
+        any((run_dir / n).exists() for n in RUN_FILES) or any(run_dir.glob("eval-*.json"))
+    )
+
+
+def latest_step(run_dir: Path) -> int | None:
+    """The ``step`` of the last row of the run's ``train.csv`` (cheap: reads the file's end only)."""
+    path = run_dir / "train.csv"
+    try:
+        with open(path, "rb") as fh:
+            header = fh.readline().decode()
+            fh.seek(0, os.SEEK_END)
+            size = fh.tell()
+            fh.seek(max(0, size - 4096))
+            lines = fh.read().decode(errors="replace").strip().splitlines()
+    except FileNotFoundError:
+        return None
+    if not header or not lines or lines[-1].startswith(header.strip()):
+        return None
+    row = next(csv.reader(io.StringIO(lines[-1])), [])
+    names = header.strip().split(",")
+    try:
+        return int(float(row[names.index("step")]))
+    except (ValueError, IndexError):
+        return None
+
+
+def live_trainer(run_dir: Path) -> int | None:
+    """The pid of a process on this machine that trains in ``run_dir`` (an ``agents.train`` whose
+    ``--run-dir`` or ``--resume`` is this folder), or None. Reads ``/proc``; elsewhere always None."""
+    target = run_dir.resolve()
+    proc = Path("/proc")
+    if not proc.is_dir():
+        return None
+    for entry in proc.iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            args = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
+            if not any("agents.train" in a or a.endswith("bcmdp-train") for a in args):
+                continue
+            cwd = Path(os.readlink(entry / "cwd"))
+        except OSError:
+            continue
+        for i, arg in enumerate(args):
+            value = None
+            if arg in ("--run-dir", "--resume", "--config.run-dir") and i + 1 < len(args):
+                value = args[i + 1]
+            elif arg.startswith(("--run-dir=", "--resume=")):
+                value = arg.split("=", 1)[1]
+            if value and (cwd / value).resolve() == target:
+                return int(entry.name)
+    return None
+
+
+def run_identity(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A run folder's ``config.json`` in the terms of :meth:`Cell.identity`."""
+    train = config["train"]
+    overrides = [o for o in train.get("agent_overrides", []) if o.split("=", 1)[0] not in EXECUTION_OVERRIDES]
+    return {**train, "preset": config["preset"], "overrides": sorted(overrides)}
+
+
+def mismatches(cell: Cell, config: Mapping[str, Any]) -> list[str]:
+    """How a run folder's config differs from the cell (empty: it is this cell's run)."""
+    have = run_identity(config)
+    want = cell.identity()
+    out = []
+    for key, value in want.items():
+        saved = have.get(key)
+        if isinstance(saved, list) and isinstance(value, tuple):
+            saved = tuple(saved)
+        if saved != value:
+            out.append(f"{key}: the run has {saved!r}, the cell {value!r}")
+    return out
+
+
+ACTIONS = {
+    "start": "start",
+    "restart": "start again (the folder has no checkpoint yet)",
+    "resume": "resume",
+    "finished": "skip (finished)",
+    "failed": "skip (failed; --retry-failed reruns it)",
+    "running": "skip (running)",
+}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the sweep will do with a cell."""
+
+    cell: Cell
+    run_dir: Path
+    action: str
+    """``start``, ``restart``, ``resume`` (run it) or ``finished``, ``failed``, ``running`` (skip it)."""
+    step: int = 0
+    """Steps per task already trained (from the checkpoint)."""
+    note: str = ""
+
+    @property
+    def runs(self) -> bool:
+        return self.action in ("start", "restart", "resume")
+
+    def describe(self) -> str:
+        text = ACTIONS[self.action]
+        if self.action == "resume":
+            text += f" from step {self.step:,}"
+        elif self.action == "finished":
+            text += f" at {self.step:,} steps per task"
+        return text + (f" ({self.note})" if self.note else "")
+
+
+def plan(cell: Cell, root: Path, retry_failed: bool = False) -> Plan:
+    """The next action for ``cell`` under the sweep ``root``; a folder that holds another run is a
+    :class:`GridError` (nothing is overwritten that the sweep did not make for this cell)."""
+    run_dir = root / cell.path
+    pid = live_trainer(run_dir) if run_dir.exists() else None
+    if pid is not None:
+        return Plan(cell, run_dir, "running", note=f"an agents.train process, pid {pid}, trains in it")
+    config = read_json(run_dir / "config.json")
+    if config is not None:
+        wrong = mismatches(cell, config)
+        if wrong:
+            raise GridError(
+                f"{run_dir} holds another run than the cell {cell.name}: {'; '.join(wrong)}. Move that "
+                "folder away, or change the grid to match it"
+            )
+    state = read_state(run_dir) or {}
+    try:
+        counters = checkpoint_counters(run_dir)
+    except UnreadableCheckpoint as err:
+        counters, note = None, f"its checkpoint is unreadable: {err}"
+    else:
+        note = ""
+    if counters is not None and counters[0] >= counters[1]:
+        return Plan(cell, run_dir, "finished", step=counters[0])
+    if state.get("status") == FAILED and not retry_failed:
+        return Plan(cell, run_dir, "failed", step=counters[0] if counters else 0,
+                    note=f"exit code {state.get('exit_code')}")  # fmt: skip
+    if counters is not None or note:
+        return Plan(cell, run_dir, "resume", step=counters[0] if counters else 0, note=note)
+    if holds_run(run_dir):
+        return Plan(cell, run_dir, "restart")
+    return Plan(cell, run_dir, "start")
