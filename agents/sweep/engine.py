@@ -348,7 +348,9 @@ def _drive(
                 step = latest_step(refs[ref].run_dir)
                 if step is not None:
                     done_steps[name] = max(done_steps[name], step)
-            bar.n = min(budget, sum(done_steps[n] * tasks[n] for n in done_steps))
+            delta = min(budget, sum(done_steps[n] * tasks[n] for n in done_steps)) - bar.n
+            if delta > 0:
+                bar.update(delta)  # through update(), so the rate and the ETA follow
             bar.set_postfix_str(f"{n_done}/{len(refs)} cells", refresh=True)
     except KeyboardInterrupt:
         for ref in pending:

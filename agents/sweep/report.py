@@ -177,11 +177,13 @@ def table_markdown(table: Table) -> list[str]:
     return lines
 
 
-def _duration(seconds: float | None) -> str:
+def _wall(run: Run) -> str:
+    seconds, exact = run.wall_time()
     if seconds is None:
         return "n/a"
     h, rest = divmod(int(round(seconds)), 3600)
-    return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
+    text = f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
+    return text if exact else f"~{text}"
 
 
 def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfinished: Sequence[Run]) -> str:
@@ -208,10 +210,9 @@ def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfini
             f"Protocol `{p['name']}`: {p['episodes_per_task']} episodes per task of {p['max_episode_steps']} "
             f"steps, goals {p['goals']}"
             + (f", overrides {p['overrides']}" if p.get("overrides") else "")
-            + ". Wall time per run: "
+            + ". Wall time per run (~: from the logs, start-up left out): "
             + "; ".join(
-                f"{m} " + ", ".join(f"s{r.seed} {_duration(r.wall_s)}" for r in runs)
-                for m, runs in table.runs.items()
+                f"{m} " + ", ".join(f"s{r.seed} {_wall(r)}" for r in runs) for m, runs in table.runs.items()
             )
             + ".",
         ]

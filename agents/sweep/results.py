@@ -82,12 +82,12 @@ class Run:
     def finished(self) -> bool:
         return self.last_step >= self.total_steps
 
-    @property
-    def wall_s(self) -> float | None:
-        """Wall time of all its attempts (the sweep's record), else the sum of its episodes' and
-        evaluations' times from the CSV logs (which leaves out start-up and checkpoints)."""
+    def wall_time(self) -> tuple[float | None, bool]:
+        """``(seconds, exact)``: the wall time of all its attempts from the sweep's record, else (not
+        exact) the sum of its episodes' and evaluations' times from the CSV logs, which leaves out
+        start-up and checkpoints."""
         if "total_wall_s" in self.state:
-            return float(self.state["total_wall_s"])
+            return float(self.state["total_wall_s"]), True
         total = 0.0
         for name, column in (("train.csv", "wall_s"), ("eval.csv", None)):
             try:
@@ -97,7 +97,7 @@ class Run:
                         total += sum(float(row[k]) for k in keys if row.get(k))
             except (FileNotFoundError, ValueError):
                 continue
-        return total or None
+        return (total or None), False
 
 
 def read_run(path: Path) -> Run | None:
@@ -128,17 +128,15 @@ def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
         if not root.is_dir():
             raise ResultsError(f"{root} is not a folder")
         for here, dirs, files in os.walk(root, followlinks=True):
-            dirs.sort()
-            if "config.json" not in files:
-                continue
             real = Path(here).resolve()
-            if real in seen:
+            if real in seen:  # reached again through a link (or a link loop)
+                dirs[:] = []
                 continue
             seen.add(real)
-            run = read_run(Path(here))
+            dirs[:] = sorted(d for d in dirs if d != "tb")
+            run = read_run(Path(here)) if "config.json" in files else None
             if run is not None:
                 runs.append(run)
-            dirs[:] = [d for d in dirs if d != "tb"]
     return runs
 
 

@@ -1,0 +1,319 @@
+"""agents.sweep on a real local Ray instance with tiny toy cells: the table, idempotent reruns, a stopped
+sweep resuming to the uninterrupted result, a failing cell reported while the others finish, and bad
+grids refused before anything starts."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agents.checkpoint import load_checkpoint
+from agents.sweep import engine
+from agents.sweep.cli import main
+from agents.sweep.grid import Grid, GridError, budget_name, expand, load_file, parse_budget, parse_seeds
+from agents.sweep.paper import CARE, MT_SAC, paper_row, paper_table
+from agents.sweep.report import BETTER, WORSE, _marker, write_sweep_report
+from agents.sweep.results import adopt, export, find_runs
+from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
+
+ray = pytest.importorskip("ray")
+
+# small enough that a cell's training takes seconds; valid for both presets
+TINY = ("hidden_dim=32", "hidden_layers=1", "batch_per_task=8", "init_steps=50", "buffer_capacity=4000")
+TRAIN = {
+    "eval_every": 100,
+    "eval_episodes": 2,
+    "checkpoint_every": 50,
+    "interpret": False,
+    "tensorboard": False,
+    "goals": "resample",  # the env streams matter for the resume check
+}
+STEPS = 300
+
+
+def tiny_grid(presets=("care-toy", "sac-toy"), seeds=(0, 1), **changes) -> Grid:
+    fields = dict(
+        presets=tuple(presets),
+        seeds=tuple(seeds),
+        env_ids=("bcmdp/Toy-v0",),
+        steps_per_task=(STEPS,),
+        train=dict(TRAIN),
+        overrides=TINY,
+        label=None,
+    )
+    fields.update(changes)
+    return Grid(**fields)
+
+
+def cli_args(root: Path, presets=("care-toy", "sac-toy"), seeds="0-1") -> list[str]:
+    args = ["--root", str(root), "--presets", *presets, "--seeds", seeds, "--env-ids", "bcmdp/Toy-v0"]
+    args += ["--steps-per-task", str(STEPS), "--no-progress"]
+    args += [f"--train={k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in TRAIN.items()]
+    return args + [f"--set={o}" for o in TINY]
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray instance (2 CPUs) for the module; run_plans joins it."""
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+def sweep(root: Path, grid: Grid, retry_failed: bool = False) -> engine.Outcome:
+    plans = engine.plan_cells(expand([grid]), root, retry_failed=retry_failed)
+    return engine.run_plans(plans, progress=False)
+
+
+def curves(run_dir: Path) -> dict:
+    record = json.loads((run_dir / "eval-all.json").read_text())
+    return {"time_series": record["time_series"], "tasks": record["tasks"]}
+
+
+def leaves(tree, prefix: str = "") -> dict[str, object]:
+    """Every leaf of a nested state dict, by its path."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in leaves(sub, f"{prefix}/{key}").items()}
+    if isinstance(tree, list | tuple):
+        return {k: v for i, sub in enumerate(tree) for k, v in leaves(sub, f"{prefix}/{i}").items()}
+    return {prefix: tree}
+
+
+# -- grids ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--presets", "care-tyo"], "Did you mean 'care-toy'"),
+        (["--env-ids", "bcmdp/Toy-v9"], "did you mean 'bcmdp/Toy-v0'"),
+        (["--train", "eval_evry=5"], "did you mean 'eval_every'"),
+        (["--set", "n_expert=2"], "Did you mean n_experts"),
+        (["--set", "hidden_dim=wide"], "expected an integer"),
+        (["--splits", "tset"], "did you mean 'test'"),
+        (["--seeds", "3-1"], "is empty"),
+        (["--steps-per-task", "1.5x"], "is not a number"),
+        (["--train", "run_dir=x"], "set by the sweep"),
+    ],
+)
+def test_bad_grid_fails_before_anything_starts(tmp_path, capsys, args, message):
+    base = {"--presets": ["care-toy"], "--seeds": ["0"], "--env-ids": ["bcmdp/Toy-ZS-v0"]}
+    base["--steps-per-task"] = ["100"]
+    flag = args[0]
+    if flag in base:
+        base[flag] = args[1:]
+        extra = []
+    else:
+        extra = args
+    argv = ["--root", str(tmp_path / "root")] + [x for k, v in base.items() for x in (k, *v)] + extra
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "root").exists()
+
+
+def test_empty_grid_and_missing_root_are_refused(tmp_path, capsys):
+    assert main(["--root", str(tmp_path)]) == 2
+    assert "the grid is empty: it has no presets, seeds, env_ids, steps_per_task" in capsys.readouterr().err
+    assert (
+        main(["--presets", "care-toy", "--seeds", "0", "--env-ids", "Toy-v0", "--steps-per-task", "9"]) == 2
+    )
+    assert "--root" in capsys.readouterr().err
+    with pytest.raises(GridError, match="no presets"):
+        expand([Grid(seeds=(0,), env_ids=("bcmdp/Toy-v0",), steps_per_task=(5,))])
+
+
+def test_sweep_file_grids_inherit_the_top_level_and_cells_are_named_for_people(tmp_path):
+    path = tmp_path / "sweep.toml"
+    path.write_text(
+        'root = "runs/x"\npresets = ["care", "sac-toy"]\nseeds = ["0-1", 4]\nsteps_per_task = ["2k"]\n'
+        "set = { hidden_dim = 32 }\n"
+        '[[grid]]\nenv_ids = ["bcmdp/Toy-v0"]\n'
+        '[[grid]]\nenv_ids = ["Toy-ZS-v0"]\nsplits = ["train"]\nexperiments = ["paper"]\n'
+        'train = { goals = "resample", eval_every = 500, device = "cpu" }\n'
+    )
+    grids, root = load_file(path)
+    assert root == "runs/x" and len(grids) == 2
+    cells = expand(grids)
+    names = [c.name for c in cells]
+    assert len(cells) == 2 * 2 * 3
+    assert names[0] == "Toy-v0/care-toy+hidden_dim=32/bcmdp/2k/s0"  # "care" resolved for the toy suite
+    assert "Toy-ZS-v0_train/sac-toy+hidden_dim=32/paper/2k/s4" in names
+    zs = cells[-1]
+    assert dict(zs.train) == {"eval_every": 500, "goals": "resample"}
+    assert dict(zs.execution)["device"] == "cpu"  # how it runs, not what it measures: not in its identity
+    argv = zs.train_argv("/r", threads=1)
+    assert argv[argv.index("--goals") + 1] == "resample" and "--split" in argv and "num_threads=1" in argv
+
+    path.write_text(
+        'presets = ["care-toy"]\nseeds = [0]\nsteps_per_task = [100]\nenv_id = ["bcmdp/Toy-v0"]\n'
+    )
+    with pytest.raises(GridError, match="did you mean 'env_ids'"):
+        load_file(path)
+    one = {"presets": ("care-toy",), "seeds": (0,)}
+    clash = [tiny_grid(**one), tiny_grid(**one, train={**TRAIN, "eval_every": 50})]
+    with pytest.raises(GridError, match="share the folder .* give one of their grids a label"):
+        expand(clash)
+    labelled = expand([clash[0], Grid(**{**clash[1].__dict__, "label": "care-toy-fast"})])
+    assert any(c.name.startswith("Toy-v0/care-toy-fast/") for c in labelled)
+
+
+def test_budgets_and_seeds_parse():
+    assert [parse_budget(b) for b in ("100k", "2M", 1500, "0.5M")] == [100_000, 2_000_000, 1500, 500_000]
+    assert [budget_name(n) for n in (100_000, 2_000_000, 1500)] == ["100k", "2M", "1500"]
+    assert parse_seeds(["0-2", "5,7", 1]) == (0, 1, 2, 5, 7)
+    for bad in ("0", "-3", "1e3"):
+        with pytest.raises(GridError):
+            parse_budget(bad)
+
+
+def test_paper_numbers_and_markers():
+    table = paper_table("bcmdp/MT10-v0", "all", 100_000)
+    assert table is not None and table.label == "table::mt10::care_100k"
+    assert paper_row(table, "care-mtrl-mt10").system == CARE and paper_row(table, "care-mt10").mean == 0.36
+    assert paper_row(table, "sac-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    assert paper_table("bcmdp/Toy-v0", "all", 100_000) is None
+    assert paper_table("bcmdp/MT10-ZS-v0", "test", 2_000_000).row(CARE).mean == 0.3
+    # the reference first: `*` when it is better, `°` when the row is, nothing when the test says neither
+    assert _marker([0.1, 0.12, 0.11], [0.5, 0.52, 0.49])[0] == BETTER
+    assert _marker([0.5, 0.52, 0.49], [0.1, 0.12, 0.11])[0] == WORSE
+    assert _marker([0.1, 0.5, 0.3], [0.2, 0.4, 0.35])[0] == ""
+    assert _marker([0.1], [0.2, 0.4]) == ("", None)
+
+
+# -- sweeps on Ray ---------------------------------------------------------------------------------------
+
+
+def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_ray, tmp_path, capsys):
+    root = tmp_path / "sweep"
+    outcome = sweep(root, tiny_grid())
+    assert outcome.exit_code == 0, engine.summary(outcome)
+    assert sorted(s["status"] for s in outcome.results.values()) == [FINISHED] * 4
+    runs = find_runs(root)
+    assert sorted((r.method, r.seed) for r in runs) == sorted(
+        (c.method, c.seed) for c in expand([tiny_grid()])
+    )
+    assert all(r.finished and r.last_step == STEPS for r in runs)
+
+    md = write_sweep_report([root], tmp_path / "report").read_text()
+    care = next(c.method for c in expand([tiny_grid(presets=("care-toy",), seeds=(0,))]))
+    sac = care.replace("care-toy", "sac-toy")
+    row = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| ")}
+    assert f"{care} (ref)" in row and sac in row
+    for name in (f"{care} (ref)", sac):
+        assert row[name].split(" | ")[1] == "2"  # seeds
+    finals = [r.records["all"]["overall"]["success_rate"] for r in runs if r.method == sac]
+    assert f"{np.mean(finals):.2f} ± " in row[sac].split(" | ")[4]
+    assert len(list((tmp_path / "report").glob("*.png"))) == 2
+
+    # the same command again: every cell is finished, nothing is started
+    before = {p: (p / "train.csv").stat().st_mtime_ns for p in (r.path for r in runs)}
+    attempts = {p: read_state(p)["attempt"] for p in before}
+    assert main(cli_args(root)) == 0
+    out = capsys.readouterr().out
+    assert "4 cells under" in out and "4 finished" in out and "start" not in out
+    assert {p: (p / "train.csv").stat().st_mtime_ns for p in before} == before
+    assert {p: read_state(p)["attempt"] for p in before} == attempts
+    assert main([*cli_args(root), "--dry-run"]) == 0
+    assert capsys.readouterr().out.count("skip (finished) at 300 steps per task") == 4
+
+    # a folder of hand-started runs reads the same; adopting one makes it a finished cell
+    plain = tmp_path / "plain" / "some-run"
+    export(root, tmp_path / "exported")
+    shutil.copytree(runs[0].path, plain)
+    (plain / "cell.json").unlink()
+    assert not (tmp_path / "exported" / runs[0].path.relative_to(root) / "checkpoint.pt").exists()
+    assert [r.method for r in find_runs(tmp_path / "plain")] == [runs[0].method]
+    assert len(find_runs(tmp_path / "exported")) == 4
+    link = adopt(plain, tmp_path / "adopted")
+    assert (
+        link.is_symlink()
+        and str(link.relative_to(tmp_path / "adopted")) == runs[0].path.relative_to(root).as_posix()
+    )
+
+
+def test_a_stopped_sweep_resumes_to_the_uninterrupted_result(local_ray, tmp_path):
+    grid = tiny_grid(presets=("care-toy",), seeds=(0,))
+    split = tmp_path / "split"
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "agents.sweep", *cli_args(split, ("care-toy",), "0"), "--address", local_ray],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    cell_dir = split / expand([grid])[0].path
+    deadline = time.monotonic() + 240
+    while (latest_step(cell_dir) or 0) < 100 and driver.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    driver.send_signal(signal.SIGTERM)  # as a scheduler (or Ctrl-C) would stop the sweep
+    out, _ = driver.communicate(timeout=240)
+    assert driver.returncode == 128 + signal.SIGTERM, out
+    state = read_state(cell_dir)
+    assert state["status"] == STOPPED and state["exit_code"] == 143, out
+    stopped_at = load_checkpoint(cell_dir)["counters"]["step"]
+    assert 100 <= stopped_at < STEPS
+
+    plans = engine.plan_cells(expand([grid]), split)
+    assert plans[0].action == "resume" and plans[0].step == stopped_at
+    assert sweep(split, grid).exit_code == 0
+    assert read_state(cell_dir)["attempt"] == 2
+
+    full = tmp_path / "full"
+    assert sweep(full, grid).exit_code == 0
+    full_dir = full / expand([grid])[0].path
+    assert curves(cell_dir) == curves(full_dir)
+    a, b = leaves(load_checkpoint(cell_dir)["agent"]), leaves(load_checkpoint(full_dir)["agent"])
+    assert a.keys() == b.keys() and any(isinstance(v, torch.Tensor) for v in a.values())
+    for key, value in a.items():  # networks, targets, temperatures, optimiser moments
+        assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
+
+
+def test_a_failing_cell_is_reported_with_its_log_while_the_others_finish(local_ray, tmp_path, capsys):
+    root = tmp_path / "sweep"
+    grid = tiny_grid(presets=("care-toy", "sac-toy"), seeds=(0,))
+    cells = expand([grid])
+    broken = root / cells[1].path
+    broken.mkdir(parents=True)
+    # a run of this cell whose checkpoint was truncated (a disk that filled, a node that died mid-write)
+    config = {"train": {"env_id": "bcmdp/Toy-v0", "seed": 0, "steps_per_task": STEPS, "split": None}}
+    config["train"].update(experiment="bcmdp", agent_overrides=list(TINY), **TRAIN)
+    config["preset"] = "sac-toy"
+    (broken / "config.json").write_text(json.dumps(config))
+    (broken / "checkpoint.pt").write_bytes(b"PK\x03\x04 truncated")
+    plans = engine.plan_cells(cells, root)
+    assert [p.action for p in plans] == ["start", "resume"] and "unreadable" in plans[1].note
+
+    outcome = engine.run_plans(plans, progress=False)
+    assert outcome.exit_code == 1
+    assert outcome.status(plans[0]) == FINISHED and outcome.status(plans[1]) == FAILED
+    text = engine.summary(outcome)
+    assert f"FAILED {cells[1].name} (exit code 2" in text and "is not a readable checkpoint" in text
+    assert "1 failed, 1 finished" in text
+
+    assert main(cli_args(root, ("care-toy", "sac-toy"), "0") + ["--dry-run"]) == 0
+    assert "skip (failed; --retry-failed reruns it) (exit code 2)" in capsys.readouterr().out
+    assert main(cli_args(root, ("care-toy", "sac-toy"), "0")) == 1  # not rerun, still reported
+    assert "FAILED" in capsys.readouterr().out and read_state(broken)["attempt"] == 1
+    retried = engine.plan_cells(cells, root, retry_failed=True)
+    assert [p.action for p in retried] == ["finished", "resume"]
+
+
+def test_a_folder_holding_another_run_is_refused_before_anything_starts(tmp_path):
+    grid = tiny_grid(presets=("care-toy",), seeds=(0,))
+    cell = expand([grid])[0]
+    other = tmp_path / cell.path
+    other.mkdir(parents=True)
+    config = {"preset": "care-toy", "train": {"env_id": "bcmdp/Toy-v0", "seed": 0, "steps_per_task": 999}}
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(GridError, match="holds another run .* steps_per_task: the run has 999, the cell 300"):
+        engine.plan_cells([cell], tmp_path)
+    assert sorted(os.listdir(other)) == ["config.json"]
