@@ -74,10 +74,9 @@ def _die_with_parent() -> None:
         _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _wait(proc: subprocess.Popen) -> tuple[int, bool]:
+def _wait(proc: subprocess.Popen, signalled: bool = False) -> tuple[int, bool]:
     """Wait for the trainer; on the first interruption (the sweep cancelled the task) send it SIGTERM once,
     then keep waiting for its checkpoint. Returns its exit code and whether it was sent the signal."""
-    signalled = False
     while True:
         try:
             return proc.wait(timeout=POLL_S), signalled
@@ -145,8 +144,13 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
             preexec_fn=_die_with_parent,
         )
         state["pid"] = proc.pid
-        write_state(run_dir, state)
-        rc, signalled = _wait(proc)
+        signalled = False
+        try:
+            write_state(run_dir, state)
+        except KeyboardInterrupt:  # cancelled just as it started: the trainer still stops cleanly
+            proc.send_signal(signal.SIGTERM)
+            signalled = True
+        rc, signalled = _wait(proc, signalled)
     wall = time.monotonic() - t0
     # a trainer stopped before it installed its handler (still starting) dies of the signal: no loss
     stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)

@@ -241,6 +241,7 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
     )
 
 
+@pytest.mark.slow  # three sweeps of one cell, one of them a separate driver process (about 2 minutes)
 def test_a_stopped_sweep_resumes_to_the_uninterrupted_result(local_ray, tmp_path):
     grid = tiny_grid(presets=("care-toy",), seeds=(0,))
     split = tmp_path / "split"
