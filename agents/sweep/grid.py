@@ -15,10 +15,11 @@ import dataclasses
 import difflib
 import fnmatch
 import hashlib
+import itertools
 import re
 import tomllib
 import typing
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -362,6 +363,68 @@ def _presets_for(pattern: str, suite: Any) -> list[str]:
         raise GridError(err.args[0]) from None
 
 
+def _grid_cells(grid: Grid, where: str) -> Iterator[Cell]:
+    """The cells of one grid, each name checked."""
+    missing = [
+        k
+        for k, v in (
+            ("presets", grid.presets),
+            ("seeds", grid.seeds),
+            ("env_ids", grid.env_ids),
+            ("steps_per_task", grid.steps_per_task),
+        )
+        if not v
+    ]
+    if missing:
+        raise GridError(
+            f"{where} is empty: it has no {', '.join(missing)} (a sweep needs at least one preset, seed, "
+            "env id and budget, e.g. --presets care-toy --seeds 0 --env-ids bcmdp/Toy-v0 "
+            "--steps-per-task 2000)"
+        )
+    if grid.label is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.+=-]*", grid.label):
+        raise GridError(f"label {grid.label!r}: use letters, digits and . _ + = - (it names folders)")
+    experiments = grid.experiments or (DEFAULT_EXPERIMENT,)
+    for experiment in experiments:
+        try:
+            bcmdp.get_experiment(experiment)
+        except ValueError as err:
+            raise GridError(str(err)) from None
+    typed = {k: v for k, v in ((k, _typed_train(k, v)) for k, v in grid.train.items()) if v is not None}
+    execution = tuple(
+        sorted({**DEFAULT_TRAIN, **{k: v for k, v in typed.items() if k in EXECUTION_FIELDS}}.items())
+    )
+    measured = tuple(sorted((k, v) for k, v in typed.items() if k not in EXECUTION_FIELDS))
+    for env_id, split in itertools.product(grid.env_ids, grid.splits or (None,)):
+        try:
+            full_id = bcmdp.resolve_id(env_id)
+            suite = train_suite(full_id, dict(measured).get("task"))
+            if split is not None:
+                suite.split(split)
+        except ValueError as err:
+            raise GridError(f"{env_id}: {err}") from None
+        presets = [preset for pattern in grid.presets for preset in _presets_for(pattern, suite)]
+        for preset in presets:
+            try:
+                apply_overrides(get_config(preset), grid.overrides)
+            except (KeyError, ValueError) as err:
+                raise GridError(f"preset {preset!r}: {err.args[0]}") from None
+        for preset, budget, experiment, seed in itertools.product(
+            presets, grid.steps_per_task, experiments, grid.seeds
+        ):
+            yield Cell(
+                preset=preset,
+                seed=seed,
+                env_id=full_id,
+                split=split,
+                steps_per_task=budget,
+                experiment=experiment,
+                train=measured,
+                execution=execution,
+                overrides=tuple(grid.overrides),
+                label=grid.label,
+            )
+
+
 def expand(grids: Sequence[Grid]) -> list[Cell]:
     """Every cell of the grids, in order, each checked; a :class:`GridError` names the first fault.
 
@@ -369,74 +432,13 @@ def expand(grids: Sequence[Grid]) -> list[Cell]:
     settings is an error (give one grid a ``label``)."""
     cells: dict[PurePosixPath, Cell] = {}
     for n, grid in enumerate(grids, 1):
-        where = f"grid {n}" if len(grids) > 1 else "the grid"
-        missing = [
-            k
-            for k, v in (
-                ("presets", grid.presets),
-                ("seeds", grid.seeds),
-                ("env_ids", grid.env_ids),
-                ("steps_per_task", grid.steps_per_task),
-            )
-            if not v
-        ]
-        if missing:
-            raise GridError(
-                f"{where} is empty: it has no {', '.join(missing)} (a sweep needs at least one preset, seed, "
-                "env id and budget, e.g. --presets care-toy --seeds 0 --env-ids bcmdp/Toy-v0 "
-                "--steps-per-task 2000)"
-            )
-        if grid.label is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.+=-]*", grid.label):
-            raise GridError(f"label {grid.label!r}: use letters, digits and . _ + = - (it names folders)")
-        experiments = grid.experiments or (DEFAULT_EXPERIMENT,)
-        for experiment in experiments:
-            try:
-                bcmdp.get_experiment(experiment)
-            except ValueError as err:
-                raise GridError(str(err)) from None
-        typed = {k: v for k, v in ((k, _typed_train(k, v)) for k, v in grid.train.items()) if v is not None}
-        execution = {**DEFAULT_TRAIN, **{k: v for k, v in typed.items() if k in EXECUTION_FIELDS}}
-        measured = {k: v for k, v in typed.items() if k not in EXECUTION_FIELDS}
-        for env_id in grid.env_ids:
-            try:
-                full_id = bcmdp.resolve_id(env_id)
-                suite = train_suite(full_id, measured.get("task"))
-            except ValueError as err:
-                raise GridError(str(err)) from None
-            for split in grid.splits or (None,):
-                if split is not None:
-                    try:
-                        suite.split(split)
-                    except ValueError as err:
-                        raise GridError(f"{full_id}: {err}") from None
-                for pattern in grid.presets:
-                    for preset in _presets_for(pattern, suite):
-                        try:
-                            apply_overrides(get_config(preset), grid.overrides)
-                        except (KeyError, ValueError) as err:
-                            raise GridError(f"preset {preset!r}: {err.args[0]}") from None
-                        for budget in grid.steps_per_task:
-                            for experiment in experiments:
-                                for seed in grid.seeds:
-                                    cell = Cell(
-                                        preset=preset,
-                                        seed=seed,
-                                        env_id=full_id,
-                                        split=split,
-                                        steps_per_task=budget,
-                                        experiment=experiment,
-                                        train=tuple(sorted(measured.items())),
-                                        execution=tuple(sorted(execution.items())),
-                                        overrides=tuple(grid.overrides),
-                                        label=grid.label,
-                                    )
-                                    old = cells.get(cell.path)
-                                    if old is not None and old.identity() != cell.identity():
-                                        raise GridError(
-                                            f"two cells share the folder {cell.path} with different settings "
-                                            f"({_difference(old, cell)}); give one of their grids a label"
-                                        )
-                                    cells.setdefault(cell.path, cell)
+        for cell in _grid_cells(grid, f"grid {n}" if len(grids) > 1 else "the grid"):
+            old = cells.setdefault(cell.path, cell)
+            if old.identity() != cell.identity():
+                raise GridError(
+                    f"two cells share the folder {cell.path} with different settings "
+                    f"({_difference(old, cell)}); give one of their grids a label"
+                )
     if not cells:
         raise GridError("the grid is empty")
     return list(cells.values())

@@ -318,3 +318,37 @@ def test_a_folder_holding_another_run_is_refused_before_anything_starts(tmp_path
     with pytest.raises(GridError, match="holds another run .* steps_per_task: the run has 999, the cell 300"):
         engine.plan_cells([cell], tmp_path)
     assert sorted(os.listdir(other)) == ["config.json"]
+
+
+def test_docs_results_show_the_committed_toy_sweep(tmp_path):
+    """docs/results.md's toy tables are the report of the records committed under docs/results/."""
+    root = Path(__file__).resolve().parents[2]
+    records = root / "docs" / "results" / "sweep-toy"
+    page = (root / "docs" / "results.md").read_text()
+    runs = find_runs(records)
+    assert len(runs) >= 20 and all(r.finished for r in runs)
+    md = write_sweep_report([records], tmp_path, plots=False).read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| ")]
+    assert len(rows) >= 4 * 3  # header, rule and two methods per table: Toy-v0, Toy-ZS-v0 train and test
+    missing = [line for line in rows if line not in page]
+    assert not missing, (
+        "docs/results.md is not the report of docs/results/sweep-toy; rerun the report:\n"
+        + "\n".join(missing)
+    )
+
+
+def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path):
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-toy"
+    run = find_runs(records)[0]
+    copy = tmp_path / "runs" / "longer"
+    shutil.copytree(run.path, copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["train"]["steps_per_task"] *= 2  # the same curve, now half of its budget
+    (copy / "config.json").write_text(json.dumps(config))
+    (copy / "cell.json").unlink()
+    with pytest.raises(ValueError, match="none of the 1 runs has reached its budget"):
+        write_sweep_report([tmp_path / "runs"], tmp_path / "out", plots=False)
+    md = write_sweep_report([tmp_path / "runs", records], tmp_path / "out", plots=False).read_text()
+    assert "## Runs not reported (short of their budget)" in md and str(copy) in md
+    md = write_sweep_report([tmp_path / "runs"], tmp_path / "out", include_unfinished=True, plots=False)
+    assert f"Unfinished (included as asked): {run.method} s{run.seed} at " in md.read_text()
