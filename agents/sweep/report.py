@@ -81,7 +81,12 @@ def tables(
             key = (run.env_id, split, run.budget, run.experiment)
             groups.setdefault(key, []).append((run, record))
     out = []
-    for (env_id, split, budget, experiment), members in sorted(groups.items()):
+
+    def order(key: tuple) -> tuple:  # MT10-v0 before MT10-ZS-v0, the training split before the held-out one
+        env_id, split, budget, experiment = key
+        return (env_id.lower(), budget, experiment, split == "test", split)
+
+    for (env_id, split, budget, experiment), members in sorted(groups.items(), key=lambda kv: order(kv[0])):
         by_method: dict[str, list[Run]] = {}
         for run, _ in members:
             by_method.setdefault(run.method, []).append(run)
