@@ -56,7 +56,8 @@ def run_mode(cells, root: Path, cpus_per_cell: int, one_at_a_time: bool) -> tupl
     t0 = time.perf_counter()
     batches = [[p] for p in plans] if one_at_a_time else [plans]
     for batch in batches:
-        outcome = engine.run_plans(batch, cpus_per_cell=cpus_per_cell, progress=False)
+        with open(os.devnull, "w") as quiet:
+            outcome = engine.run_plans(batch, cpus_per_cell=cpus_per_cell, progress=False, out=quiet)
         if outcome.exit_code != 0:
             raise SystemExit(engine.summary(outcome))
     wall = time.perf_counter() - t0
