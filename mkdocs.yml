@@ -6,6 +6,9 @@ site_description: Block contextual MDPs on Meta-World, with task metadata, and t
 docs_dir: docs
 exclude_docs: |
   _hooks.py
+# Committed run records and their generated reports: reached from results.md, not pages of their own.
+not_in_nav: |
+  results/**
 hooks:
   - docs/_hooks.py
 theme:
@@ -56,6 +59,7 @@ nav:
       - agents.md
       - training.md
       - results.md
+      - sweep.md
       - fidelity.md
       - sb3.md
   - Design decisions: design.md

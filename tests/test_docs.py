@@ -30,7 +30,7 @@ BLOCK = re.compile(r"```python\n(.*?)```", re.S)
 BASH_BLOCK = re.compile(r"```bash\n(.*?)```", re.S)
 MARK = re.compile(r"\b(slow|long|untested): *(.*)$")
 DURATION = re.compile(r"\d[\d.,]* *(s|min|minutes|h|hours|days)\b|\bdays\b")
-REPO_PATH = re.compile(r"(?<![\w./-])((?:scripts|benchmarks|tests|examples)/[\w./-]*)")
+REPO_PATH = re.compile(r"(?<![\w./-])((?:scripts|benchmarks|tests|examples|sweeps|docs)/[\w./-]*)")
 DEFAULT_TIMEOUT_S = 150
 """A command of the default run that takes longer fails: mark it slow with its duration."""
 SLOW_TIMEOUT_S = 1200

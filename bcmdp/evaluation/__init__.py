@@ -50,6 +50,7 @@ from bcmdp.evaluation.records import (
     validate_record,
     with_time_series,
 )
+from bcmdp.evaluation.report import Comparison, compare, plot_learning_curves, plot_task_heatmap
 from bcmdp.evaluation.stats import (
     final_and_best,
     iqm,
@@ -68,6 +69,7 @@ __all__ = [
     "SCHEMA_FILE",
     "SCHEMA_VERSION",
     "ActionClippedWarning",
+    "Comparison",
     "EvaluationResult",
     "FunctionPolicy",
     "OraclePolicy",
@@ -86,6 +88,7 @@ __all__ = [
     "check_settings",
     "check_video_dependencies",
     "comparable",
+    "compare",
     "evaluate",
     "final_and_best",
     "get_protocol",
@@ -96,6 +99,8 @@ __all__ = [
     "mean_stderr",
     "performance_profile",
     "policy_defaults",
+    "plot_learning_curves",
+    "plot_task_heatmap",
     "register_policy_loader",
     "save_result",
     "stratified_bootstrap_ci",
