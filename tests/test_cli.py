@@ -128,7 +128,7 @@ def test_a_key_error_in_the_policy_is_reported_like_any_other(tmp_path):
     assert f'File "{policy}", line 2, in act' in out.stderr
 
 
-def test_a_rendering_env_left_open_exits_without_a_teardown_traceback():
+def test_rendering_envs_left_open_or_closed_exit_without_a_teardown_traceback():
     import ctypes.util
 
     code = (
@@ -138,6 +138,10 @@ def test_a_rendering_env_left_open_exits_without_a_teardown_traceback():
         "    env.reset(seed=0)\n"
         "    env.render()\n"
         "render_and_drop()\n"
+        "vec = gym.make_vec('bcmdp/MT1-v0', task='push', render_mode='rgb_array', width=32, height=32)\n"
+        "vec.reset(seed=0)\n"
+        "vec.render()\n"
+        "vec.close()\n"  # closed, as bcmdp evaluate --video closes it: the closed viewers' free is spent
         "env = gym.make('bcmdp/MT1-v0', task='reach', render_mode='rgb_array', width=32, height=32)\n"
         "env.reset(seed=0)\n"
         "print(env.render().shape)\n"  # and no env.close(): Python's exit must tidy up

@@ -123,16 +123,24 @@ def _close_renderers() -> None:
     """Close every renderer still open when Python exits: left to garbage collection at interpreter
     teardown, MuJoCo's EGL and OSMesa contexts print tracebacks (their modules are already gone)."""
     for sim in list(_RENDERING):
-        sim.close()
-        # Gymnasium's closed viewers stay alive, and their __del__ (and their OpenGL context's) frees the
-        # context again at interpreter teardown, when MuJoCo's OSMesa/EGL module globals are already None.
-        # They are freed now: make that second free a no-op.
-        renderer = getattr(sim, "mujoco_renderer", None)
-        for viewer in getattr(renderer, "_viewers", {}).values():
-            viewer.free = _already_freed
-            context = getattr(viewer, "opengl_context", None)
-            if context is not None:
-                context.free = _already_freed
+        _close_sim(sim)
+
+
+def _close_sim(sim: SawyerXYZEnv) -> None:
+    """Close a simulator and its renderer for good.
+
+    Gymnasium's closed viewers stay alive (Meta-World's envs hold reference cycles), and their
+    ``__del__`` (and their OpenGL context's) frees the context again when the garbage collector gets to
+    them, at interpreter teardown at the latest, when MuJoCo's OSMesa/EGL module globals are already
+    None. They are freed here: that second free is made a no-op."""
+    sim.close()
+    _RENDERING.discard(sim)
+    renderer = getattr(sim, "mujoco_renderer", None)
+    for viewer in getattr(renderer, "_viewers", {}).values():
+        viewer.free = _already_freed
+        context = getattr(viewer, "opengl_context", None)
+        if context is not None:
+            context.free = _already_freed
 
 
 def _already_freed() -> None:
@@ -437,8 +445,7 @@ class MetaWorldBCMDP(gym.Env):
 
     def close(self) -> None:
         for sim in self._sims.values():
-            sim.close()
-            _RENDERING.discard(sim)
+            _close_sim(sim)
         self._sims.clear()
         self._steppers.clear()
         self._rendered.clear()

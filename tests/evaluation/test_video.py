@@ -99,6 +99,18 @@ def test_cli_writes_videos_and_says_where(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "v").iterdir()) == sorted(video_name(t, 0) for t in TOY_ZS_TEST)
 
 
+def test_a_metaworld_video_from_the_cli_exits_without_a_teardown_traceback(tmp_path):
+    """The evaluation closes its env; the closed viewers' OpenGL contexts must not be freed a second time
+    when the garbage collector reaches them at interpreter exit (a traceback per sub-env before)."""
+    cmd = [sys.executable, "-m", "bcmdp.cli", "evaluate", "--policy", "oracle", "--env", "bcmdp/MT1-v0"]
+    cmd += ["--task", "reach", "--episodes", "1", "--steps", "5", "--no-progress", "--video", str(tmp_path)]
+    cmd += ["--env-kwargs", '{"width": 32, "height": 32}', "--out", str(tmp_path / "r.json")]
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).parents[2], timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / video_name("reach", 0)).is_file()
+    assert "Exception ignored" not in result.stderr and "Traceback" not in result.stderr, result.stderr
+
+
 def test_video_settings_that_cannot_work_are_refused(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="vector_strategy='sync'"):
         evaluate(
