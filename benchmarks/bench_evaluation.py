@@ -30,6 +30,7 @@ import argparse
 import multiprocessing
 import os
 import time
+from typing import Any
 
 from _machine import cpu_description
 
@@ -43,24 +44,37 @@ def timed_evaluation(env_id: str, episodes: int, seed: int, **kwargs):
     return result, time.perf_counter() - start
 
 
-def _spin(n: int = 3_000_000) -> int:
+def _spin(n: int = 20_000_000) -> int:
     total = 0
     for i in range(n):
         total += i
     return total
 
 
+def _spin_when_told(ready: Any, go: Any) -> None:
+    ready.put(None)
+    go.wait()
+    _spin()
+
+
 def available_parallelism(workers: int) -> float:
-    """How much faster ``workers`` copies of a pure-Python loop run in as many processes than in turn."""
+    """How much faster ``workers`` copies of a pure-Python loop run in as many processes than in turn.
+
+    Timed from the moment every process is up (a spawned interpreter's start-up is not parallel work),
+    so this is what the cores other jobs leave free give, the ceiling of the workers' speed-up."""
     start = time.perf_counter()
     for _ in range(workers):
         _spin()
     one_by_one = time.perf_counter() - start
     context = multiprocessing.get_context("spawn")
-    processes = [context.Process(target=_spin) for _ in range(workers)]
-    start = time.perf_counter()
+    ready, go = context.Queue(), context.Event()
+    processes = [context.Process(target=_spin_when_told, args=(ready, go)) for _ in range(workers)]
     for process in processes:
         process.start()
+    for _ in processes:
+        ready.get()
+    start = time.perf_counter()
+    go.set()
     for process in processes:
         process.join()
     return one_by_one / (time.perf_counter() - start)
