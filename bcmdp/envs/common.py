@@ -279,6 +279,40 @@ class SyncPerTaskVectorEnv(_PerTaskVectorEnv, SyncVectorEnv):
         super().__init__(env_fns, **kwargs)
         self._setup_tasks(tasks, task_ids)
 
+    def _add_info(
+        self, vector_infos: dict[str, Any], env_info: dict[str, Any], env_num: int
+    ) -> dict[str, Any]:
+        """Gymnasium's ``VectorEnv._add_info`` with the same result, at a fraction of its cost.
+
+        Gymnasium's version allocates a fresh mask array for every key of every sub-env's info on
+        every step (the default of a ``dict.get``); with Meta-World's dozen info keys this saves about
+        8 us per env step on MT10, 4% of a fast step (benchmarks/bench_metaworld.py: 209.5 -> 201.3 us).
+        The arrays are made at a key's first value and that value decides their dtype, as there;
+        ``final_obs`` and nested dicts go to Gymnasium's own code.
+        """
+        n = self.num_envs
+        for key, value in env_info.items():
+            if key == "final_obs" or isinstance(value, dict):
+                super()._add_info(vector_infos, {key: value}, env_num)
+                continue
+            mask_key = f"_{key}"
+            array = vector_infos.get(key)
+            if array is None:
+                kind = type(value)
+                if kind in (int, float, bool) or issubclass(kind, np.number):
+                    array = np.zeros(n, dtype=kind)
+                elif isinstance(value, np.ndarray):
+                    array = np.zeros((n, *value.shape), dtype=value.dtype)
+                else:
+                    array = np.full(n, fill_value=None, dtype=object)
+                vector_infos[key] = array
+            array[env_num] = value
+            mask = vector_infos.get(mask_key)
+            if mask is None:
+                mask = vector_infos[mask_key] = np.zeros(n, dtype=np.bool_)
+            mask[env_num] = True
+        return vector_infos
+
 
 class AsyncPerTaskVectorEnv(_PerTaskVectorEnv, AsyncVectorEnv):
     """A :class:`gymnasium.vector.AsyncVectorEnv` (a process per sub-env) with one task per sub-env."""
@@ -315,9 +349,7 @@ def check_vector_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.asarray(actions, dtype=np.float32)
     if arr.shape != shape:
         hint = " (transposed?)" if arr.shape == shape[::-1] else ""
-        raise ValueError(
-            f"actions must have shape {shape} (one row per sub-env), got {arr.shape}{hint}"
-        )
+        raise ValueError(f"actions must have shape {shape} (one row per sub-env), got {arr.shape}{hint}")
     bad = ~np.isfinite(arr).reshape(shape[0], -1).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])

@@ -307,3 +307,44 @@ def test_single_env_refuses_non_finite_actions(value):
         env.step(action)
     obs, reward, *_, info = env.step(np.zeros(4, np.float32))
     assert info["success"] == 0.0 and reward < 10  # no silent reset into a "solved" state
+
+
+def _same_infos(a: dict, b: dict) -> bool:
+    if list(a) != list(b):
+        return False
+    for key in a:
+        x, y = a[key], b[key]
+        if isinstance(x, dict):
+            if not (isinstance(y, dict) and _same_infos(x, y)):
+                return False
+        elif not (type(x) is type(y) and x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)):
+            return False
+    return True
+
+
+def test_vector_info_assembly_equals_gymnasiums():
+    """The sync vector env's faster ``_add_info`` builds what Gymnasium's builds: the same keys in the same
+    order, the same dtypes and values and masks, for real Meta-World step and reset infos and for every
+    kind of value Gymnasium distinguishes (Python and NumPy scalars, arrays, objects, nested dicts,
+    final_obs), including keys that only some sub-envs report."""
+    from gymnasium.vector import VectorEnv
+
+    envs = gym.make_vec("bcmdp/MT10-v0")
+    envs.reset(seed=0)
+    singles = [env.step(env.action_space.sample()) for env in envs.envs]
+    infos = [step[4] for step in singles]
+    resets = [env.reset(seed=1)[1] for env in envs.envs]
+    odd = [
+        {"n": 3, "f": 0.5, "b": True, "x": np.float32(1.5), "v": np.arange(3.0), "s": "text", "d": {"k": 1}},
+        {"n": 4, "only_second": np.int64(7), "final_obs": {"observation": np.zeros(2)}},
+    ] + [{"s": str(i)} for i in range(8)]
+    for batch in (infos, resets, odd):
+        ours: dict = {}
+        theirs: dict = {}
+        for i, info in enumerate(batch):
+            ours = envs._add_info(ours, info, i)
+            theirs = VectorEnv._add_info(envs, theirs, info, i)
+        assert _same_infos(ours, theirs)
+    _, _, _, _, stepped = envs.step(np.zeros((10, 4), np.float32))
+    assert {"success", "_success", "task", "raw_reward"} <= set(stepped) and stepped["success"].shape == (10,)
+    envs.close()
