@@ -333,8 +333,9 @@ def evaluate(
         policy_options={str(k): str(v) for k, v in (policy_options or {}).items()},
     )
 
-    # Sub-envs build their simulators on first reset, so this env is cheap; it gives the policy its
-    # context, and the policy is loaded here even when workers run it, so a bad spec fails at once.
+    # Sub-envs build their simulators on first reset, so this env is cheap: it gives the policy its
+    # context (the policy is loaded here even when workers run it, so a bad spec fails at once) and it
+    # runs the episodes when they stay in this process.
     render: dict[str, Any] = {} if video_dir is None else {"render_mode": "rgb_array"}  # not in the record
     envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs, **render)
     recorder = None
@@ -345,26 +346,15 @@ def evaluate(
         context = _policy_context(envs, env_id, episode_plan)
         policy_name = policy if isinstance(policy, str) else _object_name(policy)
         loaded = load_policy(policy, context)
-        job = _worker_job(env_id, make_kwargs, policy, episode_plan) if n_workers > 1 else None
-        run: dict[str, Any] | None = None
-        if job is None:
+        job = _worker_job(env_id, policy, episode_plan) if n_workers > 1 else None
+        run = None if job is None else _run_in_workers(job, n_workers, envs_per_task, episode_plan, progress)
+        if run is None:  # one process: asked for, or the policy cannot reach the workers (said in a warning)
             n_workers = 1
             run = _run(loaded, envs, episode_plan, progress=progress, recorder=recorder)
     finally:
         if recorder is not None:
             recorder.close()
         envs.close()
-    if job is not None:
-        run = _run_in_workers(job, n_workers, envs_per_task, episode_plan, progress)
-        if run is None:  # the workers could not start the policy: one process, as the warning said
-            n_workers = 1
-            envs = gym.make_vec(env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **make_kwargs)
-            try:
-                loaded = load_policy(policy, _policy_context(envs, env_id, episode_plan))
-                run = _run(loaded, envs, episode_plan, progress=progress)
-            finally:
-                envs.close()
-    assert run is not None  # one of the branches above ran the episodes
     run["workers"] = n_workers
 
     protocol_section = {
@@ -635,19 +625,19 @@ def _call_policy(
             f"the policy raised {type(err).__name__} in {what} at step {step} of {episodes} (one call for "
             f"the {len(tasks)} sub-envs, tasks {shown}): {err}"
         ) from err
+
+
 # -- worker processes -----------------------------------------------------------------------------------
 @dataclass
 class _WorkerJob:
     env_id: str
-    make_kwargs: dict[str, Any]
     policy: bytes
     """The policy spec as given to evaluate() (a name, a factory or an object), pickled."""
     plan: _EpisodePlan
+    """What to run, the env's keywords included (``plan.make_kwargs``)."""
 
 
-def _worker_job(
-    env_id: str, make_kwargs: dict[str, Any], policy: Any, plan: _EpisodePlan
-) -> _WorkerJob | None:
+def _worker_job(env_id: str, policy: Any, plan: _EpisodePlan) -> _WorkerJob | None:
     """The job for the workers, or None (with a warning) when the policy cannot be sent to them."""
     try:
         payload = pickle.dumps(policy)
@@ -660,7 +650,7 @@ def _worker_job(
             stacklevel=3,
         )
         return None
-    return _WorkerJob(env_id, dict(make_kwargs), payload, plan)
+    return _WorkerJob(env_id, payload, plan)
 
 
 def _task_groups(n_tasks: int, n_workers: int) -> list[np.ndarray]:
@@ -755,7 +745,9 @@ def _worker_main(index: int, job: _WorkerJob, rows: np.ndarray, messages: Any) -
     """One worker: build the env, load the policy, run the episodes of ``rows``, send the outcome."""
     try:
         spec = pickle.loads(job.policy)
-        envs = gym.make_vec(job.env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **job.make_kwargs)
+        envs = gym.make_vec(
+            job.env_id, autoreset_mode=gym.vector.AutoresetMode.DISABLED, **job.plan.make_kwargs
+        )
         policy = load_policy(spec, _policy_context(envs, job.env_id, job.plan))
     except Exception as err:
         messages.put(("setup", index, f"{type(err).__name__}: {err}"))

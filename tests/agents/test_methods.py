@@ -14,6 +14,7 @@ from agents.registry import PRESETS
 from agents.train import main
 from agents.trainer import TrainConfig, Trainer
 from bcmdp import cli
+from tests._runs import tiny_config
 
 FAMILIES = sorted(name.removesuffix("-toy") for name in PRESETS if name.endswith("-toy"))
 COMMON = (
@@ -34,19 +35,15 @@ def overrides(family: str) -> tuple[str, ...]:
 
 
 def config(run_dir, family: str) -> TrainConfig:
-    return TrainConfig(
+    """The zero-shot toy with resampled layouts, 30 steps per task of 10-step episodes, tiny networks."""
+    return tiny_config(
+        run_dir,
         env_id="bcmdp/Toy-ZS-v0",
         agent=family,
         steps_per_task=30,
         max_episode_steps=10,
         goals="resample",
         seed=1,
-        eval_every=0,
-        eval_episodes=1,
-        run_dir=str(run_dir),
-        interpret=False,
-        tensorboard=False,
-        progress=False,
         agent_overrides=overrides(family),
     )
 

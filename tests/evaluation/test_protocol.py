@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import subprocess
 import sys
 import warnings
@@ -202,6 +203,22 @@ def nan_for_window_open(obs):
     return actions
 
 
+class ZerosOnlyHere:
+    """A policy that pickles but cannot be rebuilt in a worker process (the workers' setup failure)."""
+
+    def __call__(self, obs):
+        return np.zeros((len(obs["observation"]), 4), dtype=np.float32)
+
+    def __reduce__(self):
+        return (_rebuilt_only_in_the_main_process, ())
+
+
+def _rebuilt_only_in_the_main_process():
+    if multiprocessing.parent_process() is not None:
+        raise RuntimeError("this policy does not load in worker processes")
+    return ZerosOnlyHere()
+
+
 def too_large(obs):
     return np.full((len(obs["observation"]), 4), 2.0, dtype=np.float32)
 
@@ -257,6 +274,14 @@ def test_unpicklable_policy_runs_in_one_process_with_a_warning() -> None:
         result = evaluate(
             lambda obs: np.zeros((len(obs["observation"]), 4)), "bcmdp/MT10-ZS-v0", workers=2, **kwargs
         )
+    assert result["run"]["workers"] == 1
+    assert result.comparable()["tasks"] == evaluate("zeros", "bcmdp/MT10-ZS-v0", workers=1, **kwargs)["tasks"]
+
+
+def test_a_policy_the_workers_cannot_load_runs_in_this_process_with_a_warning() -> None:
+    kwargs = {"split": "test", "episodes_per_task": 1, "max_episode_steps": 10}
+    with pytest.warns(RuntimeWarning, match="could not load the policy"):
+        result = evaluate(ZerosOnlyHere(), "bcmdp/MT10-ZS-v0", workers=2, **kwargs)
     assert result["run"]["workers"] == 1
     assert result.comparable()["tasks"] == evaluate("zeros", "bcmdp/MT10-ZS-v0", workers=1, **kwargs)["tasks"]
 
