@@ -109,7 +109,8 @@ def ours(
                 agent.update(buf.sample(rng, PER_TASK))
 
         dtype = "bf16" if bf16 else "fp32"
-        return Timed(f"{label} ({dtype}{', ' + mode if mode else ''})", run, dtype=dtype, key=preset)
+        name = f"{label} ({dtype}{', ' + mode if mode else ''})"
+        return Timed(name, run, dtype=dtype, key=preset, compile_mode=mode)
 
     config = timed(compile_mode)
     if compile_mode is None:
@@ -165,7 +166,7 @@ def report(configs: list[Timed], peaks: dict[str, tuple[float, float]], by_cpu: 
     goals. With ``by_cpu`` the rates are per CPU second (one thread), else per wall second."""
     kind = 1 if by_cpu else 0
     base = None if skip_sb3 else configs[0]
-    plain = {c.dtype: c for c in configs if c.key == "sac-mt10" and "compiled" not in c.label}
+    plain = {c.dtype: c for c in configs if c.key == "sac-mt10" and c.compile_mode is None}
     width = max(24, *(len(c.label) + 2 for c in configs))
 
     def rate(c: Timed) -> float:

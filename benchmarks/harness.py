@@ -191,6 +191,8 @@ class Timed:
     flops: float = 0.0
     """FLOPs per unit (0 if not counted)."""
     note: str = ""
+    compile_mode: str | None = None
+    """The ``torch.compile`` mode of an agent's configuration; None: eager."""
     best: Best = field(default_factory=Best)
 
 
