@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NoReturn, TypeVar
 
 import numpy as np
@@ -272,12 +274,41 @@ class _PerTaskVectorEnv:
     set_rng_state = set_resume_state
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 class SyncPerTaskVectorEnv(_PerTaskVectorEnv, SyncVectorEnv):
-    """A :class:`gymnasium.vector.SyncVectorEnv` with one task per sub-env (:class:`_PerTaskVectorEnv`)."""
+    """A :class:`gymnasium.vector.SyncVectorEnv` with one task per sub-env (:class:`_PerTaskVectorEnv`).
+
+    Before the first reset, the sub-envs that have a ``build_simulators()`` method (Meta-World's) build
+    their simulators in a thread per core: MuJoCo releases the GIL while it compiles or loads a model,
+    so MT50 starts about twice as fast on two cores. Nothing random happens there and every model is
+    built as it would be one by one (``tests/envs/test_model_cache.py``), so results do not change.
+    """
 
     def __init__(self, env_fns, tasks: Sequence[str], task_ids: Sequence[int], **kwargs: Any) -> None:
         super().__init__(env_fns, **kwargs)
         self._setup_tasks(tasks, task_ids)
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None):
+        if not self._was_reset:
+            self._build_simulators()
+        return super().reset(seed=seed, options=options)
+
+    def _build_simulators(self) -> None:
+        builds = [getattr(env.unwrapped, "build_simulators", None) for env in self.envs]
+        builds = [build for build in builds if build is not None]
+        threads = min(usable_cores(), len(builds))
+        if threads < 2:
+            return  # the first reset builds them, as it would anyway
+        with ThreadPoolExecutor(threads, thread_name_prefix="bcmdp-build") as pool:
+            for future in [pool.submit(build) for build in builds]:
+                future.result()
 
     def _add_info(
         self, vector_infos: dict[str, Any], env_info: dict[str, Any], env_num: int

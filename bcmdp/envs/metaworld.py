@@ -191,6 +191,8 @@ def _cached_simulation(sim: SawyerXYZEnv) -> tuple[mujoco.MjModel, mujoco.MjData
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, sim.width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, sim.height)
     return model, mujoco.MjData(model)
+
+
 def _rendering_error(err: BaseException) -> RenderingUnavailable:
     backend = os.environ.get("MUJOCO_GL", "unset")
     return RenderingUnavailable(
@@ -299,6 +301,15 @@ class MetaWorldBCMDP(gym.Env):
             if self.fast_step and self.reward_version == "v2" and supported(env_name):
                 self._steppers[task] = FastStepper(env_name, sim.model, sim.data, vars(sim))
         return sim
+
+    def build_simulators(self) -> None:
+        """Build the simulator of every task this env serves now rather than at each task's first reset.
+
+        Safe to call from several threads at once for different envs (the per-task sync vector env does,
+        one thread per core, before its first reset).
+        """
+        for task in self.tasks:
+            self._sim(task)
 
     def _start_episode(self, task: str, variation: int) -> tuple[np.ndarray, dict[str, Any]]:
         """Meta-World's reset of ``task``'s simulator on goal ``variation``."""

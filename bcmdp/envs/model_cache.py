@@ -9,8 +9,11 @@ An entry's key is a SHA-256 over MuJoCo's version and the content of every file 
 the XML, the files it includes (recursively) and the assets they name (meshes, textures, height
 fields, skins), so editing any of them, or upgrading MuJoCo, selects a new entry. Each ``.mjb`` has
 a small JSON sidecar with its size and CRC-32; a missing, truncated, unreadable or mismatching entry is
-compiled again and rewritten, never an error. Writes are atomic (:func:`bcmdp.io.atomic_write`); a
-cache folder that cannot be written is warned about once and the compiled model is used as is.
+compiled again and rewritten, never an error. Writes are atomic (:func:`bcmdp.io.atomic_write`) but
+not fsynced (the check above catches what a power cut may leave); a cache folder that cannot be
+written is warned about once and the compiled model is used as is. :func:`load_model` may be called
+from several threads (MuJoCo releases the GIL while compiling or loading); threads asking for the same
+model take turns, so it is compiled once and the others read its entry.
 A model loaded from an entry is MuJoCo's own serialisation of the compiled model: the same numbers,
 so the same trajectories, as the XML (``tests/envs/test_model_cache.py``). A Meta-World entry takes
 20 to 27 MB (meshes, textures), MT50's 1.1 GB; ``BCMDP_MODEL_CACHE=0`` turns the cache off.
@@ -21,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import warnings
 import xml.etree.ElementTree as ElementTree
 import zlib
@@ -35,6 +39,9 @@ FORMAT = "bcmdp-mjb-1"
 """Changes whenever the layout of an entry changes, so old entries are never misread."""
 _file_digests: dict[tuple[str, int, int], str] = {}
 _warned_unwritable: set[Path] = set()
+_buffers = threading.local()  # per thread: the bytes of the last entry saved (see _buffer)
+_key_locks: dict[str, threading.Lock] = {}
+_key_locks_guard = threading.Lock()
 
 
 def cache_folder() -> Path:
@@ -47,12 +54,19 @@ def load_model(xml_path: str | os.PathLike[str]) -> mujoco.MjModel:
     xml_path = Path(xml_path).resolve()
     if os.environ.get("BCMDP_MODEL_CACHE", "1") == "0":
         return mujoco.MjModel.from_xml_path(str(xml_path))
-    entry = cache_folder() / f"{model_key(xml_path)}.mjb"
-    model = _read_entry(entry)
-    if model is None:
-        model = mujoco.MjModel.from_xml_path(str(xml_path))
-        _write_entry(entry, model, xml_path)
+    key = model_key(xml_path)
+    entry = cache_folder() / f"{key}.mjb"
+    with _key_lock(key):  # a second thread asking for the same model reads the entry the first wrote
+        model = _read_entry(entry)
+        if model is None:
+            model = mujoco.MjModel.from_xml_path(str(xml_path))
+            _write_entry(entry, model, xml_path)
     return model
+
+
+def _key_lock(key: str) -> threading.Lock:
+    with _key_locks_guard:
+        return _key_locks.setdefault(key, threading.Lock())
 
 
 def model_key(xml_path: str | os.PathLike[str]) -> str:
@@ -145,20 +159,28 @@ def _read_entry(entry: Path) -> mujoco.MjModel | None:
         return None
 
 
+def _buffer(size: int) -> np.ndarray:
+    """``size`` bytes of this thread's scratch buffer (kept, so each model does not fault in new pages)."""
+    buffer = getattr(_buffers, "array", None)
+    if buffer is None or buffer.size < size:
+        buffer = _buffers.array = np.empty(size, dtype=np.uint8)
+    return buffer[:size]
+
+
 def _write_entry(entry: Path, model: mujoco.MjModel, xml_path: Path) -> None:
-    buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
-    mujoco.mj_saveModel(model, None, buffer)
-    data = buffer.tobytes()
+    data = _buffer(mujoco.mj_sizeModel(model))
+    mujoco.mj_saveModel(model, None, data)
     record = {
-        "size": len(data),
+        "size": data.nbytes,
         "crc32": zlib.crc32(data),
         "mujoco": mujoco.__version__,
         "xml": str(xml_path),
     }
     try:
-        with atomic_write(entry) as f:
+        # Not fsynced: a reader checks size and CRC, so an entry a power cut left empty is just rebuilt.
+        with atomic_write(entry, durable=False) as f:
             f.write(data)
-        with atomic_write(_sidecar(entry), "w") as f:
+        with atomic_write(_sidecar(entry), "w", durable=False) as f:
             json.dump(record, f)
     except OSError as error:
         if entry.parent not in _warned_unwritable:

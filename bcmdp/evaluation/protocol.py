@@ -40,6 +40,7 @@ from bcmdp.envs.common import (
     check_vector_strategy,
     fixed_variation,
     per_task_vector_env,
+    usable_cores,
 )
 from bcmdp.evaluation.policy import PolicyContext, load_policy
 from bcmdp.evaluation.records import EvaluationResult, build_record
@@ -163,13 +164,6 @@ def variation_schedule(task_ids: Any, episodes: int, seed: int, goals: str = "re
     return out
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def _video_workers(workers: int | None, vector_strategy: str | None, family: str, n_tasks: int) -> int:
     """Videos render in the evaluating process: one process with a sync vector env; said when the
     default would have used several workers, refused when workers or async were asked for."""
@@ -202,7 +196,7 @@ def _worker_count(workers: int | None, family: str, n_tasks: int, vector_strateg
         return min(int(workers), n_tasks)
     if family != "metaworld" or vector_strategy is not None:
         return 1
-    return max(1, min(_cores(), n_tasks))
+    return max(1, min(usable_cores(), n_tasks))
 
 
 def evaluate(

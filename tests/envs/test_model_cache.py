@@ -7,14 +7,19 @@ from __future__ import annotations
 
 import json
 import struct
+import threading
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
+from bcmdp.envs import common as vector_common
+from bcmdp.envs import metaworld as metaworld_env
 from bcmdp.envs import model_cache
 from bcmdp.envs.metaworld import MetaWorldBCMDP, build_sim
 from bcmdp.envs.model_cache import cache_folder, load_model, model_key
@@ -179,3 +184,62 @@ def test_cache_can_be_turned_off(monkeypatch):
     xml = ALL_V3_ENVIRONMENTS["reach-v3"]().model_name
     assert _bytes(load_model(xml)) == _bytes(mujoco.MjModel.from_xml_path(xml))
     assert not _entries()
+
+
+def test_threads_asking_for_one_model_compile_it_once(monkeypatch):
+    """Two sub-envs of one XML (coffee-button and coffee-pull) built at once: the second waits for the
+    first's entry instead of compiling the same model again."""
+    writes = []
+    write_entry = model_cache._write_entry
+    monkeypatch.setattr(model_cache, "_write_entry", lambda *a: (writes.append(a[0]), write_entry(*a)))
+    xml = ALL_V3_ENVIRONMENTS["coffee-button-v3"]().model_name
+    assert xml == ALL_V3_ENVIRONMENTS["coffee-pull-v3"]().model_name
+    start = threading.Barrier(2)
+
+    def load(_: int) -> bytes:
+        start.wait()
+        return _bytes(load_model(xml))
+
+    with ThreadPoolExecutor(2) as pool:
+        first, second = pool.map(load, range(2))
+    assert len(writes) == 1 and len(_entries()) == 1
+    assert first == second == _bytes(mujoco.MjModel.from_xml_path(xml))
+
+
+def _vector_rollout(actions: np.ndarray) -> tuple[list[bytes], set[str]]:
+    builders: set[str] = set()
+    build = metaworld_env.load_model
+
+    def recording_load(path):
+        builders.add(threading.current_thread().name.split("_")[0])
+        return build(path)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(metaworld_env, "load_model", recording_load)
+        envs = gym.make_vec("bcmdp/MT10-v0", goals="fixed")
+        obs, _ = envs.reset(seed=4)
+    out = [obs["observation"].tobytes()]
+    for action in actions:
+        obs, reward, *_ = envs.step(action)
+        out += [obs["observation"].tobytes(), reward.tobytes()]
+    envs.close()
+    return out, builders
+
+
+@pytest.mark.parametrize("cache", ["cold", "warm", "off"])
+def test_threaded_first_build_gives_the_one_by_one_trajectories(cache, monkeypatch):
+    """The sync vector env builds its sub-envs' simulators in a thread per core before the first reset;
+    the trajectories are those of building them one by one in this thread."""
+    if cache == "off":
+        monkeypatch.setenv("BCMDP_MODEL_CACHE", "0")
+    actions = np.random.default_rng(1).uniform(-1, 1, (40, 10, 4)).astype(np.float32)
+    monkeypatch.setattr(vector_common, "usable_cores", lambda: 1)
+    one_by_one, builders = _vector_rollout(actions)
+    assert builders == {"MainThread"}
+    if cache == "cold":
+        for entry in _entries():  # the threaded build then compiles every model again
+            entry.unlink()
+    monkeypatch.setattr(vector_common, "usable_cores", lambda: 2)
+    threaded, builders = _vector_rollout(actions)
+    assert builders == {"bcmdp-build"}
+    assert threaded == one_by_one

@@ -252,7 +252,7 @@ def test_workers_give_the_sequential_record(policy, env_id, kwargs) -> None:
 
 
 def test_meta_world_uses_one_worker_per_core_by_default(monkeypatch) -> None:
-    monkeypatch.setattr("bcmdp.evaluation.protocol._cores", lambda: 2)
+    monkeypatch.setattr("bcmdp.evaluation.protocol.usable_cores", lambda: 2)
     result = evaluate("zeros", "bcmdp/MT10-ZS-v0", split="test", episodes_per_task=1, max_episode_steps=5)
     assert result["run"]["workers"] == 2
     toy = evaluate("zeros", "bcmdp/Toy-ZS-v0", split="test", episodes_per_task=1)

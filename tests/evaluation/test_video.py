@@ -124,7 +124,7 @@ def test_video_settings_that_cannot_work_are_refused(tmp_path, monkeypatch):
         evaluate("oracle", "bcmdp/Toy-v0", episodes_per_task=1, video_dir=tmp_path, video_episodes=0)
     with pytest.raises(ValueError, match="workers=1"):
         evaluate("oracle", "bcmdp/MT1-v0", env_kwargs={"task": "reach"}, workers=2, video_dir=tmp_path)
-    monkeypatch.setattr(protocol, "_cores", lambda: 2)  # the default for Meta-World on several cores
+    monkeypatch.setattr(protocol, "usable_cores", lambda: 2)  # the default for Meta-World on several cores
     with pytest.warns(UserWarning, match="one worker per core"):
         assert protocol._video_workers(None, None, "metaworld", 10) == 1
     assert protocol._video_workers(None, None, "toy", 12) == 1  # one process anyway: nothing to say
