@@ -326,10 +326,10 @@ def test_docs_results_show_the_committed_toy_sweep(tmp_path):
     records = root / "docs" / "results" / "sweep-toy"
     page = (root / "docs" / "results.md").read_text()
     runs = find_runs(records)
-    assert len(runs) >= 20 and all(r.finished for r in runs)
+    assert len(runs) >= 130 and all(r.finished for r in runs)  # 13 methods x 5 seeds x 2 envs
     md = write_sweep_report([records], tmp_path, plots=False).read_text()
     rows = [line for line in md.splitlines() if line.startswith("| ")]
-    assert len(rows) >= 3 * 3  # a header and two methods per table: Toy-v0, Toy-ZS-v0 train and test
+    assert len(rows) >= 3 * 14  # a header and 13 methods per table: Toy-v0, Toy-ZS-v0 train and test
     missing = [line for line in rows if line not in page]
     assert not missing, (
         "docs/results.md is not the report of docs/results/sweep-toy; rerun the report:\n"
