@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import types
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
@@ -42,7 +43,7 @@ from agents.checkpoint import (
 )
 from agents.common.buffer import ReplayBuffer
 from agents.common.config import Config, apply_overrides
-from agents.common.device import resolve_device
+from agents.common.device import resolve_device, runtime_info
 from agents.common.seeding import training_rng
 from agents.envs import (
     episode_steps,
@@ -365,6 +366,9 @@ class Trainer:
         self.n_envs = self.envs.num_envs
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         self.agent = make_agent(self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed)
+        self.runtime = runtime_info(self.device, self.agent.bf16)
+        self.runtimes: list[dict[str, Any]] = []
+        """Where each stretch of the run trained: ``from_step`` and :func:`runtime_info`, one per process."""
         self.buffer = ReplayBuffer(
             obs_space, act_space, capacity=self.agent_config.buffer_capacity, device=self.device
         )
@@ -383,6 +387,7 @@ class Trainer:
         self.resumed_from: int | None = None
         if state is not None:
             self._restore(state)
+        self._note_runtime()
         self.logger = RunLogger(
             self.run_dir,
             tensorboard=cfg.tensorboard,
@@ -395,6 +400,20 @@ class Trainer:
             self.logger.truncate_after(self.resumed_from)
 
     # -- bookkeeping ---------------------------------------------------------------------------------
+    def _note_runtime(self) -> None:
+        """Add this process to the run's runtimes; say so when it computes in another precision than the
+        process that wrote the checkpoint (the run continues, but no longer equals an uninterrupted one)."""
+        if self.runtimes and self.runtimes[-1]["precision"] != self.runtime["precision"]:
+            last = self.runtimes[-1]
+            warnings.warn(
+                f"{self.run_dir} trained in {last['precision']} up to step {self.step:,} per task "
+                f"(on {last.get('cpu') or last.get('gpu') or last['device']}); this process computes its "
+                f"updates in {self.runtime['precision']} (bf16=None resolves per machine), so the "
+                "continued run will not equal an uninterrupted one. config.json lists both.",
+                stacklevel=3,
+            )
+        self.runtimes.append({"from_step": self.step, **self.runtime})
+
     def say(self, *args: Any) -> None:
         if not self.quiet:
             print(*args, flush=True)
@@ -430,6 +449,7 @@ class Trainer:
             "tasks": list(self.tasks),
             "env_id": self.cfg.env_id,
             "split": self.split,
+            "runtimes": json.dumps(self.runtimes),
             "context": context_payload(
                 self.suite.tasks,
                 self.envs.single_observation_space,
@@ -460,6 +480,7 @@ class Trainer:
                 f"the checkpoint holds {len(env_states)} env states, the env has {self.n_envs} sub-envs"
             )
         self.envs.set_resume_state(env_states)
+        self.runtimes = json.loads(state.get("runtimes", "[]"))  # absent from older checkpoints
         c = state["counters"]
         self.step, self.episode = int(c["step"]), int(c["episode"])
         self.next_eval, self.next_checkpoint = int(c["next_eval"]), int(c["next_checkpoint"])
@@ -618,6 +639,7 @@ class Trainer:
                 "experiment": get_experiment(cfg.experiment).to_dict(),
                 "deviations": {k: list(v) for k, v in cfg.deviations().items()},
                 "env_settings": dict(self.envs.settings),
+                "runtimes": self.runtimes,
             }
             fh.write(json.dumps(payload, indent=1))
         self.logger.config(payload)

@@ -62,6 +62,23 @@ def fast_bf16(device: torch.device) -> bool:
     return False
 
 
+def runtime_info(device: torch.device, bf16: bool) -> dict[str, object]:
+    """What a run's numbers depend on beyond its config: the device, the precision its updates ran in
+    (``bf16=None`` resolves per machine), torch and its thread count, and the CPU's model and matmul
+    flags or the GPU's name. Recorded in a run's ``config.json`` and checkpoint."""
+    info: dict[str, object] = {
+        "device": str(device),
+        "precision": "bf16 autocast" if bf16 else "fp32",
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+    }
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    else:
+        info["cpu"], info["cpu_features"] = cpu_features()
+    return info
+
+
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
 _allocator_kept: bool | None = None
 

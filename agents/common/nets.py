@@ -8,6 +8,8 @@ import math
 import torch
 from torch import nn
 
+from agents.common.device import cpu_features
+
 
 def init_weights(module: nn.Module, scheme: str, generator: torch.Generator | None = None) -> None:
     """Initialise every ``nn.Linear`` and :class:`EnsembleLinear` inside ``module`` with ``scheme``
@@ -50,9 +52,8 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
         if isinstance(x, tuple):
             return self._on_parts(x)
-        if self.out_features == 1:
-            # a single output (a Q value) as a product and a row sum: a one-column GEMM and its backward
-            # ran at about 1 % of the CPU's matmul rate, 3x slower than these memory passes
+        if self.out_features == 1 and _row_sum_beats_gemv(x):
+            # a single output (a Q value) as a product and a row sum
             return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
         if x.dim() == 2:
             # one shared batch: a stride-0 member axis, so neither the input nor the output is copied
@@ -77,6 +78,24 @@ class EnsembleLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"n={self.n}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+_avx512: bool | None = None
+
+
+def _row_sum_beats_gemv(x: torch.Tensor) -> bool:
+    """Whether a one-output layer on ``x`` is faster as a product and a row sum than as a one-column
+    GEMM. Decided by the CPU's kind, never by timing, so that a seed gives the same numbers on every run
+    of one machine. Measured fwd + bwd of ``(2, 1280, 400) -> (2, 1280, 1)``, one thread: on an AVX2
+    AMD EPYC (no AVX-512) the GEMM ran at about 1 % of the matmul rate, 3x slower than the row sum; on
+    an AVX-512 + AMX Xeon the GEMM took 0.98 ms against the row sum's 1.89 ms in fp32, and 0.87 ms against
+    2.80 ms under bf16 autocast (where the product would also mix bf16 activations with fp32 weights)."""
+    global _avx512
+    if x.device.type != "cpu" or x.dtype != torch.float32:
+        return False
+    if _avx512 is None:
+        _avx512 = "avx512f" in cpu_features()[1]
+    return not _avx512
 
 
 class EnsembleMLP(nn.Module):

@@ -43,6 +43,8 @@ def _faults_of_fresh_buffers(n: int = 20) -> int:
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt tuning is glibc's")
 def test_freed_buffers_are_reused_after_keep_freed_memory() -> None:
     assert keep_freed_memory() and keep_freed_memory()  # once per process, then a no-op
-    _faults_of_fresh_buffers(2)  # the heap grows to its working set once
+    # the heap grows to its working set once (in an xdist worker after other tests that can take more
+    # than one round: one 8 MiB growth is 2,048 faults)
+    _faults_of_fresh_buffers(5)
     # 40 fresh 8 MiB buffers would be 80,000 faults of 4 KiB pages if the memory went back each time
     assert _faults_of_fresh_buffers() < 200

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from agents.common import EnsembleLinear, EnsembleMLP, mlp
+from agents.common import EnsembleLinear, EnsembleMLP, mlp, nets
 
 
 def _members(ens: EnsembleMLP, x: torch.Tensor) -> torch.Tensor:
@@ -66,6 +66,22 @@ def test_an_ensemble_on_feature_parts_is_the_ensemble_on_their_concatenation(gra
         torch.autograd.grad(y_cat.square().sum(), inputs_cat + params),
     ):
         torch.testing.assert_close(a_, b_)
+
+
+@pytest.mark.parametrize("avx512", [False, True])
+def test_a_one_output_layer_is_a_row_sum_without_avx512_and_a_gemm_with_it(monkeypatch, avx512) -> None:
+    """The two forms of a Q layer (chosen by the CPU's kind) give the members' values and gradients."""
+    monkeypatch.setattr(nets, "_avx512", avx512)
+    torch.manual_seed(0)
+    layer = EnsembleLinear(2, 8, 1)
+    x = torch.randn(2, 5, 8, requires_grad=True)
+    y = layer(x)
+    assert ("Baddbmm" in y.grad_fn.name()) is avx512
+    expected = torch.stack([x[j] @ layer.weight[j] + layer.bias[j] for j in range(2)])
+    torch.testing.assert_close(y, expected)
+    (g_x,) = torch.autograd.grad((y * torch.arange(10.0).view(2, 5, 1)).sum(), x)
+    (e_x,) = torch.autograd.grad((expected * torch.arange(10.0).view(2, 5, 1)).sum(), x)
+    torch.testing.assert_close(g_x, e_x)
 
 
 def test_in_place_relus_leave_the_input_and_saved_tensors_intact() -> None:

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import bcmdp  # noqa: F401
-from agents.checkpoint import load_checkpoint
+from agents.checkpoint import load_checkpoint, save_checkpoint
 from agents.trainer import TrainConfig, Trainer
 from tests._runs import tiny_config
 
@@ -157,3 +157,24 @@ def test_resume_cleans_crash_leftovers_and_survives_damaged_logs(tmp_path):
     assert steps == ["50", "100", "150"]
     assert [line.split(",")[0] for line in (run / "eval.csv").read_text().splitlines()[1:]] == ["150"]
     assert len(list(run.glob("eval.csv.corrupt-*"))) == 1  # kept aside, not deleted
+
+
+def test_a_run_records_where_it_trained_and_says_when_a_resume_changes_precision(tmp_path):
+    """config.json and the checkpoint list each stretch of the run (step, device, precision, CPU); a
+    resume in another precision than the checkpoint's (bf16=None resolves per machine) is warned of."""
+    run = tmp_path / "run"
+    _train(_config(run), interrupt_at=60)
+    ckpt = load_checkpoint(run)
+    (first,) = json.loads(ckpt["runtimes"])
+    assert first["from_step"] == 0 and first["device"] == "cpu" and first["torch_threads"] == 1
+    assert first["precision"] in ("fp32", "bf16 autocast") and isinstance(first["cpu_features"], list)
+    stopped_at = ckpt["counters"]["step"]
+    other = "fp32" if first["precision"] == "bf16 autocast" else "bf16 autocast"
+    ckpt["runtimes"] = json.dumps([{**first, "precision": other, "cpu": "another CPU"}])
+    save_checkpoint(run / "checkpoint.pt", ckpt)
+    said = f"trained in {other} up to step {stopped_at} per task .on another CPU"
+    with pytest.warns(UserWarning, match=said):
+        _train(_config(run), resume=True)
+    runtimes = json.loads((run / "config.json").read_text())["runtimes"]
+    stretches = [(r["from_step"], r["precision"]) for r in runtimes]
+    assert stretches == [(0, other), (stopped_at, first["precision"])]
