@@ -20,7 +20,7 @@ from agents.sweep.state import STATE_FILE, read_json
 from bcmdp.evaluation import ResultFileError, load_result
 from bcmdp.io import atomic_write
 
-EXPORT_FILES = ("config.json", "eval.csv", STATE_FILE)
+EXPORT_FILES = ("config.json", "eval.csv", "train.csv", STATE_FILE)
 """What :func:`export` copies besides the ``eval-<split>.json`` records (all small text files)."""
 
 
@@ -85,9 +85,12 @@ class Run:
     def wall_time(self) -> tuple[float | None, bool]:
         """``(seconds, exact)``: the wall time of all its attempts from the sweep's record, else (not
         exact) the sum of its episodes' and evaluations' times from the CSV logs, which leaves out
-        start-up and checkpoints."""
+        start-up and checkpoints; None without the training log (the evaluations alone would be a
+        small part of the run passed off as all of it)."""
         if "total_wall_s" in self.state:
             return float(self.state["total_wall_s"]), True
+        if not (self.path / "train.csv").is_file():
+            return None, False
         total = 0.0
         for name, column in (("train.csv", "wall_s"), ("eval.csv", None)):
             try:

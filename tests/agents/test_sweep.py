@@ -234,6 +234,13 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
     assert not (tmp_path / "exported" / runs[0].path.relative_to(root) / "checkpoint.pt").exists()
     assert [r.method for r in find_runs(tmp_path / "plain")] == [runs[0].method]
     assert len(find_runs(tmp_path / "exported")) == 4
+    # a hand-started run's wall time comes from its training log, never from its evaluations alone
+    (hand,) = find_runs(tmp_path / "plain")
+    seconds, exact = hand.wall_time()
+    assert seconds is not None and seconds > 0 and not exact
+    assert (tmp_path / "exported" / runs[0].path.relative_to(root) / "train.csv").is_file()
+    (plain / "train.csv").unlink()
+    assert find_runs(tmp_path / "plain")[0].wall_time() == (None, False)
     link = adopt(plain, tmp_path / "adopted")
     assert (
         link.is_symlink()
