@@ -327,19 +327,26 @@ def test_a_folder_holding_another_run_is_refused_before_anything_starts(tmp_path
     assert sorted(os.listdir(other)) == ["config.json"]
 
 
-def test_docs_results_show_the_committed_toy_sweep(tmp_path):
-    """docs/results.md's toy tables are the report of the records committed under docs/results/."""
+@pytest.mark.parametrize(
+    "folder, min_runs, min_rows",
+    [
+        ("sweep-toy", 130, 3 * 14),  # 13 methods x 5 seeds x 2 envs; a header and 13 rows per table
+        ("sweep-mt10", 2, 3),  # care-mt10 and sac-mt10 at 100K; a header and two rows
+    ],
+)
+def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_rows):
+    """docs/results.md's sweep tables are the report of the records committed under docs/results/."""
     root = Path(__file__).resolve().parents[2]
-    records = root / "docs" / "results" / "sweep-toy"
+    records = root / "docs" / "results" / folder
     page = (root / "docs" / "results.md").read_text()
     runs = find_runs(records)
-    assert len(runs) >= 130 and all(r.finished for r in runs)  # 13 methods x 5 seeds x 2 envs
+    assert len(runs) >= min_runs and all(r.finished for r in runs)
     md = write_sweep_report([records], tmp_path, plots=False).read_text()
     rows = [line for line in md.splitlines() if line.startswith("| ")]
-    assert len(rows) >= 3 * 14  # a header and 13 methods per table: Toy-v0, Toy-ZS-v0 train and test
+    assert len(rows) >= min_rows
     missing = [line for line in rows if line not in page]
     assert not missing, (
-        "docs/results.md is not the report of docs/results/sweep-toy; rerun the report:\n"
+        f"docs/results.md is not the report of docs/results/{folder}; rerun the report:\n"
         + "\n".join(missing)
     )
 
