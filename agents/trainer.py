@@ -366,7 +366,6 @@ class Trainer:
         self.n_envs = self.envs.num_envs
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         self.agent = make_agent(self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed)
-        self.runtime = runtime_info(self.device, self.agent.bf16)
         self.runtimes: list[dict[str, Any]] = []
         """Where each stretch of the run trained: ``from_step`` and :func:`runtime_info`, one per process."""
         self.buffer = ReplayBuffer(
@@ -403,16 +402,17 @@ class Trainer:
     def _note_runtime(self) -> None:
         """Add this process to the run's runtimes; say so when it computes in another precision than the
         process that wrote the checkpoint (the run continues, but no longer equals an uninterrupted one)."""
-        if self.runtimes and self.runtimes[-1]["precision"] != self.runtime["precision"]:
+        runtime = runtime_info(self.device, self.agent.bf16)
+        if self.runtimes and self.runtimes[-1]["precision"] != runtime["precision"]:
             last = self.runtimes[-1]
             warnings.warn(
                 f"{self.run_dir} trained in {last['precision']} up to step {self.step:,} per task "
                 f"(on {last.get('cpu') or last.get('gpu') or last['device']}); this process computes its "
-                f"updates in {self.runtime['precision']} (bf16=None resolves per machine), so the "
+                f"updates in {runtime['precision']} (bf16=None resolves per machine), so the "
                 "continued run will not equal an uninterrupted one. config.json lists both.",
                 stacklevel=3,
             )
-        self.runtimes.append({"from_step": self.step, **self.runtime})
+        self.runtimes.append({"from_step": self.step, **runtime})
 
     def say(self, *args: Any) -> None:
         if not self.quiet:
