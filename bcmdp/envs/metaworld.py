@@ -178,16 +178,19 @@ def build_sim(env_cls: type[SawyerXYZEnv], **kwargs: Any) -> SawyerXYZEnv:
     an instance attribute of that name, set before ``__init__`` runs, answers instead of the method.
     """
     sim = env_cls.__new__(env_cls)
-    sim._initialize_simulation = functools.partial(_cached_simulation, sim)
+    # A simulator without a render mode never renders: its model needs no textures (same physics).
+    textures = kwargs.get("render_mode") is not None
+    sim._initialize_simulation = functools.partial(_cached_simulation, sim, textures)
     env_cls.__init__(sim, **kwargs)
     del sim._initialize_simulation
     return sim
 
 
-def _cached_simulation(sim: SawyerXYZEnv) -> tuple[mujoco.MjModel, mujoco.MjData]:
-    """What ``MujocoEnv._initialize_simulation`` returns, the model coming from the cache: the
-    offscreen framebuffer grown (never shrunk) to the render size, and fresh data."""
-    model = load_model(sim.fullpath)
+def _cached_simulation(sim: SawyerXYZEnv, textures: bool) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """What ``MujocoEnv._initialize_simulation`` returns, the model coming from the cache (with its
+    textures if ``textures``): the offscreen framebuffer grown (never shrunk) to the render size, and
+    fresh data."""
+    model = load_model(sim.fullpath, textures=textures)
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, sim.width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, sim.height)
     return model, mujoco.MjData(model)

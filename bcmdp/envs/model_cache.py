@@ -15,8 +15,15 @@ written is warned about once and the compiled model is used as is. :func:`load_m
 from several threads (MuJoCo releases the GIL while compiling or loading); threads asking for the same
 model take turns, so it is compiled once and the others read its entry.
 A model loaded from an entry is MuJoCo's own serialisation of the compiled model: the same numbers,
-so the same trajectories, as the XML (``tests/envs/test_model_cache.py``). A Meta-World entry takes
-20 to 27 MB (meshes, textures), MT50's 1.1 GB; ``BCMDP_MODEL_CACHE=0`` turns the cache off.
+so the same trajectories, as the XML (``tests/envs/test_model_cache.py``).
+
+``textures=False`` gives the model without its textures (and without the materials' references to
+them), for simulators that never render: textures only colour rendered pixels, so every other
+number, and with them every trajectory, is the textured model's (tested), while the model is about
+30 % smaller and compiles, loads and pages in that much faster. A textured Meta-World entry takes 20
+to 27 MB (meshes, their bounding-volume trees, textures), an untextured one 15 to 16 MB; MT50's
+untextured entries 0.8 GB. ``BCMDP_MODEL_CACHE=0`` turns the cache off (models are then compiled
+every time, untextured ones too).
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ FORMAT = "bcmdp-mjb-1"
 """Changes whenever the layout of an entry changes, so old entries are never misread."""
 _file_digests: dict[tuple[str, int, int], str] = {}
 _warned_unwritable: set[Path] = set()
-_buffers = threading.local()  # per thread: the bytes of the last entry saved (see _buffer)
+_buffers = threading.local()  # per thread: the bytes of the last entry read or saved (see _buffer)
 _key_locks: dict[str, threading.Lock] = {}
 _key_locks_guard = threading.Lock()
 
@@ -49,19 +56,49 @@ def cache_folder() -> Path:
     return cache_root() / "mujoco-models"
 
 
-def load_model(xml_path: str | os.PathLike[str]) -> mujoco.MjModel:
-    """The compiled model of ``xml_path``: from a valid cache entry, else compiled (and cached)."""
+def load_model(xml_path: str | os.PathLike[str], *, textures: bool = True) -> mujoco.MjModel:
+    """The compiled model of ``xml_path``: from a valid cache entry, else compiled (and cached).
+
+    ``textures=False``: the model without textures, for a simulator that never renders (see above).
+    """
     xml_path = Path(xml_path).resolve()
     if os.environ.get("BCMDP_MODEL_CACHE", "1") == "0":
-        return mujoco.MjModel.from_xml_path(str(xml_path))
-    key = model_key(xml_path)
+        return compile_model(xml_path, textures=textures)
+    key = model_key(xml_path, textures=textures)
     entry = cache_folder() / f"{key}.mjb"
     with _key_lock(key):  # a second thread asking for the same model reads the entry the first wrote
         model = _read_entry(entry)
         if model is None:
-            model = mujoco.MjModel.from_xml_path(str(xml_path))
+            model = compile_model(xml_path, textures=textures)
             _write_entry(entry, model, xml_path)
     return model
+
+
+def compile_model(xml_path: str | os.PathLike[str], *, textures: bool = True) -> mujoco.MjModel:
+    """``xml_path`` compiled by MuJoCo; ``textures=False`` drops its textures before compiling.
+
+    Without textures, MuJoCo is handed the model's XML files (the main one and its includes) with
+    every ``<texture>``, every material's ``texture`` and its ``<layer>`` elements taken out, in its
+    virtual file system, which it reads before the disk. ``MjSpec`` could drop them too, but its
+    ``compile`` holds the GIL, so threads building several models would compile one at a time.
+    """
+    xml_path = Path(xml_path).resolve()
+    if textures:
+        return mujoco.MjModel.from_xml_path(str(xml_path))
+    root = xml_path.parent
+    untextured = {os.path.relpath(path, root): _without_textures(tree) for path, tree in _documents(xml_path)}
+    return mujoco.MjModel.from_xml_path(str(xml_path), untextured)
+
+
+def _without_textures(tree: ElementTree.ElementTree) -> bytes:
+    root = tree.getroot()  # a tree parsed for this call alone, so it is edited in place
+    for element in root.iter():
+        for child in list(element):
+            if child.tag == "texture" or (element.tag == "material" and child.tag == "layer"):
+                element.remove(child)
+        if element.tag == "material":
+            element.attrib.pop("texture", None)
+    return ElementTree.tostring(root)
 
 
 def _key_lock(key: str) -> threading.Lock:
@@ -69,10 +106,13 @@ def _key_lock(key: str) -> threading.Lock:
         return _key_locks.setdefault(key, threading.Lock())
 
 
-def model_key(xml_path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of the cache format, MuJoCo's version and the content of every file the model reads."""
+def model_key(xml_path: str | os.PathLike[str], *, textures: bool = True) -> str:
+    """Hex SHA-256 of the cache format, MuJoCo's version, the variant (``textures``) and the content
+    of every file the model reads."""
     xml_path = Path(xml_path).resolve()
     digest = hashlib.sha256(f"{FORMAT}\0mujoco {mujoco.__version__}\0".encode())
+    if not textures:
+        digest.update(b"without textures\0")
     for name, content in sorted(_model_files(xml_path).items()):
         digest.update(f"{name}\0{content}\0".encode())
     return digest.hexdigest()
@@ -86,17 +126,7 @@ def _model_files(xml_path: Path) -> dict[str, str]:
     including file's folder too, so either reading of a nested reference is covered.
     """
     root = str(xml_path.parent)
-    documents: list[tuple[str, ElementTree.ElementTree]] = []
-    pending, seen = [str(xml_path)], set()
-    while pending:  # the XML files: the model and what it includes, recursively
-        path = pending.pop()
-        if path in seen:
-            continue
-        seen.add(path)
-        tree = ElementTree.parse(path)
-        documents.append((path, tree))
-        for element in tree.iter("include"):
-            pending += _existing(root, path, element.get("file", ""), [""])
+    documents = _documents(xml_path)
     prefixes = {"meshdir": [""], "texturedir": [""]}
     for _, tree in documents:
         for compiler in tree.iter("compiler"):
@@ -116,6 +146,23 @@ def _model_files(xml_path: Path) -> dict[str, str]:
                 files[f"missing:{reference}"] = ""
             files.update((os.path.relpath(f, root), _digest(f)) for f in found)
     return files
+
+
+def _documents(xml_path: Path) -> list[tuple[str, ElementTree.ElementTree]]:
+    """The model's XML files, parsed: ``xml_path`` and what it includes, recursively."""
+    root = str(xml_path.parent)
+    documents: list[tuple[str, ElementTree.ElementTree]] = []
+    pending, seen = [str(xml_path)], set()
+    while pending:
+        path = pending.pop()
+        if path in seen:
+            continue
+        seen.add(path)
+        tree = ElementTree.parse(path)
+        documents.append((path, tree))
+        for element in tree.iter("include"):
+            pending += _existing(root, path, element.get("file", ""), [""])
+    return documents
 
 
 def _existing(root: str, including: str, reference: str, prefixes: list[str]) -> list[str]:
@@ -144,12 +191,16 @@ def _read_entry(entry: Path) -> mujoco.MjModel | None:
     """The cached model, or None if the entry is missing or does not check out."""
     try:
         expected = json.loads(_sidecar(entry).read_text())
-        data = entry.read_bytes()
+        with open(entry, "rb", buffering=0) as f:
+            size = os.fstat(f.fileno()).st_size
+            data = _buffer(size)  # reused: a fresh 20 MB of bytes per model costs its page faults
+            read = f.readinto(data)
     except (OSError, ValueError):
         return None
     if (
         not isinstance(expected, dict)
-        or expected.get("size") != len(data)
+        or expected.get("size") != size
+        or read != size
         or expected.get("crc32") != zlib.crc32(data)
     ):
         return None
@@ -160,7 +211,8 @@ def _read_entry(entry: Path) -> mujoco.MjModel | None:
 
 
 def _buffer(size: int) -> np.ndarray:
-    """``size`` bytes of this thread's scratch buffer (kept, so each model does not fault in new pages)."""
+    """``size`` bytes of this thread's scratch buffer for reading or writing an entry (kept, so each
+    model does not fault in new pages)."""
     buffer = getattr(_buffers, "array", None)
     if buffer is None or buffer.size < size:
         buffer = _buffers.array = np.empty(size, dtype=np.uint8)

@@ -55,12 +55,81 @@ def test_cache_root_honours_bcmdp_then_xdg_then_home(monkeypatch, tmp_path):
 @pytest.mark.parametrize("env_name", ["pick-place-v3", "door-open-v3"])
 def test_cached_sim_model_is_metaworlds_model_cold_and_warm(env_name):
     env_cls = ALL_V3_ENVIRONMENTS[env_name]
-    reference = _bytes(env_cls(width=640, height=720).model)  # Meta-World's own construction
-    cold = build_sim(env_cls, width=640, height=720)
+    kwargs = {"render_mode": "rgb_array", "width": 640, "height": 720}
+    reference = _bytes(env_cls(**kwargs).model)  # Meta-World's own construction
+    cold = build_sim(env_cls, **kwargs)
     assert len(_entries()) == 1
-    warm = build_sim(env_cls, width=640, height=720)
+    warm = build_sim(env_cls, **kwargs)
     assert _bytes(cold.model) == reference
     assert _bytes(warm.model) == reference
+
+
+# What dropping the textures changes in a compiled model: the textures, the materials' references to
+# them, the name table's layout (texture names are gone from it) and so the model's size.
+_TEXTURE_FIELDS = {"ntex", "ntexdata", "nnames", "nnames_map", "npaths", "nbuffer"}
+_TEXTURE_ARRAYS = ("tex_", "mat_texid", "name_", "names", "paths")
+
+
+def _fields(model: mujoco.MjModel) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for name in dir(model):
+        if name.startswith("_"):
+            continue
+        try:
+            value = getattr(model, name)
+        except Exception:  # noqa: BLE001  (properties MuJoCo refuses to read on this model)
+            continue
+        if isinstance(value, (int, float, np.ndarray)):
+            out[name] = np.array(value, copy=True)
+    for group in ("opt", "vis", "stat"):  # the option, visual and statistic structs, field by field
+        struct_ = getattr(model, group)
+        for name in dir(struct_):
+            value = getattr(struct_, name)
+            if not name.startswith("_") and isinstance(value, (int, float, np.ndarray)):
+                out[f"{group}.{name}"] = np.array(value, copy=True)
+    return out
+
+
+@pytest.mark.parametrize("env_name", ["pick-place-v3", "assembly-v3", "stick-pull-v3"])
+def test_model_without_textures_differs_only_in_its_textures(env_name):
+    """Every number of the untextured model but the textures' own is the textured model's."""
+    xml = ALL_V3_ENVIRONMENTS[env_name]().model_name
+    textured = mujoco.MjModel.from_xml_path(xml)
+    bare = load_model(xml, textures=False)
+    assert textured.ntex > 0 and bare.ntex == 0 and bare.ntexdata == 0
+    assert (bare.mat_texid == -1).all()
+    assert mujoco.mj_sizeModel(bare) < 0.8 * mujoco.mj_sizeModel(textured)
+    full, stripped = _fields(textured), _fields(bare)
+    assert full.keys() == stripped.keys()
+    kept = [n for n in full if n not in _TEXTURE_FIELDS and not n.startswith(_TEXTURE_ARRAYS)]
+    assert len(kept) > 300  # most of the model is compared
+    # Compared bit for bit (stick-pull's meshes have a degenerate polygon whose normal is NaN in both).
+    different = [
+        n for n in kept if full[n].shape != stripped[n].shape or full[n].tobytes() != stripped[n].tobytes()
+    ]
+    assert different == []
+    for kind, count in [
+        (mujoco.mjtObj.mjOBJ_BODY, textured.nbody),
+        (mujoco.mjtObj.mjOBJ_SITE, textured.nsite),
+    ]:
+        names = [mujoco.mj_id2name(textured, kind, i) for i in range(count)]
+        assert [mujoco.mj_id2name(bare, kind, i) for i in range(count)] == names
+        named = [(i, name) for i, name in enumerate(names) if name]  # the name table still finds them
+        assert named and all(mujoco.mj_name2id(bare, kind, name) == i for i, name in named)
+
+
+def test_sims_that_do_not_render_load_untextured_models_with_the_same_trajectories():
+    """A simulator without a render mode gets the untextured model; its trajectories are, bit for bit,
+    those of the textured model Meta-World builds for a rendering one."""
+    actions = np.random.default_rng(2).uniform(-1, 1, (150, 4)).astype(np.float32)
+    rendering = MetaWorldBCMDP(suite="MT10", render_mode="rgb_array")
+    plain = MetaWorldBCMDP(suite="MT10")
+    textured, untextured = _rollout(rendering, actions), _rollout(plain, actions)
+    assert rendering._sims["pick-place"].model.ntex > 0
+    assert plain._sims["pick-place"].model.ntex == 0
+    assert len(_entries()) == 2  # one entry per variant
+    assert untextured == textured
+    assert _rollout(MetaWorldBCMDP(suite="MT10"), actions) == textured  # warm: from the entry
 
 
 def _rollout(env: MetaWorldBCMDP, actions: np.ndarray) -> list[bytes]:
@@ -210,9 +279,9 @@ def _vector_rollout(actions: np.ndarray) -> tuple[list[bytes], set[str]]:
     builders: set[str] = set()
     build = metaworld_env.load_model
 
-    def recording_load(path):
+    def recording_load(path, **kwargs):
         builders.add(threading.current_thread().name.split("_")[0])
-        return build(path)
+        return build(path, **kwargs)
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(metaworld_env, "load_model", recording_load)
