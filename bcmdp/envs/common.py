@@ -282,6 +282,21 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def build_order(envs: Sequence[Any]) -> list[Any]:
+    """``envs`` with those that need a model no earlier one needs first (``simulator_models()``).
+
+    MT50's 50 tasks use 36 models, and neighbours often share one (coffee-button, -pull and -push): built
+    side by side, the second thread would wait for the first's compile; queued after the others, it
+    finds the model in the cache. The order of building changes no model, only the wall time.
+    """
+    first, repeats, seen = [], [], set()
+    for env in envs:
+        models = set(env.simulator_models()) if hasattr(env, "simulator_models") else set()
+        (repeats if models & seen else first).append(env)
+        seen |= models
+    return first + repeats
+
+
 class SyncPerTaskVectorEnv(_PerTaskVectorEnv, SyncVectorEnv):
     """A :class:`gymnasium.vector.SyncVectorEnv` with one task per sub-env (:class:`_PerTaskVectorEnv`).
 
@@ -301,13 +316,12 @@ class SyncPerTaskVectorEnv(_PerTaskVectorEnv, SyncVectorEnv):
         return super().reset(seed=seed, options=options)
 
     def _build_simulators(self) -> None:
-        builds = [getattr(env.unwrapped, "build_simulators", None) for env in self.envs]
-        builds = [build for build in builds if build is not None]
-        threads = min(usable_cores(), len(builds))
+        envs = [env.unwrapped for env in self.envs if hasattr(env.unwrapped, "build_simulators")]
+        threads = min(usable_cores(), len(envs))
         if threads < 2:
             return  # the first reset builds them, as it would anyway
         with ThreadPoolExecutor(threads, thread_name_prefix="bcmdp-build") as pool:
-            for future in [pool.submit(build) for build in builds]:
+            for future in [pool.submit(env.build_simulators) for env in build_order(envs)]:
                 future.result()
 
     def _add_info(

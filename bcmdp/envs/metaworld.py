@@ -305,6 +305,11 @@ class MetaWorldBCMDP(gym.Env):
                 self._steppers[task] = FastStepper(env_name, sim.model, sim.data, vars(sim))
         return sim
 
+    def simulator_models(self) -> list[str]:
+        """The XML file of each task's simulator, in task order (what :meth:`build_simulators` loads)."""
+        # Meta-World's model_name properties read nothing from the instance, only a path constant.
+        return [ALL_V3_ENVIRONMENTS[get_task(task).env_name].model_name.fget(None) for task in self.tasks]
+
     def build_simulators(self) -> None:
         """Build the simulator of every task this env serves now rather than at each task's first reset.
 

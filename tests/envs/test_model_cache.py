@@ -312,3 +312,22 @@ def test_threaded_first_build_gives_the_one_by_one_trajectories(cache, monkeypat
     threaded, builders = _vector_rollout(actions)
     assert builders == {"bcmdp-build"}
     assert threaded == one_by_one
+
+
+def test_threaded_build_queues_each_model_once_before_its_repeats():
+    """MT50's 50 tasks use 36 models: the threaded build starts one sub-env per model first, so a
+    thread never waits for another's compile of the same model, and the repeats load it from the cache."""
+    envs = gym.make_vec("bcmdp/MT50-v0")
+    subs = [env.unwrapped for env in envs.envs]
+    order = vector_common.build_order(subs)
+    models = [sub.simulator_models()[0] for sub in order]
+    assert sorted(map(id, order)) == sorted(map(id, subs))
+    assert len(set(models)) == 36
+    assert len(set(models[:36])) == 36 and set(models[36:]) <= set(models[:36])
+    coffee = [sub.tasks[0] for sub in order if "coffee" in sub.tasks[0]]
+    assert coffee == ["coffee-button", "coffee-pull", "coffee-push"]  # the suite's order within a group
+    assert [sub.tasks[0] for sub in order].index("coffee-pull") >= 36
+    for sub in subs[8:10]:  # the paths are those the simulators load
+        sub.build_simulators()
+        assert [sim.fullpath for sim in sub._sims.values()] == sub.simulator_models()
+    envs.close()
