@@ -171,11 +171,13 @@ class TrainConfig(Config):
 
     def deviations(self) -> dict[str, tuple[Any, Any]]:
         """``{field: (experiment's value, this run's)}`` for the settings of a resolved config that differ
-        from its experiment's."""
+        from its experiment's (an env setting left None after resolving is one its env family does not
+        take, e.g. ``reward_version`` on the toy: not a deviation)."""
         exp = get_experiment(self.experiment)
         out = {}
         for key in EXPERIMENT_ENV_KEYWORDS:
-            if key in exp.env_kwargs and getattr(self, key) != exp.env_kwargs[key]:
+            value = getattr(self, key)
+            if key in exp.env_kwargs and value is not None and value != exp.env_kwargs[key]:
                 out[key] = (exp.env_kwargs[key], getattr(self, key))
         for key in ("goals", "eval_every", "eval_episodes", "eval_protocol"):
             if getattr(self, key) != getattr(exp, key):

@@ -8,6 +8,7 @@
     python -m agents.sweep report runs/toy                     # the paper's tables, curves, heatmaps
     python -m agents.sweep export runs/toy docs/results/toy    # the small records, for committing
     python -m agents.sweep adopt RUN_DIR --root runs/mt10      # link a hand-started run in as a cell
+    python -m agents.sweep adopt RUN_DIR --root runs/mt10 --config sweeps/mt10-100k.toml  # of a labelled grid
 
 Exit status of a run: 0 when every cell is finished, 1 when a cell failed, 2 for a bad grid, 3 when cells
 are left (running in another process), 128 + the signal when Ctrl-C or SIGTERM stopped it.
@@ -231,12 +232,18 @@ def cmd_adopt(argv: Sequence[str]) -> int:
     )
     p.add_argument("runs", nargs="+", help="run folders written by agents.train")
     p.add_argument("--root", required=True, help="the sweep's folder")
+    p.add_argument(
+        "--config",
+        help="the sweep file: each run must be one of its cells (needed for a run that set fields away "
+        "from its experiment, which only a labelled grid names)",
+    )
     args = p.parse_args(argv)
     try:
+        cells = expand(load_file(args.config)[0]) if args.config else None
         for run in args.runs:
-            link = adopt(run, args.root)
+            link = adopt(run, args.root, cells)
             print(f"{link} -> {Path(run).resolve()}")
-    except ResultsError as err:
+    except (ResultsError, GridError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -173,6 +173,21 @@ class Cell:
             **dict(self.train),
         }
 
+    def settings(self) -> dict[str, Any]:
+        """The cell's TrainConfig as the trainer resolves it (every setting it leaves to its experiment
+        filled in for its env family)."""
+        train = dict(self.train)
+        config = TrainConfig(
+            env_id=self.env_id,
+            split=self.split,
+            agent=self.preset,
+            steps_per_task=self.steps_per_task,
+            seed=self.seed,
+            experiment=self.experiment,
+            **train,
+        )
+        return config.resolved(train_suite(self.env_id, train.get("task"))).to_dict()
+
     def train_argv(self, run_dir: str | Path, threads: int) -> list[str]:
         """``python -m agents.train`` arguments that start this cell in ``run_dir``."""
         argv = [

@@ -10,14 +10,16 @@ from __future__ import annotations
 import csv
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import bcmdp
-from agents.sweep.grid import Cell, method_label
-from agents.sweep.state import STATE_FILE, read_json
+from agents.sweep.grid import Cell, budget_name, method_label
+from agents.sweep.state import STATE_FILE, mismatches, read_json
 from bcmdp.evaluation import ResultFileError, load_result
+from bcmdp.experiments import ENV_KEYWORDS
 from bcmdp.io import atomic_write
 
 EXPORT_FILES = ("config.json", "eval.csv", "train.csv", STATE_FILE)
@@ -38,6 +40,9 @@ class Run:
     """``{split: evaluation record with its time series}``."""
     state: dict[str, Any] = field(default_factory=dict)
     """The sweep's ``cell.json`` when the run is a sweep cell."""
+    folder_method: str | None = None
+    """The method its folder names when it sits at a cell's place under a sweep root (an adopted run's
+    link, or an export of one): ``.../<method>/<experiment>/<budget>/s<seed>``."""
 
     @property
     def train(self) -> dict[str, Any]:
@@ -49,8 +54,19 @@ class Run:
 
     @property
     def method(self) -> str:
-        """The method's name: the sweep cell's label, else the preset with its changes."""
-        return self.state.get("method") or method_label(self.preset, self.train.get("agent_overrides", ()))
+        """The method's name: the sweep cell's label, else the one its cell folder names, else the
+        preset with its changes and any rewards or context it has away from its experiment's
+        (``bcmdp.experiments.ENV_KEYWORDS``), so that such a run is never reported as one more seed of
+        the experiment's own method."""
+        named = self.state.get("method") or self.folder_method
+        if named:
+            return named
+        label = method_label(self.preset, self.train.get("agent_overrides", ()))
+        deviations = sorted((self.config.get("deviations") or {}).items())
+        # (records written before the trainer stopped listing them carry settings the env family
+        # does not take, as None: not a deviation)
+        named_deviations = [f"{k}={v[1]}" for k, v in deviations if k in ENV_KEYWORDS and v[1] is not None]
+        return "+".join([label, *named_deviations])
 
     @property
     def env_id(self) -> str:
@@ -139,8 +155,22 @@ def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
             dirs[:] = sorted(d for d in dirs if d != "tb")
             run = read_run(Path(here)) if "config.json" in files else None
             if run is not None:
+                run.folder_method = _folder_method(run, Path(here).relative_to(root))
                 runs.append(run)
     return runs
+
+
+def _folder_method(run: Run, where: Path) -> str | None:
+    """The method named by ``where`` if it is the run's cell folder (``<env>/<method>/<experiment>/
+    <budget>/s<seed>``, as a sweep lays them out), else None."""
+    split = run.train.get("split")
+    env = run.env_id.removeprefix("bcmdp/") + (f"_{split}" if split else "")
+    parts = where.parts
+    if len(parts) < 5 or parts[-5] != env:
+        return None
+    if parts[-3:] != (run.experiment, budget_name(run.budget), f"s{run.seed}"):
+        return None
+    return parts[-4]
 
 
 def export(
@@ -170,7 +200,9 @@ def cell_of(config: dict[str, Any]) -> Cell:
     """The sweep cell a hand-started run is (preset and changes, seed, env, split, budget, experiment)."""
     train = config["train"]
     overrides = tuple(o for o in train.get("agent_overrides", ()) if not o.startswith("num_threads="))
+    deviations = config.get("deviations") or {}
     return Cell(
+        train=tuple(sorted((k, v[1]) for k, v in deviations.items() if v[1] is not None)),
         preset=config["preset"],
         seed=int(train["seed"]),
         env_id=bcmdp.resolve_id(train["env_id"]),
@@ -181,13 +213,43 @@ def cell_of(config: dict[str, Any]) -> Cell:
     )
 
 
-def adopt(run_dir: str | os.PathLike[str], root: str | os.PathLike[str]) -> Path:
-    """Link ``run_dir`` into the sweep ``root`` at the folder of the cell it is; returns the link."""
+def adopt(
+    run_dir: str | os.PathLike[str], root: str | os.PathLike[str], cells: Sequence[Cell] | None = None
+) -> Path:
+    """Link ``run_dir`` into the sweep ``root`` at the folder of the cell it is; returns the link.
+
+    ``cells``: the sweep's cells (its file's grids, expanded); the run must be one of them, which is
+    how a run that set fields away from its experiment (``config.json``'s ``deviations``) finds its
+    labelled cell. Without ``cells`` the cell is read from the run's config alone, which cannot name
+    such a run's folder, so it is refused rather than filed as the experiment's own cell.
+    """
     run_dir = Path(run_dir).resolve()
     config = read_json(run_dir / "config.json")
     if not isinstance(config, dict) or "train" not in config:
         raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
-    link = Path(root) / cell_of(config).path
+    if cells is None:
+        cell = cell_of(config)
+        changed = [
+            f"{k}: {v[0]!r} -> {v[1]!r}"
+            for k, v in sorted((config.get("deviations") or {}).items())
+            if k in ENV_KEYWORDS and v[1] is not None
+        ]
+        if changed:
+            raise ResultsError(
+                f"{run_dir} is not the {cell.experiment!r} experiment's own cell: its rewards or context "
+                f"differ ({'; '.join(changed)}); adopt it with --config SWEEP_FILE, whose grid names its "
+                "cell (the fields in `train` and a `label`)"
+            )
+    else:
+        matching = [c for c in cells if not mismatches(c, config)]
+        if len(matching) != 1:
+            near = min(cells, key=lambda c: len(mismatches(c, config)), default=None)
+            why = "" if near is None else f"; nearest {near.name}: {'; '.join(mismatches(near, config))}"
+            raise ResultsError(
+                f"{run_dir} is {len(matching)} of the sweep's {len(cells)} cells, not one{why}"
+            )
+        (cell,) = matching
+    link = Path(root) / cell.path
     if link.is_symlink() and link.resolve() == run_dir:
         return link
     if link.exists() or link.is_symlink():

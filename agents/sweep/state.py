@@ -163,6 +163,14 @@ def mismatches(cell: Cell, config: Mapping[str, Any]) -> list[str]:
             saved = tuple(saved)
         if saved != value:
             out.append(f"{key}: the run has {saved!r}, the cell {value!r}")
+    # A setting the run has away from its experiment is part of what it measured, even where the cell
+    # says nothing of it: the cell then has what the trainer resolves it to.
+    deviations = {k: v for k, v in (config.get("deviations") or {}).items() if k not in want}
+    if deviations:
+        resolved = cell.settings()
+        for key, (_, got) in sorted(deviations.items()):
+            if resolved.get(key) != got:
+                out.append(f"{key}: the run has {got!r}, the cell the experiment's {resolved.get(key)!r}")
     return out
 
 

@@ -20,7 +20,16 @@ import torch
 from agents.checkpoint import load_checkpoint
 from agents.sweep import engine
 from agents.sweep.cli import main
-from agents.sweep.grid import Grid, GridError, budget_name, expand, load_file, parse_budget, parse_seeds
+from agents.sweep.grid import (
+    Grid,
+    GridError,
+    budget_name,
+    expand,
+    load_file,
+    method_label,
+    parse_budget,
+    parse_seeds,
+)
 from agents.sweep.paper import CARE, MT_SAC, paper_row, paper_table
 from agents.sweep.report import BETTER, WORSE, _marker, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs
@@ -366,3 +375,61 @@ def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path)
     assert "## Runs not reported (short of their budget)" in md and str(copy) in md
     md = write_sweep_report([tmp_path / "runs"], tmp_path / "out", include_unfinished=True, plots=False)
     assert f"Unfinished (included as asked): {run.method} s{run.seed} at " in md.read_text()
+
+
+def test_a_run_that_left_its_experiment_is_adopted_only_into_its_labelled_cell(tmp_path, capsys):
+    """A hand-started run with a field set away from its experiment (here the context's centring) is not
+    that experiment's own cell: adopting it without the sweep file is refused, with the file it goes to
+    its labelled cell, and reports name it by that label, never as a seed of the plain method."""
+    from agents.sweep.results import ResultsError
+    from agents.sweep.state import mismatches
+    from agents.train import main as train_main
+
+    run = tmp_path / "by-hand" / "centred"
+    argv = ["--agent", "care-toy", "--env-id", "bcmdp/Toy-v0", "--steps-per-task", "100", "--seed", "0"]
+    argv += ["--embedding-transform", "center", "--eval-every", "100", "--eval-episodes", "1"]
+    argv += ["--no-interpret", "--no-tensorboard", "--no-progress", "--run-dir", str(run)]
+    assert train_main([*argv, *[a for o in TINY for a in ("--set", o)]]) == 0
+    config = json.loads((run / "config.json").read_text())
+    # the toy takes no reward_version: its None is not a deviation
+    assert config["deviations"] == {
+        "embedding_transform": ["none", "center"],
+        "eval_every": [10000, 100],
+        "eval_episodes": [5, 1],
+    }
+
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(
+        'presets = ["care-toy"]\nseeds = [0]\nenv_ids = ["bcmdp/Toy-v0"]\nsteps_per_task = [100]\n'
+        f"set = {{ {', '.join(o.replace('=', ' = ') for o in TINY)} }}\n"
+        "train = { eval_every = 100, eval_episodes = 1 }\n"
+        "[[grid]]\n"
+        "[[grid]]\n"
+        'label = "care-toy+centred"\ntrain = { embedding_transform = "center" }\n'
+    )
+    plain, centred = expand(load_file(sweep_file)[0])
+    assert "embedding_transform: the run has 'center', the cell the experiment's 'none'" in mismatches(
+        plain, config
+    )
+    assert mismatches(centred, config) == []
+
+    root = tmp_path / "sweep"
+    with pytest.raises(
+        ResultsError, match="not the 'bcmdp' experiment's own cell: its rewards or context .*--config"
+    ):
+        adopt(run, root)
+    assert not root.exists()
+    assert main(["adopt", str(run), "--root", str(root)]) == 2
+    assert "--config SWEEP_FILE" in capsys.readouterr().err
+    assert main(["adopt", str(run), "--root", str(root), "--config", str(sweep_file)]) == 0
+    link = root / centred.path
+    assert link.is_symlink() and link.resolve() == run.resolve()
+    assert not (root / plain.path).exists()
+    assert [r.method for r in find_runs(root)] == ["care-toy+centred"]
+    export(root, tmp_path / "exported")
+    assert [r.method for r in find_runs(tmp_path / "exported")] == ["care-toy+centred"]
+    # read where it was made, outside any sweep's layout, it still says what it changed
+    plain_name = method_label("care-toy", TINY)  # the preset and a digest of its changes
+    assert [r.method for r in find_runs(tmp_path / "by-hand")] == [
+        f"{plain_name}+embedding_transform=center"  # its context; its evaluation cadence is not named
+    ]
