@@ -20,8 +20,8 @@ Build (unless ``--skip-build``): all 50 MT50 sub-envs built and reset once, each
 process, in this order: bcmdp with an empty compiled-model cache (cold: compiles and fills it), bcmdp
 with that cache (warm), bcmdp with the cache off (``BCMDP_MODEL_CACHE=0``: the path before the
 cache), and ``gym.make_vec("Meta-World/MT50")``. The cache lives in a temporary folder that is deleted
-afterwards (it takes about 0.75 GB: the envs do not render, so their models have no textures). Goals: warm at least 20x faster than Meta-World, cold no slower than
-the cache off.
+afterwards (it takes about 0.75 GB: the envs do not render, so their models have no textures). Goals:
+warm at least 20x faster than Meta-World, cold no slower than the cache off.
 """
 
 from __future__ import annotations
