@@ -22,7 +22,7 @@ them), for simulators that never render: textures only colour rendered pixels, s
 number, and with them every trajectory, is the textured model's (tested), while the model is about
 30 % smaller and compiles, loads and pages in that much faster. A textured Meta-World entry takes 20
 to 27 MB (meshes, their bounding-volume trees, textures), an untextured one 15 to 16 MB; MT50's
-untextured entries 0.8 GB. ``BCMDP_MODEL_CACHE=0`` turns the cache off (models are then compiled
+untextured entries 0.75 GB. ``BCMDP_MODEL_CACHE=0`` turns the cache off (models are then compiled
 every time, untextured ones too).
 """
 
@@ -92,7 +92,7 @@ def compile_model(xml_path: str | os.PathLike[str], *, textures: bool = True) ->
 
 def _without_textures(tree: ElementTree.ElementTree) -> bytes:
     root = tree.getroot()  # a tree parsed for this call alone, so it is edited in place
-    for element in root.iter():
+    for element in list(root.iter()):
         for child in list(element):
             if child.tag == "texture" or (element.tag == "material" and child.tag == "layer"):
                 element.remove(child)
