@@ -340,7 +340,7 @@ def test_a_folder_holding_another_run_is_refused_before_anything_starts(tmp_path
     "folder, min_runs, min_rows",
     [
         ("sweep-toy", 130, 3 * 14),  # 13 methods x 5 seeds x 2 envs; a header and 13 rows per table
-        ("sweep-mt10", 2, 3),  # care-mt10 and sac-mt10 at 100K; a header and two rows
+        ("sweep-mt10", 4, 5),  # care-mt10, care-mtrl-mt10, care-mt10+bcmdp-context, sac-mt10; header + 4
     ],
 )
 def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_rows):
