@@ -178,7 +178,7 @@ class TrainConfig(Config):
         for key in EXPERIMENT_ENV_KEYWORDS:
             value = getattr(self, key)
             if key in exp.env_kwargs and value is not None and value != exp.env_kwargs[key]:
-                out[key] = (exp.env_kwargs[key], getattr(self, key))
+                out[key] = (exp.env_kwargs[key], value)
         for key in ("goals", "eval_every", "eval_episodes", "eval_protocol"):
             if getattr(self, key) != getattr(exp, key):
                 out[key] = (getattr(exp, key), getattr(self, key))

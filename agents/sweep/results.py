@@ -62,11 +62,7 @@ class Run:
         if named:
             return named
         label = method_label(self.preset, self.train.get("agent_overrides", ()))
-        deviations = sorted((self.config.get("deviations") or {}).items())
-        # (records written before the trainer stopped listing them carry settings the env family
-        # does not take, as None: not a deviation)
-        named_deviations = [f"{k}={v[1]}" for k, v in deviations if k in ENV_KEYWORDS and v[1] is not None]
-        return "+".join([label, *named_deviations])
+        return "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
 
     @property
     def env_id(self) -> str:
@@ -117,6 +113,15 @@ class Run:
             except (FileNotFoundError, ValueError):
                 continue
         return (total or None), False
+
+
+def context_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(field, experiment's value, run's value)`` for each reward or context setting
+    (``bcmdp.experiments.ENV_KEYWORDS``) a run's ``config.json`` has away from its experiment. Records
+    written before the trainer stopped listing them carry settings the env family does not take, as
+    None: not a deviation."""
+    deviations = sorted((config.get("deviations") or {}).items())
+    return [(k, old, new) for k, (old, new) in deviations if k in ENV_KEYWORDS and new is not None]
 
 
 def read_run(path: Path) -> Run | None:
@@ -229,11 +234,7 @@ def adopt(
         raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
     if cells is None:
         cell = cell_of(config)
-        changed = [
-            f"{k}: {v[0]!r} -> {v[1]!r}"
-            for k, v in sorted((config.get("deviations") or {}).items())
-            if k in ENV_KEYWORDS and v[1] is not None
-        ]
+        changed = [f"{k}: {old!r} -> {new!r}" for k, old, new in context_deviations(config)]
         if changed:
             raise ResultsError(
                 f"{run_dir} is not the {cell.experiment!r} experiment's own cell: its rewards or context "
