@@ -15,7 +15,9 @@ multi-task SAC sees). Every update includes sampling its batch from a filled rep
 (``model.train(gradient_steps=N, batch_size=1280)`` for SB3). FLOPs per update are counted with
 ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, forward and backward), and the dtype column says
 in which dtypes those matmuls actually ran (as dispatched, after autocast). ``x sac`` is each row's rate
-over plain multi-task SAC's in the same dtype; ``x SB3`` over SB3's fp32 rate.
+over plain multi-task SAC's in the same dtype; ``x SB3`` over SB3's fp32 rate. ``mm %`` and ``mm ms`` are
+the ceiling: the update's matmuls replayed on their own (``MatmulCensus.replay``), and each goal line says
+how much of an update the goal leaves to everything beside them.
 
 bf16 rows run where ``agents.common.device.fast_bf16`` finds fast bf16 matmuls (AMX tiles, a bf16 GPU)
 or with ``--bf16``; on a CPU without them a bf16 matmul runs at a fraction of fp32's rate (the bf16
@@ -79,13 +81,15 @@ def filled_buffer(rng: np.random.Generator, device: torch.device, per_task: int 
     return buf
 
 
-def counted(config: Timed, counting: Timed | None = None) -> Timed:
-    """``config`` with the matmul FLOPs of one unit and the dtypes they ran in filled in, counted on
-    ``counting`` (an eager twin of a compiled configuration: the same maths) or on itself."""
+def counted(config: Timed, device: torch.device, counting: Timed | None = None) -> Timed:
+    """``config`` with the matmul FLOPs of one unit, the dtypes they ran in and the time they take on
+    their own filled in, counted on ``counting`` (an eager twin of a compiled configuration: the same
+    maths) or on itself."""
     census = MatmulCensus()
     with FlopCounterMode(display=False) as counter, census:
         (counting or config).run(1)
     config.flops, config.note = counter.get_total_flops(), census.summary()
+    config.matmuls_alone = census.replay(device)
     return config
 
 
@@ -114,11 +118,11 @@ def ours(
 
     config = timed(compile_mode)
     if compile_mode is None:
-        return counted(config)
+        return counted(config, device)
     t0 = time.perf_counter()
     config.run(1)
     config.label += f" [compiled in {time.perf_counter() - t0:.0f} s]"
-    return counted(config, counting=timed(None))
+    return counted(config, device, counting=timed(None))
 
 
 def sb3(device: torch.device) -> Timed:
@@ -127,7 +131,7 @@ def sb3(device: torch.device) -> Timed:
     def run(n: int) -> None:
         model.train(gradient_steps=n, batch_size=TASKS * PER_TASK)
 
-    return counted(Timed("SB3 SAC (fp32)", run))
+    return counted(Timed("SB3 SAC (fp32)", run), device)
 
 
 def speed(args: argparse.Namespace) -> None:
@@ -174,31 +178,57 @@ def report(configs: list[Timed], peaks: dict[str, tuple[float, float]], by_cpu: 
 
     print(
         f"{'configuration':<{width}}{'matmul dtypes':<18}{'upd/s':>7}{'wall':>7}{'ms/upd':>8}{'GFLOP':>7}"
-        f"{'GFLOP/s':>9}{'% peak':>8}{'x sac':>7}{'x SB3':>7}{'(wall)':>7}"
+        f"{'GFLOP/s':>9}{'% peak':>8}{'mm %':>6}{'mm ms':>7}{'x sac':>7}{'x SB3':>7}{'(wall)':>7}"
     )
     lines = []
     for c in configs:
         share = c.flops * rate(c) / peaks[c.dtype][kind]
+        alone = (c.matmuls_alone.cpu if by_cpu else c.matmuls_alone.wall) if c.matmuls_alone else float("nan")
+        ceiling = c.flops / alone / peaks[c.dtype][kind]  # the share of peak if nothing but matmuls took time
         x = rate(c) * (base.best.cpu if by_cpu else base.best.wall) if base else float("nan")
         x_wall = base.best.wall / c.best.wall if base else float("nan")
         sac = plain.get(c.dtype)
         x_sac = rate(c) / rate(sac) if sac else float("nan")
         print(
             f"{c.label:<{width}}{c.note:<18}{rate(c):7.2f}{1 / c.best.wall:7.2f}{1e3 / rate(c):8.1f}"
-            f"{c.flops / 1e9:7.2f}{c.flops * rate(c) / 1e9:9.0f}{100 * share:7.0f}%"
-            f"{x_sac:7.2f}{x:7.2f}{x_wall:7.2f}"
+            f"{c.flops / 1e9:7.2f}{c.flops * rate(c) / 1e9:9.0f}{100 * share:7.0f}%{100 * ceiling:5.0f}%"
+            f"{1e3 * alone:7.1f}{x_sac:7.2f}{x:7.2f}{x_wall:7.2f}"
         )
         goal = GOALS.get((c.key, c.dtype))
         if goal and base:
             ok = x >= goal[0] and share >= goal[1]
             lines.append(
                 f"  {c.label}: {x:.2f}x SB3 (goal {goal[0]}x), {100 * share:.0f}% of the {c.dtype} peak "
-                f"(goal {100 * goal[1]:.0f}%): {'met' if ok else 'NOT met'}"
+                f"(goal {100 * goal[1]:.0f}%): {'met' if ok else 'NOT met'}. "
+                + ceiling_text(goal, ceiling, x, alone * rate(c))
             )
     clock = "CPU" if by_cpu else "wall"
-    print(f"(upd/s, % peak, x sac and x SB3 per {clock} second; 'wall' and '(wall)' per wall second)")
+    print(
+        f"(upd/s, % peak, x sac and x SB3 per {clock} second; 'wall' and '(wall)' per wall second; "
+        "'mm %' and 'mm ms': the update's matmuls replayed on their own, each at its best (hot in cache), "
+        "their share of peak and their time)"
+    )
     if lines:
         print("goals (issue 12):\n" + "\n".join(lines))
+
+
+def ceiling_text(goal: tuple[float, float], ceiling: float, x: float, matmul_share: float) -> str:
+    """What the goal asks of everything in an update but its matmuls, given that the matmuls alone (each
+    at its best) run at ``ceiling`` of the peak and take ``matmul_share`` of the update now, at ``x``
+    times SB3."""
+    best_x = x / matmul_share  # the ratio to SB3 if nothing but the matmuls took time
+    room = 1 - goal[1] / ceiling  # the share of the update the goal's share of peak leaves to the rest
+    text = (
+        f"Its matmuls alone run at {100 * ceiling:.0f}% of the peak and take {100 * matmul_share:.0f}% "
+        f"of the update; with nothing else it would run at {best_x:.2f}x SB3. "
+    )
+    if room <= 0 or best_x < goal[0]:
+        return text + "The goal is out of reach without faster matmuls or fewer FLOPs."
+    left = min(room, 1 - goal[0] / best_x)
+    now = 1 - matmul_share
+    return (
+        text + f"The goal leaves {100 * left:.0f}% of the update to everything else (now {100 * now:.0f}%)."
+    )
 
 
 def _stderr(x: np.ndarray) -> float:

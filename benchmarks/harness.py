@@ -20,6 +20,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -126,25 +127,70 @@ _MATMULS = {"mm", "addmm", "bmm", "baddbmm"}
 
 class MatmulCensus(TorchDispatchMode):
     """FLOPs of every matmul (mm, addmm, bmm, baddbmm) by the dtype it ran in, as dispatched (after
-    autocast): ``census.flops[torch.bfloat16]``."""
+    autocast): ``census.flops[torch.bfloat16]``; and each call's operands (shapes, strides, dtypes), so
+    that :meth:`replay` can time the matmuls of the recorded work on their own."""
 
     def __init__(self) -> None:
         super().__init__()
         self.flops: dict[torch.dtype, int] = defaultdict(int)
+        self.calls: list[tuple[Any, tuple, dict]] = []
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
         name = func.overloadpacket.__name__
         if name in _MATMULS:
             a, b = args[-2], args[-1]
             m, k = a.shape[-2:]
             batch = a.shape[0] if a.dim() == 3 else 1
             self.flops[a.dtype] += 2 * batch * m * k * b.shape[-1]
-        return func(*args, **(kwargs or {}))
+            self.calls.append(
+                (func, tuple(map(_Operand.of, args)), {k: _Operand.of(v) for k, v in kwargs.items()})
+            )
+        return func(*args, **kwargs)
 
     def summary(self) -> str:
         total = sum(self.flops.values()) or 1
         parts = sorted(self.flops.items(), key=lambda kv: -kv[1])
         return ", ".join(f"{str(d).removeprefix('torch.')} {100 * f / total:.0f}%" for d, f in parts)
+
+    def replay(self, device: torch.device, rounds: int = 5) -> Best:
+        """The time of the recorded matmuls on their own: each call on random operands laid out as the
+        original's (same shapes, strides, dtypes), run ``rounds`` times after a warm-up, its fastest run
+        counted (operands hot in cache), summed over the calls. The most the recorded work could gain
+        if everything but its matmuls took no time, with the matmul library as it is."""
+        total, clock = Best(0.0, 0.0), Clock(device)
+        for func, args, kw in self.calls:
+            args = tuple(_Operand.make(a, device) for a in args)
+            kw = {k: _Operand.make(v, device) for k, v in kw.items()}
+            func(*args, **kw)
+            best = Best()
+            for _ in range(rounds):
+                with clock.time(best):
+                    func(*args, **kw)
+            total.wall += best.wall
+            total.cpu += best.cpu
+        return total
+
+
+@dataclass(frozen=True)
+class _Operand:
+    """The layout of a tensor argument of a recorded call (anything else is kept as it is)."""
+
+    size: tuple[int, ...]
+    stride: tuple[int, ...]
+    dtype: torch.dtype
+
+    @staticmethod
+    def of(x: Any) -> Any:
+        return _Operand(tuple(x.shape), x.stride(), x.dtype) if isinstance(x, torch.Tensor) else x
+
+    @staticmethod
+    def make(x: Any, device: torch.device) -> Any:
+        if not isinstance(x, _Operand):
+            return x
+        extent = 1 + sum((n - 1) * s for n, s in zip(x.size, x.stride) if n)
+        base = torch.randn(extent, device=device).mul_(0.1).to(x.dtype)
+        return base.as_strided(x.size, x.stride)
 
 
 # -- timing -----------------------------------------------------------------------------------------
@@ -194,6 +240,8 @@ class Timed:
     compile_mode: str | None = None
     """The ``torch.compile`` mode of an agent's configuration; None: eager."""
     best: Best = field(default_factory=Best)
+    matmuls_alone: Best | None = None
+    """The time of one unit's matmuls on their own (:meth:`MatmulCensus.replay`), if measured."""
 
 
 def interleaved(
