@@ -17,9 +17,10 @@ bcmdp's own simulators driven by the same actions, timing only ``mj_step`` with 
 ``mj_forward``, observation, reward) and of Meta-World's step, per task, in the same process.
 
 Build (unless ``--skip-build``): all 50 MT50 sub-envs built and reset once, each variant in a fresh
-process, in this order: bcmdp with an empty compiled-model cache (cold: compiles and fills it), bcmdp
-with that cache (warm), bcmdp with the cache off (``BCMDP_MODEL_CACHE=0``: the path before the
-cache), and ``gym.make_vec("Meta-World/MT50")``. The cache lives in a temporary folder that is deleted
+process, in interleaved rounds (``--build-rounds``, the fastest counts): bcmdp with an empty
+compiled-model cache (cold: compiles and fills it), bcmdp with that cache (warm), bcmdp with the cache
+off (``BCMDP_MODEL_CACHE=0``: the path before the cache); then ``gym.make_vec("Meta-World/MT50")``
+once. The cache lives in a temporary folder that is deleted
 afterwards (it takes about 0.75 GB: the envs do not render, so their models have no textures). Goals:
 warm at least 20x faster than Meta-World, cold no slower than the cache off.
 """
@@ -185,20 +186,33 @@ def build_one(variant: str) -> float:
     return elapsed
 
 
-def build_mt50() -> dict[str, float]:
+def _build_in_fresh_process(variant: str, cache: str) -> float:
+    env = {**os.environ, "BCMDP_CACHE_DIR": cache, **BUILD_VARIANTS[variant]}
+    out = subprocess.run(
+        [sys.executable, __file__, "--build-one", variant],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    return json.loads(out.strip().splitlines()[-1])["seconds"]
+
+
+def build_mt50(rounds: int) -> dict[str, float]:
+    """Seconds to build MT50 per variant, the fastest of ``rounds`` interleaved rounds (cold, warm, off
+    take turns, so a burst of other load hits them alike; each cold round starts from an empty cache
+    folder); Meta-World's build, 8x slower than any of them, once."""
+    times: dict[str, list[float]] = {v: [] for v in BUILD_VARIANTS}
+    for _ in range(rounds):
+        with tempfile.TemporaryDirectory(prefix="bcmdp-bench-cache-") as cache:
+            for variant in ("bcmdp, cache cold", "bcmdp, cache warm", "bcmdp, cache off"):
+                times[variant].append(_build_in_fresh_process(variant, cache))
+    times["Meta-World"].append(_build_in_fresh_process("Meta-World", tempfile.gettempdir()))
     results = {}
-    with tempfile.TemporaryDirectory(prefix="bcmdp-bench-cache-") as cache:
-        for variant, extra in BUILD_VARIANTS.items():
-            env = {**os.environ, "BCMDP_CACHE_DIR": cache, **extra}
-            out = subprocess.run(
-                [sys.executable, __file__, "--build-one", variant],
-                env=env,
-                check=True,
-                capture_output=True,
-                text=True,
-            ).stdout
-            results[variant] = json.loads(out.strip().splitlines()[-1])["seconds"]
-            print(f"  {variant:30s} {results[variant]:7.2f} s", flush=True)
+    for variant, seconds in times.items():
+        results[variant] = min(seconds)
+        each = ", ".join(f"{t:.2f}" for t in seconds)
+        print(f"  {variant:30s} {results[variant]:7.2f} s   (rounds: {each})", flush=True)
     return results
 
 
@@ -208,6 +222,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="vector steps per round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--skip-build", action="store_true")
+    parser.add_argument("--build-rounds", type=int, default=3, help="interleaved rounds of the MT50 build")
     parser.add_argument("--build-only", action="store_true", help="only the MT50 build comparison")
     parser.add_argument("--breakdown", action="store_true", help="per-task breakdown of a step (us)")
     parser.add_argument("--breakdown-steps", type=int, default=300)
@@ -242,8 +257,11 @@ def main() -> None:
             print("  " + f"{'mean':26s}" + "".join(f"{v:14.1f}" for v in mean))
 
     if not args.skip_build:
-        print("\nMT50 build + reset (all 50 sub-envs, reset once), each in a fresh process:")
-        build = build_mt50()
+        print(
+            f"\nMT50 build + reset (all 50 sub-envs, reset once), each in a fresh process, fastest of "
+            f"{args.build_rounds} interleaved rounds:"
+        )
+        build = build_mt50(args.build_rounds)
         print(f"  warm vs Meta-World:  {build['Meta-World'] / build['bcmdp, cache warm']:.1f}x faster")
         print(
             f"  cold vs cache off:   {build['bcmdp, cache cold'] / build['bcmdp, cache off']:.2f}x the time"
