@@ -201,7 +201,7 @@ def _build_in_fresh_process(variant: str, cache: str) -> float:
 def build_mt50(rounds: int) -> dict[str, float]:
     """Seconds to build MT50 per variant, the fastest of ``rounds`` interleaved rounds (cold, warm, off
     take turns, so a burst of other load hits them alike; each cold round starts from an empty cache
-    folder); Meta-World's build, 8x slower than any of them, once."""
+    folder); Meta-World's build, about 9x slower than any of them, once."""
     times: dict[str, list[float]] = {v: [] for v in BUILD_VARIANTS}
     for _ in range(rounds):
         with tempfile.TemporaryDirectory(prefix="bcmdp-bench-cache-") as cache:
