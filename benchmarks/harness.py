@@ -144,7 +144,7 @@ class MatmulCensus(TorchDispatchMode):
             batch = a.shape[0] if a.dim() == 3 else 1
             self.flops[a.dtype] += 2 * batch * m * k * b.shape[-1]
             self.calls.append(
-                (func, tuple(map(_Operand.of, args)), {k: _Operand.of(v) for k, v in kwargs.items()})
+                (func, tuple(map(_Operand.of, args)), {key: _Operand.of(v) for key, v in kwargs.items()})
             )
         return func(*args, **kwargs)
 
