@@ -139,6 +139,15 @@ def speed(args: argparse.Namespace) -> None:
     cuda = device.type == "cuda"
     bf16 = fast_bf16(device) if args.bf16 is None else args.bf16
     buf = filled_buffer(np.random.default_rng(0), device)
+    if args.compile_mode:
+        import torch._dynamo.config
+        import torch._inductor.config
+
+        # The agents share their networks' code objects, so without a higher per-frame recompile limit
+        # (8) dynamo would run the later configurations partly eagerly; and with the on-disk caches off
+        # the compile time printed is that of a first run.
+        torch._dynamo.config.recompile_limit = 64
+        torch._inductor.config.force_disable_caches = True
     print("\n".join(machine_report(device)))
     print(
         f"batch {TASKS * PER_TASK}, layers {HIDDEN}; best of {args.rounds} interleaved rounds of "

@@ -100,8 +100,9 @@ class SACConfig(Config):
     compile_mode: str | None = None
     """``torch.compile`` the networks' forward passes (their backward comes compiled with them) with this
     mode: ``"default"``, ``"reduce-overhead"`` (CUDA graphs, against the launch overhead of a GPU) or
-    ``"max-autotune"``; ``None`` runs eagerly. Off by default: on the AVX2 dev CPU compiled updates were
-    0.83x as fast as eager ones after about 2.5 min of compiling (docs/agents.md, "Speed"). Changes no
+    ``"max-autotune"``; ``None`` runs eagerly. Off by default: on the dev CPUs compiled updates were
+    slower than eager ones (AVX2 EPYC 0.83x after about 2.5 min of compiling; AMX Xeon, torch 2.13, 0.56x
+    to 0.82x, as inductor keeps the ReLU masks as slow bool tensors; docs/agents.md, "Speed"). Changes no
     maths, but fused kernels round differently, so a run keeps its mode when resumed."""
 
     def __post_init__(self) -> None:
