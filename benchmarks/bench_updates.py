@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -148,6 +149,7 @@ def speed(args: argparse.Namespace) -> None:
         # the compile time printed is that of a first run.
         torch._dynamo.config.recompile_limit = 64
         torch._inductor.config.force_disable_caches = True
+        warnings.filterwarnings("ignore", "dynamo_pgo force disabled")  # what the line above asked for
     print("\n".join(machine_report(device)))
     print(
         f"batch {TASKS * PER_TASK}, layers {HIDDEN}; best of {args.rounds} interleaved rounds of "
