@@ -340,7 +340,7 @@ def test_a_folder_holding_another_run_is_refused_before_anything_starts(tmp_path
     "folder, min_runs, min_rows",
     [
         ("sweep-toy", 130, 3 * 14),  # 13 methods x 5 seeds x 2 envs; a header and 13 rows per table
-        ("sweep-mt10", 9, 6),  # care-mt10, care-mtrl-mt10 (2 seeds), sac-mt10 (3), both with bcmdp context
+        ("sweep-mt10", 10, 6),  # care-mt10, sac-mt10 (3 seeds), care-mtrl-mt10 (2), both with bcmdp context
     ],
 )
 def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_rows):
