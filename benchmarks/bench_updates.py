@@ -141,14 +141,16 @@ def speed(args: argparse.Namespace) -> None:
     bf16 = fast_bf16(device) if args.bf16 is None else args.bf16
     buf = filled_buffer(np.random.default_rng(0), device)
     if args.compile_mode:
-        import torch._dynamo.config
-        import torch._inductor.config
+        # Bound to names of their own: ``import torch._dynamo.config`` here would make ``torch`` a local
+        # of this function, unbound on the paths without ``--compile-mode``.
+        from torch._dynamo import config as dynamo_config
+        from torch._inductor import config as inductor_config
 
         # The agents share their networks' code objects, so without a higher per-frame recompile limit
         # (8) dynamo would run the later configurations partly eagerly; and with the on-disk caches off
         # the compile time printed is that of a first run.
-        torch._dynamo.config.recompile_limit = 64
-        torch._inductor.config.force_disable_caches = True
+        dynamo_config.recompile_limit = 64
+        inductor_config.force_disable_caches = True
         warnings.filterwarnings("ignore", "dynamo_pgo force disabled")  # what the line above asked for
     print("\n".join(machine_report(device)))
     print(

@@ -1,9 +1,13 @@
 """The benchmarks' measurement machinery (benchmarks/harness.py, bench_updates.py): the matmul census
 records every matmul as dispatched, with its operands' layout, and replays exactly those matmuls; the
-goal lines say what a goal leaves to the work beside the matmuls."""
+goal lines say what a goal leaves to the work beside the matmuls; and bench_updates.py runs as a
+script on its default path."""
 
 from __future__ import annotations
 
+import os
+import re
+import subprocess
 import sys
 from pathlib import Path
 
@@ -70,3 +74,34 @@ def test_goal_lines_say_what_the_goal_leaves_beside_the_matmuls(goal, ceiling, x
     text = ceiling_text(goal, ceiling, x, share)
     assert expect in text
     assert f"{x / share:.2f}x SB3" in text
+
+
+def test_bench_updates_runs_end_to_end_on_the_cpu_in_fp32():
+    """The script itself, on its default path (no --compile-mode): a function-level import inside it
+    once left ``torch`` unbound there, which only a run of the script shows."""
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [
+            sys.executable,
+            "benchmarks/bench_updates.py",
+            "--methods",
+            "sac",
+            "--no-bf16",
+            "--updates",
+            "1",
+            "--rounds",
+            "1",
+        ],
+        cwd=root,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    row = next(line for line in done.stdout.splitlines() if line.startswith("sac (fp32)"))
+    assert "float32 100%" in row
+    updates_per_s = float(row.split()[4])
+    assert updates_per_s > 0
+    assert "goals (issue 12):" in done.stdout
+    assert re.search(r"sac \(fp32\): [\d.]+x SB3 \(goal 1\.4x\)", done.stdout)
