@@ -252,7 +252,8 @@ def interleaved(
     ``warmup`` untimed units each first."""
     clock = Clock(device)
     for c in configs:
-        c.run(warmup)
+        if warmup:  # run(0) is not free everywhere: SB3's train(gradient_steps=0) still logs (a warning)
+            c.run(warmup)
     for _ in range(rounds):
         for c in configs:
             with clock.time(c.best, per=per_round):
