@@ -33,7 +33,7 @@ from torch import nn
 from agents.care.context import ContextConfig, context_key, context_modules
 from agents.common.spaces import ObsSpec
 from agents.sac.networks import with_heads
-from agents.sac.parts import Encoder, Method, Parts
+from agents.sac.parts import Encoder, Method, Parts, per_task
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,8 @@ class FiLMEncoder(Encoder):
         super().__init__()
         self.context_input, self.context = context_modules(spec, cfg, "film")
         self.context_key = context_key(cfg)
+        self.n_tasks = spec.n_tasks
+        self.context_dim = cfg.context_dim
         dims = [spec.state_dim] + [cfg.encoder_hidden] * cfg.encoder_layers + [cfg.encoder_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.widths = dims[1:]
@@ -66,15 +68,24 @@ class FiLMEncoder(Encoder):
 
     def modulation(self, z_context: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """``(gamma, beta)`` of every layer, each ``(B, width)``."""
-        delta_gamma, beta = self.film(z_context).chunk(2, dim=-1)
+        return self._layers_of(self.film(z_context))
+
+    def _layers_of(self, film: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        delta_gamma, beta = film.chunk(2, dim=-1)
         gammas = (1.0 + delta_gamma).split(self.widths, dim=-1)
         return list(zip(gammas, beta.split(self.widths, dim=-1)))
 
     def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``z_context``, ``z_enc`` and ``z``."""
-        z_context = self.context(self.context_input(obs[self.context_key]))
+
+        def context_and_film(context: torch.Tensor) -> torch.Tensor:  # both depend on the task only
+            z_context = self.context(self.context_input(context))
+            return torch.cat([z_context, self.film(z_context).to(z_context.dtype)], dim=-1)
+
+        both = per_task(context_and_film, obs, self.context_key, self.n_tasks)
+        z_context, film = both.split([self.context_dim, both.shape[-1] - self.context_dim], dim=-1)
         h = obs["observation"]
-        for i, (layer, (gamma, beta)) in enumerate(zip(self.layers, self.modulation(z_context))):
+        for i, (layer, (gamma, beta)) in enumerate(zip(self.layers, self._layers_of(film))):
             h = gamma * layer(h) + beta
             if i < len(self.layers) - 1:
                 h = torch.relu(h)

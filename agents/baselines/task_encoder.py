@@ -15,7 +15,7 @@ from agents.common.nets import mlp
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
 from agents.sac.networks import with_heads
-from agents.sac.parts import Encoder, Method, Parts
+from agents.sac.parts import Encoder, Method, Parts, per_task
 
 
 @dataclass(frozen=True)
@@ -39,10 +39,12 @@ class TaskIdEncoder(Encoder):
         self.embedding = torch.nn.Embedding(spec.n_tasks, cfg.task_embedding_dim)
         self.mlp = mlp(cfg.task_embedding_dim, cfg.task_encoder_hidden, cfg.task_encoder_dim, 1)
         self.out_dim = spec.state_dim + cfg.task_encoder_dim
+        self.n_tasks = spec.n_tasks
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         state = obs["observation"]
-        return torch.cat([state, self.mlp(self.embedding(obs["task_id"])).to(state.dtype)], dim=-1)
+        z_task = per_task(lambda ids: self.mlp(self.embedding(ids)), obs, "task_id", self.n_tasks)
+        return torch.cat([state, z_task.to(state.dtype)], dim=-1)
 
 
 def build(spec: ObsSpec, cfg: TaskEncoderSACConfig) -> Parts:

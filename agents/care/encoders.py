@@ -19,7 +19,7 @@ from agents.care.context import context_key, context_modules
 from agents.care.manual import mapping_weights
 from agents.common.nets import EnsembleMLP, mlp
 from agents.common.spaces import ObsSpec
-from agents.sac.parts import Encoder
+from agents.sac.parts import Encoder, per_task
 
 
 def attention_weights(logits: torch.Tensor, top_k: int | None) -> torch.Tensor:
@@ -49,6 +49,7 @@ class CAREEncoder(Encoder):
         """What the context goes through before the context MLP (empty in the paper's CARE), and the MLP."""
         self.context_key = context_key(cfg)
         """The observation key of the context: ``embedding`` (CARE) or ``task_id`` (SAC + ME)."""
+        self.n_tasks = spec.n_tasks
         self.experts = EnsembleMLP(
             cfg.n_experts, spec.state_dim, cfg.encoder_hidden, cfg.encoder_dim, cfg.encoder_layers
         )
@@ -93,7 +94,7 @@ class CAREEncoder(Encoder):
 
     def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Every intermediate: ``z_context``, ``z_experts``, ``weights``, ``z_enc`` and ``z``."""
-        z_context = self.encode_context(obs[self.context_key])
+        z_context = per_task(self.encode_context, obs, self.context_key, self.n_tasks)
         attention_input = z_context.detach() if self.cfg.detach_attention_input else z_context
         z_experts = self.experts(obs["observation"])
         weights = self.attention(z_experts, attention_input, obs.get("task_id"))

@@ -25,8 +25,10 @@ class Batch:
 
     ``obs`` and ``next_obs`` are dicts shaped like a batched bcmdp observation: ``observation``
     ``(B, S)`` float32, ``task_id`` ``(B,)`` int64 and, when the buffer knows the embeddings,
-    ``embedding`` ``(B, D)`` float32. ``done`` is 1.0 only for a true termination (a time-limit
-    truncation is not a terminal state and must not be stored as one).
+    ``embedding`` ``(B, D)`` float32 and the table it was looked up in, ``embedding_table``
+    ``(n_tasks, D)`` (``embedding == embedding_table[task_id]``), so that a network of the context alone
+    can run once per task (:func:`agents.sac.parts.per_task`). ``done`` is 1.0 only for a true
+    termination (a time-limit truncation is not a terminal state and must not be stored as one).
     """
 
     obs: dict[str, torch.Tensor]
@@ -187,8 +189,8 @@ class ReplayBuffer:
             if self._table_t is None:
                 self._table_t = torch.from_numpy(self.embedding_table.copy()).to(dev)
             emb = self._table_t.index_select(0, task_t)  # 7x faster than indexing with [task_t] here
-            obs["embedding"] = emb
-            next_obs["embedding"] = emb
+            obs["embedding"] = next_obs["embedding"] = emb
+            obs["embedding_table"] = next_obs["embedding_table"] = self._table_t
         return Batch(
             obs=obs,
             action=rows(self.action),

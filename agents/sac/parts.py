@@ -32,6 +32,36 @@ LOSSES = ("actor", "critic")
 """The losses whose gradients can reach a shared encoder."""
 
 
+def per_task(
+    fn: Callable[[torch.Tensor], torch.Tensor], obs: dict[str, torch.Tensor], key: str, n_tasks: int
+) -> torch.Tensor:
+    """``fn(obs[key])`` for a row-wise ``fn`` of the task's context (``key``: ``"task_id"`` or
+    ``"embedding"``), computed once per task rather than once per row where the batch allows it.
+
+    A replay batch of 1,280 rows holds 10 tasks' contexts: with ``task_id`` as the key the tasks are
+    every id ``0 .. n_tasks - 1``; with ``embedding`` they are the rows of the ``embedding_table`` that
+    :meth:`agents.common.ReplayBuffer.sample` adds beside the looked-up rows
+    (``embedding == embedding_table[task_id]``). ``fn`` then runs on the ``n_tasks`` contexts and each
+    row is read out of the result by a one-hot product: exact (one non-zero term per row; unless TF32
+    matmuls are switched on, as they are for every other layer then), and its backward is a plain
+    matmul, deterministic on every device (an indexed gather's scatter-add is not on a GPU).
+    Observations without a table (an env's, whose rows are few) take the direct path."""
+    context = obs[key]
+    rows = context.shape[0]
+    if key == "task_id":
+        table = torch.arange(n_tasks, device=context.device)
+    else:
+        table = obs.get("embedding_table")
+        if table is None or table.shape[0] != n_tasks:  # none, or one row of it (a per-task group)
+            return fn(context)
+    if rows <= n_tasks:
+        return fn(context)
+    per = fn(table)
+    one_hot = nn.functional.one_hot(obs["task_id"], n_tasks).to(per.dtype)
+    with torch.autocast(per.device.type, enabled=False):  # in per's own dtype, so that it stays exact
+        return one_hot @ per
+
+
 class Encoder(nn.Module):
     """``obs -> z``: what the actor and the critics see of an observation.
 
