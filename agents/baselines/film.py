@@ -58,7 +58,6 @@ class FiLMEncoder(Encoder):
         self.context_input, self.context = context_modules(spec, cfg, "film")
         self.context_key = context_key(cfg)
         self.n_tasks = spec.n_tasks
-        self.context_dim = cfg.context_dim
         dims = [spec.state_dim] + [cfg.encoder_hidden] * cfg.encoder_layers + [cfg.encoder_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.widths = dims[1:]
@@ -83,7 +82,8 @@ class FiLMEncoder(Encoder):
             return torch.cat([z_context, self.film(z_context).to(z_context.dtype)], dim=-1)
 
         both = per_task(context_and_film, obs, self.context_key, self.n_tasks)
-        z_context, film = both.split([self.context_dim, both.shape[-1] - self.context_dim], dim=-1)
+        width = self.film.in_features  # z_context's
+        z_context, film = both.split([width, both.shape[-1] - width], dim=-1)
         h = obs["observation"]
         for i, (layer, (gamma, beta)) in enumerate(zip(self.layers, self._layers_of(film))):
             h = gamma * layer(h) + beta

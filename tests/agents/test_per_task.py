@@ -57,10 +57,8 @@ def test_the_direct_path_where_the_batch_does_not_say_which_rows_share_a_task(sm
     rows = len(obs["task_id"])
     per_task(fn, {k: v for k, v in obs.items() if k != "embedding_table"}, "embedding", TASKS)  # an env's
     per_task(fn, {**obs, "embedding_table": obs["embedding_table"][:1]}, "embedding", TASKS)  # one task's
-    few = {k: v[:TASKS] for k, v in obs.items() if k != "embedding_table"}
-    per_task(
-        fn, {**few, "embedding_table": obs["embedding_table"]}, "embedding", TASKS
-    )  # no more rows than tasks
+    few = {k: v[:TASKS] for k, v in obs.items() if k != "embedding_table"}  # no more rows than tasks
+    per_task(fn, {**few, "embedding_table": obs["embedding_table"]}, "embedding", TASKS)
     assert seen == [rows, rows, TASKS]
 
 
