@@ -93,6 +93,8 @@ class PCGrad(GradientRule):
     buffer's stratified sample). Inputs that require grad (a jointly trained shared encoder's output)
     get the plain mean gradient: the projection acts on the loss's own network."""
 
+    transforms_loss = True
+
     def __init__(self) -> None:
         self.generator = torch.Generator()
 

@@ -1,5 +1,6 @@
 """Network building blocks. Ensembles (twin critics, the k CARE encoders) are one batched matmul per
-layer (``torch.baddbmm`` over a leading member axis), never a Python loop over members."""
+layer (``torch.baddbmm`` over a leading member axis), never a Python loop over members; the one loop is
+in the backward of :func:`min_over_members`, where each member takes a product on its own rows."""
 
 from __future__ import annotations
 
@@ -109,14 +110,86 @@ class EnsembleMLP(nn.Module):
         dims = [in_features] + [hidden] * layers + [out_features]
         self.layers = nn.ModuleList(EnsembleLinear(n, a, b) for a, b in zip(dims[:-1], dims[1:]))
 
-    def forward(self, x: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor | tuple[torch.Tensor, ...], hidden: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """``x``: ``(B, in)``, ``(n, B, in)``, or a tuple of such tensors whose features concatenate to
-        ``in`` (see :meth:`EnsembleLinear._on_parts`)."""
+        ``in`` (see :meth:`EnsembleLinear._on_parts`). ``hidden``, if given, receives each hidden
+        layer's output after its ReLU, ``(n, B, hidden)``."""
         for i, layer in enumerate(self.layers):
             if i:
                 x = torch.relu_(x)
+                if hidden is not None:
+                    hidden.append(x)
             x = layer(x)
         return x
+
+
+def min_over_members(
+    net: EnsembleMLP, parts: tuple[torch.Tensor, ...], column: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``min_m net(parts)[m, b, column_b]``, ``(B,)`` in float32 (``column=None``: output 0), with a
+    backward that runs each row through its minimising member only.
+
+    The gradient of a minimum flows to one member per row (as ``tensor.min(dim=0)``'s does), so
+    autograd's backward through the whole ensemble spends half of its input-gradient FLOPs on exact
+    zeros for twin critics; this one partitions the rows by member instead. The gradient reaches the
+    ``parts`` only (2-D, shared by every member): the net's parameters must not require grad (the actor's
+    loss reads frozen critics). The forward is the ensemble's own, so values (and ties) equal
+    ``net(parts)...min(dim=0)``'s. The partition's sizes are read on the host, a device sync on a GPU:
+    for CPU updates."""
+    if any(p.requires_grad for p in net.parameters()):
+        raise ValueError("min_over_members: the ensemble's parameters must not require grad (freeze them)")
+    if any(p.dim() != 2 for p in parts):
+        raise ValueError(f"min_over_members: parts must be (B, F), got {[tuple(p.shape) for p in parts]}")
+    return _MinOverMembers.apply(net, column, *parts)
+
+
+class _MinOverMembers(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, net: EnsembleMLP, column: torch.Tensor | None, *parts: torch.Tensor) -> torch.Tensor:
+        hidden: list[torch.Tensor] = []
+        out = net(parts, hidden)  # the ensemble's own forward; grad mode is off in here
+        if column is None:
+            q = out[..., 0]
+        else:
+            q = out.gather(-1, column.view(1, -1, 1).expand(out.shape[0], -1, 1)).squeeze(-1)
+        values, member = q.float().min(dim=0)
+        ctx.net, ctx.dtype = net, out.dtype
+        ctx.widths, ctx.dtypes = [p.shape[-1] for p in parts], [p.dtype for p in parts]
+        ctx.save_for_backward(member, column, *hidden)
+        return values
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        member, column, *hidden = ctx.saved_tensors
+        layers, dtype = ctx.net.layers, ctx.dtype
+        needs = ctx.needs_input_grad[2:]
+        grads = [
+            torch.empty(len(member), w, dtype=d, device=grad.device) if need else None
+            for w, d, need in zip(ctx.widths, ctx.dtypes, needs)
+        ]
+        order = torch.argsort(member, stable=True)
+        start = 0
+        # a loop over the members (two critics): each takes a GEMM on its own rows
+        for m, count in enumerate(torch.bincount(member, minlength=layers[0].n).tolist()):
+            rows, start = order[start : start + count], start + count
+            if not count:
+                continue
+            g = torch.zeros(count, layers[-1].out_features, dtype=dtype, device=grad.device)
+            heads = 0 if column is None else column[rows]
+            g[torch.arange(count, device=grad.device), heads] = grad[rows].to(dtype)
+            for i in range(len(layers) - 1, -1, -1):  # the input gradient of layer i
+                w = layers[i].weight[m].to(dtype)
+                if i:
+                    g = (g @ w.T).masked_fill_(hidden[i - 1][m, rows] <= 0, 0.0)  # through the ReLU
+                    continue
+                first = 0
+                for k, width in enumerate(ctx.widths):
+                    if grads[k] is not None:
+                        grads[k][rows] = (g @ w[first : first + width].T).to(grads[k].dtype)
+                    first += width
+        return None, None, *grads
 
 
 def mlp(in_features: int, hidden: int, out_features: int, layers: int) -> nn.Sequential:

@@ -26,6 +26,7 @@ from agents.common.nets import init_weights
 from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
+from agents.sac.networks import TwinCritic
 from agents.sac.parts import Loss, MeanGradient, Parts
 
 FUSED_ADAM_DEVICES = ("cpu", "cuda")
@@ -97,6 +98,11 @@ class SACAgent:
         self.actor, self.critic = parts.actor, parts.critic
         self.gradient = parts.gradient or MeanGradient()
         self.gradient.seed(seed + 2)
+        self.argmin_backward = (
+            self.device.type == "cpu" and config.compile_mode is None and not self.gradient.transforms_loss
+        )
+        """The actor's loss back-propagates each sample through its minimising critic only
+        (:meth:`TwinCritic.min_q`): on the CPU, in eager mode, under a gradient rule without transforms."""
         nets: dict[str, nn.Module] = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic}
         if not self.shared_encoder:
             nets["actor_encoder"] = self.actor_encoder
@@ -205,8 +211,13 @@ class SACAgent:
             z = x["z"] if "z" in x else self.actor_encoder(x["obs"])
             mean, log_std = self.actor(z, x["task"])
             action, log_prob = squashed_gaussian(mean, log_std, x["noise"])
-            q_pi = self.critic(x["z_critic"], action, x["task"])
+            q_pi = self._min_q(x["z_critic"], action, x["task"])
             return actor_loss(log_prob, q_pi, x["alpha"], per_sample=True), {"log_prob": log_prob}
+
+    def _min_q(self, z: torch.Tensor, action: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.critic, TwinCritic):
+            return self.critic.min_q(z, action, task, argmin_backward=self.argmin_backward)
+        return self.critic(z, action, task).min(dim=0).values
 
     def _backward(self, name: str, x: dict[str, Any], task: torch.Tensor):
         """The gradients of loss ``name`` on inputs ``x``, by the method's gradient rule."""

@@ -56,12 +56,13 @@ def critic_loss(q: torch.Tensor, target: torch.Tensor, per_sample: bool = False)
 
 
 def actor_loss(
-    log_prob: torch.Tensor, q_pi: torch.Tensor, alpha: torch.Tensor, per_sample: bool = False
+    log_prob: torch.Tensor, min_q_pi: torch.Tensor, alpha: torch.Tensor, per_sample: bool = False
 ) -> torch.Tensor:
     """``J_pi = E[alpha log pi(a~|s) - min_i Q_i(s, a~)]`` with ``a~`` the reparameterised sample
-    (SAC eq. 7 with clipped double Q). ``q_pi`` is ``(n_critics, B)``; ``alpha`` per sample, not trained
-    here. ``per_sample`` returns the ``(B,)`` terms inside the expectation."""
-    losses = alpha.detach() * log_prob - q_pi.min(dim=0).values
+    (SAC eq. 7 with clipped double Q). ``min_q_pi`` is ``min_i Q_i(s, a~)``, ``(B,)`` (the critics'
+    :meth:`~agents.sac.networks.TwinCritic.min_q`); ``alpha`` per sample, not trained here.
+    ``per_sample`` returns the ``(B,)`` terms inside the expectation."""
+    losses = alpha.detach() * log_prob - min_q_pi
     return losses if per_sample else losses.mean()
 
 

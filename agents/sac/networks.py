@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from agents.common.nets import EnsembleMLP, mlp
+from agents.common.nets import EnsembleMLP, min_over_members, mlp
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
 from agents.sac.parts import Encoder, Parts
@@ -85,6 +85,16 @@ class TwinCritic(nn.Module):
     ) -> torch.Tensor:
         """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
         return select_head(self.q((z, action.to(z.dtype))), task_id, self.n_heads).squeeze(-1).float()
+
+    def min_q(
+        self, z: torch.Tensor, action: torch.Tensor, task_id: torch.Tensor | None, argmin_backward: bool
+    ) -> torch.Tensor:
+        """``min_i Q_i(z, action)``, ``(B,)`` in float32. ``argmin_backward`` (frozen critics only, CPU):
+        the same values, with each row's gradient computed through its minimising critic alone (one
+        input-gradient GEMM per layer where autograd does two; :func:`min_over_members`)."""
+        if not argmin_backward:
+            return self(z, action, task_id).min(dim=0).values
+        return min_over_members(self.q, (z, action.to(z.dtype)), task_id if self.n_heads > 1 else None)
 
 
 def with_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:

@@ -107,6 +107,11 @@ class GradientRule:
     grad). Subclasses implement :meth:`backward`; a rule that draws random numbers overrides
     :meth:`seed`, :meth:`state_dict` and :meth:`load_state_dict` so that a run resumes exactly."""
 
+    transforms_loss = False
+    """Whether the rule runs ``loss.fn`` under ``torch.func`` transforms (``vmap``, ``grad``), which the
+    losses' row-partitioned minimum of the critics (:func:`agents.common.nets.min_over_members`) does
+    not support; the agent then reads the critics' minimum by autograd."""
+
     def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:  # pragma: no cover
         """Accumulate the gradients into ``.grad``; return what ``loss.fn`` returned."""
         raise NotImplementedError

@@ -38,7 +38,7 @@ def test_actor_loss_hand_values() -> None:
     q_pi = torch.tensor([[2.0, -1.0], [3.0, -3.0]])  # min: [2, -3]
     alpha = torch.tensor([0.2, 2.0])
     # mean(0.2 * -1 - 2, 2 * 0.5 + 3) = mean(-2.2, 4) = 0.9
-    assert actor_loss(log_prob, q_pi, alpha).item() == pytest.approx(0.9)
+    assert actor_loss(log_prob, q_pi.min(dim=0).values, alpha).item() == pytest.approx(0.9)
 
 
 def test_temperature_loss_hand_values_and_gradient() -> None:
