@@ -181,8 +181,8 @@ class _MinOverMembers(torch.autograd.Function):
             g[torch.arange(count, device=grad.device), heads] = grad[rows].to(dtype)
             for i in range(len(layers) - 1, -1, -1):  # the input gradient of layer i
                 w = layers[i].weight[m].to(dtype)
-                if i:
-                    g = (g @ w.T).masked_fill_(hidden[i - 1][m, rows] <= 0, 0.0)  # through the ReLU
+                if i:  # through the ReLU: autograd's own kernel for it (a masked fill is 20x slower here)
+                    g = torch.ops.aten.threshold_backward(g @ w.T, hidden[i - 1][m, rows], 0.0)
                     continue
                 first = 0
                 for k, width in enumerate(ctx.widths):
