@@ -125,11 +125,21 @@ class EnsembleMLP(nn.Module):
         return x
 
 
+def select_head(out: torch.Tensor, task_id: torch.Tensor | None, n_heads: int) -> torch.Tensor:
+    """``(..., B, n_heads * F) -> (..., B, F)``: each sample's block of the output layer, the one of its
+    task (``n_heads == 1``: the output itself, ``task_id`` unread)."""
+    if n_heads == 1:
+        return out
+    out = out.unflatten(-1, (n_heads, -1))
+    index = task_id.view(*([1] * (out.dim() - 3)), -1, 1, 1).expand(*out.shape[:-2], 1, out.shape[-1])
+    return out.gather(-2, index).squeeze(-2)
+
+
 def min_over_members(
-    net: EnsembleMLP, parts: tuple[torch.Tensor, ...], column: torch.Tensor | None = None
+    net: EnsembleMLP, parts: tuple[torch.Tensor, ...], task_id: torch.Tensor | None = None, n_heads: int = 1
 ) -> torch.Tensor:
-    """``min_m net(parts)[m, b, column_b]``, ``(B,)`` in float32 (``column=None``: output 0), with a
-    backward that runs each row through its minimising member only.
+    """``min_m select_head(net(parts), task_id, n_heads)[m, b]`` for a net of one output per head,
+    ``(B,)`` in float32, with a backward that runs each row through its minimising member only.
 
     The gradient of a minimum flows to one member per row (as ``tensor.min(dim=0)``'s does), so
     autograd's backward through the whole ensemble spends half of its input-gradient FLOPs on exact
@@ -142,29 +152,27 @@ def min_over_members(
         raise ValueError("min_over_members: the ensemble's parameters must not require grad (freeze them)")
     if any(p.dim() != 2 for p in parts):
         raise ValueError(f"min_over_members: parts must be (B, F), got {[tuple(p.shape) for p in parts]}")
-    return _MinOverMembers.apply(net, column, *parts)
+    return _MinOverMembers.apply(net, task_id, n_heads, *parts)
 
 
 class _MinOverMembers(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, net: EnsembleMLP, column: torch.Tensor | None, *parts: torch.Tensor) -> torch.Tensor:
+    def forward(
+        ctx, net: EnsembleMLP, task_id: torch.Tensor | None, n_heads: int, *parts: torch.Tensor
+    ) -> torch.Tensor:
         hidden: list[torch.Tensor] = []
         out = net(parts, hidden)  # the ensemble's own forward; grad mode is off in here
-        if column is None:
-            q = out[..., 0]
-        else:
-            q = out.gather(-1, column.view(1, -1, 1).expand(out.shape[0], -1, 1)).squeeze(-1)
-        values, member = q.float().min(dim=0)
-        ctx.net, ctx.dtype = net, out.dtype
+        values, member = select_head(out, task_id, n_heads).squeeze(-1).float().min(dim=0)
+        ctx.net, ctx.dtype, ctx.multi_head = net, out.dtype, n_heads > 1
         ctx.widths, ctx.dtypes = [p.shape[-1] for p in parts], [p.dtype for p in parts]
-        ctx.save_for_backward(member, column, *hidden)
+        ctx.save_for_backward(member, task_id, *hidden)
         return values
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        member, column, *hidden = ctx.saved_tensors
+        member, task_id, *hidden = ctx.saved_tensors
         layers, dtype = ctx.net.layers, ctx.dtype
-        needs = ctx.needs_input_grad[2:]
+        needs = ctx.needs_input_grad[3:]
         grads = [
             torch.empty(len(member), w, dtype=d, device=grad.device) if need else None
             for w, d, need in zip(ctx.widths, ctx.dtypes, needs)
@@ -177,7 +185,7 @@ class _MinOverMembers(torch.autograd.Function):
             if not count:
                 continue
             g = torch.zeros(count, layers[-1].out_features, dtype=dtype, device=grad.device)
-            heads = 0 if column is None else column[rows]
+            heads = task_id[rows] if ctx.multi_head else 0
             g[torch.arange(count, device=grad.device), heads] = grad[rows].to(dtype)
             for i in range(len(layers) - 1, -1, -1):  # the input gradient of layer i
                 w = layers[i].weight[m].to(dtype)
@@ -189,7 +197,7 @@ class _MinOverMembers(torch.autograd.Function):
                     if grads[k] is not None:
                         grads[k][rows] = (g @ w[first : first + width].T).to(grads[k].dtype)
                     first += width
-        return None, None, *grads
+        return None, None, None, *grads
 
 
 def mlp(in_features: int, hidden: int, out_features: int, layers: int) -> nn.Sequential:

@@ -215,8 +215,8 @@ class SACAgent:
             return actor_loss(log_prob, q_pi, x["alpha"], per_sample=True), {"log_prob": log_prob}
 
     def _min_q(self, z: torch.Tensor, action: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        if isinstance(self.critic, TwinCritic):
-            return self.critic.min_q(z, action, task, argmin_backward=self.argmin_backward)
+        if self.argmin_backward and isinstance(self.critic, TwinCritic):
+            return self.critic.min_q(z, action, task)
         return self.critic(z, action, task).min(dim=0).values
 
     def _backward(self, name: str, x: dict[str, Any], task: torch.Tensor):

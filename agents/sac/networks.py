@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from agents.common.nets import EnsembleMLP, min_over_members, mlp
+from agents.common.nets import EnsembleMLP, min_over_members, mlp, select_head
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
 from agents.sac.parts import Encoder, Parts
@@ -35,16 +35,6 @@ def bound_log_std(log_std: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
     if cfg.log_std_bounding == "tanh":
         return lo + 0.5 * (hi - lo) * (torch.tanh(log_std) + 1.0)
     return log_std.clamp(lo, hi)
-
-
-def select_head(out: torch.Tensor, task_id: torch.Tensor, n_heads: int) -> torch.Tensor:
-    """``(..., B, n_heads * F) -> (..., B, F)``: each sample's block of the output layer, the one of its
-    task (``n_heads == 1``: the output itself)."""
-    if n_heads == 1:
-        return out
-    out = out.unflatten(-1, (n_heads, -1))
-    index = task_id.view(*([1] * (out.dim() - 3)), -1, 1, 1).expand(*out.shape[:-2], 1, out.shape[-1])
-    return out.gather(-2, index).squeeze(-2)
 
 
 class Actor(nn.Module):
@@ -86,15 +76,11 @@ class TwinCritic(nn.Module):
         """``(B, F), (B, A) -> (n_critics, B)`` in float32."""
         return select_head(self.q((z, action.to(z.dtype))), task_id, self.n_heads).squeeze(-1).float()
 
-    def min_q(
-        self, z: torch.Tensor, action: torch.Tensor, task_id: torch.Tensor | None, argmin_backward: bool
-    ) -> torch.Tensor:
-        """``min_i Q_i(z, action)``, ``(B,)`` in float32. ``argmin_backward`` (frozen critics only, CPU):
-        the same values, with each row's gradient computed through its minimising critic alone (one
-        input-gradient GEMM per layer where autograd does two; :func:`min_over_members`)."""
-        if not argmin_backward:
-            return self(z, action, task_id).min(dim=0).values
-        return min_over_members(self.q, (z, action.to(z.dtype)), task_id if self.n_heads > 1 else None)
+    def min_q(self, z: torch.Tensor, action: torch.Tensor, task_id: torch.Tensor | None) -> torch.Tensor:
+        """``min_i Q_i(z, action)``, ``(B,)`` in float32, the values of ``self(...).min(dim=0)`` with each
+        row's gradient computed through its minimising critic alone (one input-gradient GEMM per layer
+        where autograd does two; :func:`min_over_members`). Frozen critics only; for CPU updates."""
+        return min_over_members(self.q, (z, action.to(z.dtype)), task_id, self.n_heads)
 
 
 def with_heads(encoder: Encoder, spec: ObsSpec, cfg: SACConfig, **parts: object) -> Parts:

@@ -11,9 +11,9 @@ import torch
 
 from agents import make_agent
 from agents.common import ReplayBuffer
-from agents.common.nets import EnsembleMLP, init_weights, min_over_members
+from agents.common.nets import EnsembleMLP, init_weights, min_over_members, select_head
 
-from .conftest import TASKS
+from .conftest import TASKS, assert_same_metrics, assert_same_weights
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
 
@@ -27,7 +27,7 @@ def frozen_ensemble(in_features: int, hidden: int, out: int, layers: int, seed: 
     return net.requires_grad_(False)
 
 
-def both_paths(net, z, action, column, autocast=False):
+def both_paths(net, z, action, task_id=None, n_heads=1, autocast=False):
     """(values, action gradient) of the row-partitioned path and of autograd's through both members, for
     the loss ``sum_b w_b min_m Q_m[b]`` with uneven weights ``w``."""
     weights = torch.linspace(-1.0, 2.0, len(z))
@@ -37,12 +37,9 @@ def both_paths(net, z, action, column, autocast=False):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             parts = (z.to(torch.bfloat16) if autocast else z, a)
             if fast:
-                q = min_over_members(net, parts, column)
+                q = min_over_members(net, parts, task_id, n_heads)
             else:
-                out = net(parts)
-                out = (
-                    out[..., 0] if column is None else out.gather(-1, column.view(1, -1, 1).expand(2, -1, 1))
-                )
+                out = select_head(net(parts), task_id, n_heads)
                 q = out.squeeze(-1).float().min(dim=0).values
         (q * weights).sum().backward()
         results.append((q.detach(), a.grad))
@@ -56,8 +53,8 @@ def test_values_equal_the_ensembles_and_gradients_autograds_through_both_members
     rows, width, act = 300, 40, 4
     net = frozen_ensemble(width + act, 64, heads, layers)
     z, action = torch.randn(rows, width, generator=g), torch.rand(rows, act, generator=g) * 2 - 1
-    column = None if heads == 1 else torch.randint(0, heads, (rows,), generator=g)
-    (q_fast, g_fast), (q_ref, g_ref) = both_paths(net, z, action, column)
+    task_id = torch.randint(0, heads, (rows,), generator=g)
+    (q_fast, g_fast), (q_ref, g_ref) = both_paths(net, z, action, task_id, heads)
     assert torch.equal(q_fast, q_ref)  # the forward is the ensemble's own
     torch.testing.assert_close(g_fast, g_ref, rtol=1e-5, atol=1e-6)
     assert g_ref.abs().sum() > 0
@@ -88,7 +85,7 @@ def test_ties_send_the_gradient_to_the_first_member_as_autograd_does():
             layer.bias[1] = layer.bias[0]
     g = torch.Generator().manual_seed(0)
     z, action = torch.randn(50, 6, generator=g), torch.randn(50, 4, generator=g)
-    (q_fast, g_fast), (q_ref, g_ref) = both_paths(net, z, action, None)
+    (q_fast, g_fast), (q_ref, g_ref) = both_paths(net, z, action)
     assert torch.equal(q_fast, q_ref)
     torch.testing.assert_close(g_fast, g_ref, rtol=1e-5, atol=1e-6)
 
@@ -97,7 +94,7 @@ def test_bf16_autocast_gives_autograds_gradient_in_the_inputs_dtype():
     g = torch.Generator().manual_seed(1)
     net = frozen_ensemble(24, 64, 1, 2)
     z, action = torch.randn(128, 20, generator=g), torch.rand(128, 4, generator=g)
-    (q_fast, g_fast), (q_ref, g_ref) = both_paths(net, z, action, None, autocast=True)
+    (q_fast, g_fast), (q_ref, g_ref) = both_paths(net, z, action, autocast=True)
     assert torch.equal(q_fast, q_ref)
     assert g_fast.dtype == action.dtype == torch.float32
     torch.testing.assert_close(g_fast, g_ref, rtol=2e-2, atol=1e-3)  # bf16 products, the same ones
@@ -125,7 +122,7 @@ def test_the_agent_takes_the_row_partitioned_path_on_the_cpu_in_eager_mode_only(
 def test_an_update_learns_the_same_with_the_row_partitioned_backward(preset, small_spaces, fill):
     """Two agents from one seed on the same batches, one as the code runs, the other with the critics'
     minimum read by autograd: the same losses and, after the updates, the same weights to a small
-    fraction of one Adam step (see tests/agents/test_per_task.py for why the weights' bound is absolute)."""
+    fraction of one Adam step."""
     agents = [make_agent(preset, *small_spaces, device="cpu", seed=4, **SMALL) for _ in range(2)]
     agents[1].argmin_backward = False
     assert agents[0].argmin_backward
@@ -134,12 +131,7 @@ def test_an_update_learns_the_same_with_the_row_partitioned_backward(preset, sma
     for seed in range(3):
         batch = buf.sample(np.random.default_rng(seed), 8, True)
         m_fast, m_ref = (a.update(batch) for a in agents)
-        assert m_fast.keys() == m_ref.keys() and "actor_loss" in m_fast
-        for k in m_fast:
-            torch.testing.assert_close(
-                m_fast[k], m_ref[k], rtol=1e-5, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}"
-            )
-    fast, ref = (a.nets.state_dict() for a in agents)
-    for name, w in fast.items():
-        torch.testing.assert_close(w, ref[name], rtol=0, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}")
+        assert "actor_loss" in m_fast
+        assert_same_metrics(m_fast, m_ref)
+    assert_same_weights(*agents)
     assert len(batch.task_id) == TASKS * 8
