@@ -71,3 +71,21 @@ def fill(make_obs):
             )
 
     return _fill
+
+
+def assert_same_metrics(a: dict, b: dict) -> None:
+    """Two agents' update metrics agree to float rounding."""
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}")
+
+
+def assert_same_weights(a, b) -> None:
+    """Two agents' weights agree to a small fraction of the Adam steps taken (lr 3e-3 in the toy presets).
+    Adam scales each element's step by its own gradient's size, so an element whose gradient is near zero
+    moves by up to the learning rate whatever its rounding: the bound is absolute."""
+    ours, theirs = a.nets.state_dict(), b.nets.state_dict()
+    for name, w in ours.items():
+        torch.testing.assert_close(
+            w, theirs[name], rtol=0, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}"
+        )

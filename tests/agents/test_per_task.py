@@ -12,7 +12,7 @@ from agents import make_agent
 from agents.common import ReplayBuffer
 from agents.sac.parts import per_task
 
-from .conftest import EMB, TASKS
+from .conftest import EMB, TASKS, assert_same_metrics, assert_same_weights
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
 
@@ -87,18 +87,7 @@ def test_an_update_learns_the_same_with_the_context_encoded_once_per_task(
             for module in USERS:
                 patch.setattr(f"{module}.per_task", lambda fn, obs, key, n_tasks: fn(obs[key]))
             m_row = agents[1].update(batch)
-        assert m_task.keys() == m_row.keys()
-        for k in m_task:
-            torch.testing.assert_close(
-                m_task[k], m_row[k], rtol=1e-5, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}"
-            )
+        assert_same_metrics(m_task, m_row)
     rows = len(batch.task_id)
     assert rows > TASKS and set(rows_seen[0]) == {TASKS} and set(rows_seen[1]) == {rows}
-    # Adam scales each element's step by its own gradient's size, so an element whose gradient is near
-    # zero moves by up to the learning rate whatever its rounding: the weights agree to a small fraction
-    # of the steps taken (lr 3e-3 here), the losses above to float rounding.
-    once, per_row_weights = (a.nets.state_dict() for a in agents)
-    for name, w in once.items():
-        torch.testing.assert_close(
-            w, per_row_weights[name], rtol=0, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}"
-        )
+    assert_same_weights(*agents)
