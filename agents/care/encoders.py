@@ -128,6 +128,9 @@ class CAREEncoder(Encoder):
             mask[cfg.encoder_dim :] = 1
         return grad * mask
 
+    def trained_by(self, loss: str) -> bool:
+        return loss in self.cfg.encoder_losses or loss in self.cfg.context_losses
+
     # -- interpretability -------------------------------------------------------------------------
     def _contexts(self, task_embeddings: np.ndarray, task_ids: Any = None) -> dict[str, torch.Tensor]:
         """The context inputs of the tasks of an ``(n, D)`` embedding table: ``embedding`` (its rows) and

@@ -253,15 +253,19 @@ class SACAgent:
                     batch.reward, batch.done, next_q, next_log_prob, alpha, cfg.discount, cfg.reward_scale
                 )
             z = self.encoder(obs) if self.shared_encoder else None
+        # d loss / d z only for the losses that train the shared encoder (a detached z costs nothing)
+        z_grad = {loss: joint and self.encoder.trained_by(loss) for loss in ("critic", "actor")}
         x: dict[str, Any] = {"action": self._normalise_action(batch.action), "target": target, "task": task}
         if z is None:
             x["obs"] = obs
+        elif z_grad["critic"]:
+            x["z"] = z.detach().requires_grad_()
         else:
-            x["z"] = z.detach().requires_grad_() if joint else z
+            x["z"] = z.detach() if joint else z
         opt["critic"].zero_grad(set_to_none=True)
         loss_q, out = self._backward("critic", x, task)
         opt["critic"].step()
-        grad_z = self.encoder.route(x["z"].grad, "critic") if joint else None
+        grad_z = self.encoder.route(x["z"].grad, "critic") if z_grad["critic"] else None
         metrics = {"critic_loss": loss_q.detach().mean(), "q_mean": out["q"].detach().mean()}
         metrics["target_q"] = target.mean()
 
@@ -274,13 +278,13 @@ class SACAgent:
             if z is None:
                 x["obs"] = obs
             else:
-                x["z"] = z.detach().requires_grad_() if joint else z.detach()
+                x["z"] = z.detach().requires_grad_() if z_grad["actor"] else z.detach()
             self.critic.requires_grad_(False)
             opt["actor"].zero_grad(set_to_none=True)
             loss_pi, out = self._backward("actor", x, task)
             self.critic.requires_grad_(True)
             opt["actor"].step()
-            if joint:
+            if z_grad["actor"]:
                 g = self.encoder.route(x["z"].grad, "actor")
                 if g is not None:
                     grad_z = g if grad_z is None else grad_z + g

@@ -67,7 +67,9 @@ class Encoder(nn.Module):
 
     Subclasses set :attr:`out_dim` and implement :meth:`forward`; an encoder with parameters that is
     shared by actor and critic is trained by the sum of the routed gradients of both losses (one Adam
-    step per update). Override :meth:`route` to let a loss train only some columns of ``z``.
+    step per update). Override :meth:`route` to let a loss train only some columns of ``z``, and
+    :meth:`trained_by` to say that a loss trains none of it (the update then skips that loss's gradient
+    with respect to ``z``).
     """
 
     out_dim: int
@@ -79,6 +81,10 @@ class Encoder(nn.Module):
         """The part of ``d loss / d z`` (``loss`` in :data:`LOSSES`) that may train this encoder;
         ``None`` for none of it. The default lets every loss train every column."""
         return grad
+
+    def trained_by(self, loss: str) -> bool:
+        """Whether :meth:`route` keeps any of ``loss``'s gradient (when False it returns ``None``)."""
+        return True
 
 
 @dataclass

@@ -102,6 +102,46 @@ def test_loss_routing_decides_what_the_shared_encoder_learns(
     assert changed(exp, agent.encoder.experts) is bool(encoder_losses)
 
 
+@pytest.mark.parametrize(
+    ("context_losses", "encoder_losses"),
+    [((), ()), (("critic",), ()), ((), ("critic",)), (("actor", "critic"), ("actor",))],
+)
+def test_a_loss_that_trains_no_part_of_the_encoder_skips_its_gradient(
+    context_losses, encoder_losses, small_spaces, fill
+) -> None:
+    """The update asks for ``d loss / d z`` only for the losses the routing lets train the encoder, and
+    learns bit for bit what it learnt when it computed every such gradient and ``route`` dropped it."""
+    agents = [
+        make_agent(
+            "care-toy",
+            *small_spaces,
+            device="cpu",
+            context_losses=context_losses,
+            encoder_losses=encoder_losses,
+            **SMALL,
+        )
+        for _ in range(2)
+    ]
+    agents[1].encoder.trained_by = lambda loss: True  # the former path: every gradient, then dropped
+    asked: dict[str, set[bool]] = {"critic": set(), "actor": set()}
+    backward = agents[0]._backward
+
+    def recording(name, x, task):
+        asked[name].add(x["z"].requires_grad)
+        return backward(name, x, task)
+
+    agents[0]._backward = recording
+    buf = ReplayBuffer(*small_spaces, capacity=400)
+    fill(buf, np.random.default_rng(0), 10)
+    for seed in range(3):
+        for agent in agents:
+            agent.update(buf.sample(np.random.default_rng(seed), 8))
+    for loss in asked:
+        assert asked[loss] == {loss in context_losses or loss in encoder_losses}, loss
+    ours, theirs = agents[0].nets.state_dict(), agents[1].nets.state_dict()
+    assert all(torch.equal(w, theirs[name]) for name, w in ours.items())
+
+
 def test_separate_encoders_for_actor_and_critic(small_spaces, fill) -> None:
     agent = make_agent("care-toy", *small_spaces, device="cpu", share_encoders=False, **SMALL)
     assert agent.actor_encoder is not agent.encoder
