@@ -27,7 +27,7 @@ from agents.common.spaces import ObsSpec, obs_spec
 from agents.sac.config import SACConfig
 from agents.sac.losses import actor_loss, critic_loss, soft_q_target, squashed_gaussian, temperature_loss
 from agents.sac.networks import TwinCritic
-from agents.sac.parts import Loss, MeanGradient, Parts
+from agents.sac.parts import LOSSES, Loss, MeanGradient, Parts
 
 FUSED_ADAM_DEVICES = ("cpu", "cuda")
 """Devices whose Adam steps use torch's fused kernel (one pass over each parameter, about 3x faster than
@@ -254,7 +254,7 @@ class SACAgent:
                 )
             z = self.encoder(obs) if self.shared_encoder else None
         # d loss / d z only for the losses that train the shared encoder (a detached z costs nothing)
-        z_grad = {loss: joint and self.encoder.trained_by(loss) for loss in ("critic", "actor")}
+        z_grad = {loss: joint and self.encoder.trained_by(loss) for loss in LOSSES}
         x: dict[str, Any] = {"action": self._normalise_action(batch.action), "target": target, "task": task}
         if z is None:
             x["obs"] = obs
