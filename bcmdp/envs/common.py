@@ -375,9 +375,18 @@ def per_task_vector_env(
     return cls(list(env_fns), tasks, task_ids, **kwargs)
 
 
+def as_action_array(action: Any) -> np.ndarray:
+    """``action`` as a float array in the dtype it was given: Meta-World steps whatever dtype it gets
+    (the arithmetic of its step follows the action's dtype), so float32, float64 and other float arrays
+    pass unchanged; anything else (lists, ints, bools) becomes float64, as NumPy makes a list of floats."""
+    arr = np.asarray(action)
+    return arr if arr.dtype.kind == "f" else arr.astype(np.float64)
+
+
 def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """One sub-env's action as float32 of ``shape``; a wrong shape or NaN/inf is a clear error."""
-    arr = np.asarray(action, dtype=np.float32)
+    """One sub-env's action as a float array of ``shape`` (:func:`as_action_array`: its own float dtype);
+    a wrong shape or NaN/inf is a clear error."""
+    arr = as_action_array(action)
     if arr.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {arr.shape}")
     if not np.isfinite(arr).all():
@@ -389,9 +398,10 @@ def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def check_vector_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """A vector env's actions as float32 ``(num_envs, *action_shape)``: no reshaping of flat or transposed
-    arrays (which would scramble actions across sub-envs), no NaN/inf; errors name the sub-env."""
-    arr = np.asarray(actions, dtype=np.float32)
+    """A vector env's actions as a float array ``(num_envs, *action_shape)`` in their own float dtype
+    (:func:`as_action_array`): no reshaping of flat or transposed arrays (which would scramble actions
+    across sub-envs), no NaN/inf; errors name the sub-env."""
+    arr = as_action_array(actions)
     if arr.shape != shape:
         hint = " (transposed?)" if arr.shape == shape[::-1] else ""
         raise ValueError(f"actions must have shape {shape} (one row per sub-env), got {arr.shape}{hint}")

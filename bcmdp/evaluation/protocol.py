@@ -36,6 +36,7 @@ import numpy as np
 from bcmdp._errors import unknown
 from bcmdp.envs.common import (
     N_VARIATIONS,
+    as_action_array,
     check_goals,
     check_vector_strategy,
     fixed_variation,
@@ -564,8 +565,10 @@ def _run(
                         if rows is None:
                             warnings.warn(clip_warning, ActionClippedWarning, stacklevel=3)
                     np.add.at(clipped, row[own][bad & valid[own]], 1)
-                    actions = np.clip(actions, low, high)
-                obs, _, terminated, truncated, info = runner.step(actions.astype(action_space.dtype))
+                    actions = np.clip(actions, low.astype(actions.dtype), high.astype(actions.dtype))
+                # in the policy's own float dtype: Meta-World's step computes in it (float64 and float32
+                # actions give different trajectories)
+                obs, _, terminated, truncated, info = runner.step(actions)
                 env_steps += len(own)
                 ret += info["raw_reward"]  # the simulator's reward, whether or not the env normalises
                 length += 1
@@ -768,9 +771,10 @@ def _check_actions(
     copies: int,
     rows: np.ndarray,
 ) -> np.ndarray:
-    """The policy's output as a float array of ``shape``, or a :class:`PolicyError` saying what is wrong."""
+    """The policy's output as a float array of ``shape`` in its own float dtype (other numbers as float64,
+    :func:`bcmdp.envs.common.as_action_array`), or a :class:`PolicyError` saying what is wrong."""
     try:
-        arr = np.asarray(actions, dtype=np.float64)
+        arr = as_action_array(actions)
     except (TypeError, ValueError) as err:
         raise PolicyError(
             f"policy returned {type(actions).__name__} at step {step}, which is not an array of numbers "

@@ -27,6 +27,12 @@ from bcmdp.tasks import get_task
 ALL_TASKS = SUITES["MT50"].tasks
 NOISES = (None, 0.0, 0.1, 0.3, 1.0)
 """Per episode, cycled: None is uniform random actions, a number the expert's noise scale."""
+DTYPES = (np.float32, np.float64)
+"""The actions' dtype per episode, cycled (Meta-World steps in the action's dtype): with NOISES, 10
+episodes cover every pair."""
+OTHER_DTYPES = (np.float16, np.longdouble)
+GRIPPER_TASKS = ("pick-place", "door-open", "box-close", "stick-push", "bin-picking", "sweep-into")
+"""Tasks whose rewards read the gripper command (a scalar of the action's dtype) in different ways."""
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -70,8 +76,11 @@ def _physics_state(env: MetaWorldBCMDP) -> np.ndarray:
     return state
 
 
-def compare_task(task: str, episodes: int, steps: int, seed: int = 0) -> tuple[list[str], dict[str, int]]:
-    """Mismatches between the fast step and Meta-World's over ``episodes`` of ``steps`` on ``task``.
+def compare_task(
+    task: str, episodes: int, steps: int, seed: int = 0, dtypes: tuple[type, ...] = DTYPES
+) -> tuple[list[str], dict[str, int]]:
+    """Mismatches between the fast step and Meta-World's over ``episodes`` of ``steps`` on ``task``, the
+    actions of episode ``e`` in ``dtypes[e % len(dtypes)]``.
 
     Returns the first few problems (empty if identical) and counts: steps compared, steps with
     ``success``, with ``grasp_success`` and with the success reward of 10.
@@ -84,15 +93,16 @@ def compare_task(task: str, episodes: int, steps: int, seed: int = 0) -> tuple[l
     for episode in range(episodes):
         variation = int(rng.integers(50))
         noise = NOISES[episode % len(NOISES)]
+        dtype = dtypes[episode % len(dtypes)]
         obs, info = fast.reset(seed=seed, options={"task": task, "variation": variation})
         ref_obs, ref_info = ref.reset(seed=seed, options={"task": task, "variation": variation})
         problems += _compare_step(f"{task} ep {episode} reset", (obs, 0.0, info), (ref_obs, 0.0, ref_info))
         for t in range(steps):
             if noise is None:
-                action = rng.uniform(-1, 1, 4).astype(np.float32)
+                action = rng.uniform(-1, 1, 4).astype(dtype)
             else:
                 action = scripted_action(task, ref_obs["observation"])
-                action = np.clip(action + rng.normal(0, noise, 4), -1, 1).astype(np.float32)
+                action = np.clip(action + rng.normal(0, noise, 4), -1, 1).astype(dtype)
             obs, reward, _, _, info = fast.step(action)
             ref_obs, ref_reward, _, _, ref_info = ref.step(action)
             counts["steps"] += 1
@@ -127,6 +137,18 @@ def test_fast_step_equals_metaworld_long(task):
     problems, counts = compare_task(task, episodes=10, steps=500, seed=1)
     assert not problems, "\n".join(problems)
     assert counts["steps"] == 5000
+
+
+@pytest.mark.parametrize(
+    "task",
+    [*GRIPPER_TASKS, *(pytest.param(t, marks=pytest.mark.slow) for t in ALL_TASKS if t not in GRIPPER_TASKS)],
+)
+def test_fast_step_equals_metaworld_for_other_float_dtypes(task):
+    """float16 and longdouble actions take Meta-World's NumPy expression for the hand and keep their
+    dtype in the rewards; every task under ``-m slow``."""
+    problems, counts = compare_task(task, episodes=2, steps=60, seed=2, dtypes=OTHER_DTYPES)
+    assert not problems, "\n".join(problems)
+    assert counts["steps"] == 120
 
 
 PICKLE_TASKS = ("bin-picking", "pick-place", "door-lock", "basketball", "dial-turn", "stick-pull")

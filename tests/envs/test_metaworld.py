@@ -17,28 +17,44 @@ from bcmdp.suites import SUITES
 from bcmdp.tasks import get_task
 
 
-def test_steps_match_metaworld_exactly():
-    """Same goal variation and actions: bcmdp's observation and reward are Meta-World's."""
-    env = gym.make("bcmdp/MT10-v0")
-    obs, info = env.reset(seed=0, options={"task": "pick-place", "variation": 7})
-    cls = ALL_V3_ENVIRONMENTS["pick-place-v3"]
+def _metaworld_env(env_name: str, variation: int):
+    """Meta-World 3.1.1's own env of ``env_name`` on one of the shipped goal variations."""
+    cls = ALL_V3_ENVIRONMENTS[env_name]
     ref = cls()
-    rand_vec = variation_table()["pick-place-v3"]["rand_vec"][7]
+    rand_vec = variation_table()[env_name]["rand_vec"][variation]
     ref.set_task(
-        Task(
-            "pick-place-v3",
-            pickle.dumps({"env_cls": cls, "rand_vec": rand_vec, "partially_observable": False}),
-        )
+        Task(env_name, pickle.dumps({"env_cls": cls, "rand_vec": rand_vec, "partially_observable": False}))
     )
+    return ref
+
+
+@pytest.mark.parametrize(
+    "task, dtype",
+    [
+        ("pick-place", np.float32),
+        ("pick-place", np.float64),
+        ("peg-unplug-side", np.float64),  # float64 cast to float32 differed by 0.085 here (issue 31)
+        ("door-open", np.float16),
+        ("box-close", np.longdouble),
+    ],
+    ids=lambda v: v if isinstance(v, str) else np.dtype(v).name,
+)
+def test_steps_match_metaworld_exactly(task, dtype):
+    """Same goal variation and actions of any float dtype: bcmdp's observation, reward and every info
+    value are Meta-World's, as values and as types (Meta-World steps in the action's dtype)."""
+    env = gym.make("bcmdp/MT50-v0")
+    obs, info = env.reset(seed=0, options={"task": task, "variation": 7})
+    ref = _metaworld_env(get_task(task).env_name, 7)
     ref_obs, _ = ref.reset()
     np.testing.assert_array_equal(obs["observation"], ref_obs)
-    actions = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(dtype)
     for a in actions:
         obs, reward, *_, info = env.step(a)
         ref_obs, ref_reward, _, _, ref_info = ref.step(a)
         np.testing.assert_array_equal(obs["observation"], ref_obs)
         assert reward == ref_reward
-        assert info["success"] == ref_info["success"]
+        for key, value in ref_info.items():
+            assert type(info[key]) is type(value) and info[key] == value, (key, info[key], value)
 
 
 def test_shipped_variations_are_metaworlds_and_distinct():

@@ -195,6 +195,32 @@ def test_metaworld_oracle_on_the_held_out_pair() -> None:
     assert [t["variations"] for t in result["tasks"]] == expect.tolist()
 
 
+def wobble(obs):
+    """A deterministic float64 policy (a function of the observation alone, so a rollout can replay it)."""
+    return np.tanh(3.0 * np.asarray(obs["observation"])[:, 4:8])
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_float64_actions_step_the_env_as_given(workers) -> None:
+    """The evaluation steps Meta-World with the policy's own float64 actions (not cast to float32, which
+    changes the trajectory): its returns are those of a rollout with the same float64 actions."""
+    kwargs = {"episodes_per_task": 1, "max_episode_steps": 40, "seed": 3}
+    record = evaluate(f"{__name__}:wobble", "bcmdp/MT10-ZS-v0", split="test", workers=workers, **kwargs)
+    as_float32 = evaluate(
+        lambda obs: wobble(obs).astype(np.float32), "bcmdp/MT10-ZS-v0", split="test", workers=1, **kwargs
+    )
+    for task in record["tasks"]:
+        env = gym.make("bcmdp/MT10-v0", max_episode_steps=40)
+        obs, _ = env.reset(seed=3, options={"task": task["task"], "variation": task["variations"][0]})
+        total = 0.0
+        for _ in range(40):
+            batch = {k: np.asarray(v)[None] for k, v in obs.items()}
+            obs, _, _, _, info = env.step(wobble(batch)[0])
+            total += info["raw_reward"]
+        assert task["returns"][0] == round(total, 6), task["task"]  # the record keeps 6 decimals
+    assert [t["returns"] for t in record["tasks"]] != [t["returns"] for t in as_float32["tasks"]]
+
+
 # -- worker processes -------------------------------------------------------------------------------------
 def nan_for_window_open(obs):
     """A picklable policy that fails on one task (for the error path of workers)."""

@@ -7,9 +7,9 @@ rewards pass:
 
 - plain ``+ - * /`` and comparisons are IEEE operations whatever the scalar type, so Python floats
   and NumPy float64 scalars give the same bits; ``x ** 2`` on either calls the C library's ``pow``;
-- a NumPy float32 argument (the gripper action) keeps NumPy's promotion: Python floats meeting it are
-  rounded to float32 first, as in Meta-World, because these functions leave the operators to the
-  operand types;
+- a NumPy scalar argument of the action's dtype (the gripper command: float32, float64, ...) keeps
+  NumPy's promotion: Python floats meeting a float32 scalar are rounded to float32 first, as in
+  Meta-World, because these functions leave the operators to the operand types;
 - ``exp``/``log`` go through NumPy (its SIMD kernels may differ from ``math`` in the last bit);
 - a Euclidean norm is ``sqrt(v.dot(v))``, what ``np.linalg.norm`` computes for a vector, so the same
   BLAS ``dot`` sums it.
@@ -24,7 +24,8 @@ import numpy as np
 
 _VALUE_AT_MARGIN = 0.1
 # Meta-World's scales are NumPy float64 scalars (computed here the same way), so they promote a float32
-# distance to float64, where a Python float would keep it float32; for any other input both agree.
+# or float16 distance to float64 (and keep a longdouble one), where a Python float would keep the
+# distance's dtype; for a Python float or a float64 both agree, and the Python float is cheaper.
 _LONG_TAIL_SCALE_64 = np.sqrt(1 / _VALUE_AT_MARGIN - 1)
 _GAUSSIAN_SCALE_64 = np.sqrt(-2 * np.log(_VALUE_AT_MARGIN))
 _LONG_TAIL_SCALE, _GAUSSIAN_SCALE = float(_LONG_TAIL_SCALE_64), float(_GAUSSIAN_SCALE_64)
@@ -51,7 +52,7 @@ def long_tail(x: Any, lower: float, upper: float, margin: Any) -> float:
     d = _margins_out(x, lower, upper, margin)
     if d is None or margin == 0:
         return 1.0 if d is None else 0.0
-    scaled = d * (_LONG_TAIL_SCALE_64 if isinstance(d, np.float32) else _LONG_TAIL_SCALE)
+    scaled = d * (_LONG_TAIL_SCALE_64 if isinstance(d, np.floating) else _LONG_TAIL_SCALE)
     return float(1 / (scaled**2 + 1))
 
 
@@ -60,7 +61,7 @@ def gaussian(x: Any, lower: float, upper: float, margin: Any) -> float:
     d = _margins_out(x, lower, upper, margin)
     if d is None or margin == 0:
         return 1.0 if d is None else 0.0
-    scaled = d * (_GAUSSIAN_SCALE_64 if isinstance(d, np.float32) else _GAUSSIAN_SCALE)
+    scaled = d * (_GAUSSIAN_SCALE_64 if isinstance(d, np.floating) else _GAUSSIAN_SCALE)
     return float(np.exp(-0.5 * scaled**2))
 
 

@@ -56,9 +56,14 @@ class FastStepper:
         self.model, self.data, self.env = model, data, env
         self.task: Task = TASKS[env_name](model, data, env)
         self._frame_skip = int(env["frame_skip"])
-        # Meta-World multiplies the float32 action by its scale in float32: the scale as a float32,
-        # the exact product of two float32 values then rounded to float32 (by storing it in _delta).
-        self._action_scale = float(np.float32(env["action_scale"]))
+        # Meta-World multiplies the clipped action by its scale (a Python float) in the action's dtype.
+        # float32: the scale rounded to float32, the exact product of two float32 values then rounded
+        # to float32 (by storing it in a float32 array); float64: the plain product.
+        self._action_scale = float(env["action_scale"])
+        self._delta = {
+            np.dtype(np.float32): (float(np.float32(self._action_scale)), np.empty(3, dtype=np.float32)),
+            np.dtype(np.float64): (self._action_scale, np.empty(3, dtype=np.float64)),
+        }
         self._mocap_box = list(
             zip(
                 np.asarray(env["mocap_low"], dtype=np.float64).tolist(),
@@ -69,7 +74,6 @@ class FastStepper:
         self._hand, self._right_claw, self._left_claw = (
             mujoco.mj_name2id(model, body, name) for name in ("hand", "rightclaw", "leftclaw")
         )
-        self._delta = np.empty(3, dtype=np.float32)
         self._mocap_pos, self._mocap_quat, self._ctrl = data.mocap_pos, data.mocap_quat, data.ctrl
         self._xpos = data.xpos
         self._bounded: list[tuple[int, float, float]] | None = None
@@ -84,7 +88,7 @@ class FastStepper:
         self.task.begin_episode()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
-        """Meta-World's ``step(action)`` for a float32 ``action`` of shape (4,)."""
+        """Meta-World's ``step(action)`` for a float ``action`` of shape (4,), in its own dtype."""
         if self._bounded is None:
             raise RuntimeError("call begin_episode() after the env's reset, before step()")
         model, data, env = self.model, self.data, self.env
@@ -100,17 +104,22 @@ class FastStepper:
         return obs, reward, False, False, info
 
     def _apply_action(self, action: np.ndarray) -> None:
-        # Hand: the mocap target moves by the clipped xyz action times the scale, in float32 as in
-        # Meta-World, and stays in the mocap box. Gripper: the raw last component, mirrored.
-        x, y, z, grip = action.tolist()
-        scale = self._action_scale
-        delta = self._delta
-        delta[:] = (clip(x, -1.0, 1.0) * scale, clip(y, -1.0, 1.0) * scale, clip(z, -1.0, 1.0) * scale)
-        position = self._mocap_pos[0].tolist()
-        self._mocap_pos[0] = [
-            clip(p + d, low, high) for p, d, (low, high) in zip(position, delta.tolist(), self._mocap_box)
-        ]
+        # Hand: the mocap target moves by the clipped xyz action times the scale, in the action's dtype
+        # as in Meta-World, and stays in the mocap box. Gripper: the raw last component, mirrored.
+        fast = self._delta.get(action.dtype)
+        if fast is None:  # another float dtype (float16, longdouble): Meta-World's NumPy expression
+            moved = self._mocap_pos[0] + np.clip(action[:3], -1, 1) * self._action_scale
+            self._mocap_pos[0] = np.clip(moved, self.env["mocap_low"], self.env["mocap_high"])
+        else:
+            scale, delta = fast
+            x, y, z = action[:3].tolist()
+            delta[:] = (clip(x, -1.0, 1.0) * scale, clip(y, -1.0, 1.0) * scale, clip(z, -1.0, 1.0) * scale)
+            position = self._mocap_pos[0].tolist()
+            self._mocap_pos[0] = [
+                clip(p + d, low, high) for p, d, (low, high) in zip(position, delta.tolist(), self._mocap_box)
+            ]
         self._mocap_quat[0] = _MOCAP_QUAT
+        grip = action[3]
         self._ctrl[:] = (grip, -grip)
 
     def _observe(self) -> np.ndarray:

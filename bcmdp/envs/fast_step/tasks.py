@@ -66,8 +66,9 @@ def _quat_reward(obs: np.ndarray, ideal: np.ndarray, tolerance: float) -> float:
 
 
 def _effort(action: np.ndarray) -> Any:
-    """The gripper command clipped to [-1, 1], in float32 like the action."""
-    return min(max(action[3], np.float32(-1)), np.float32(1))
+    """The gripper command clipped to [-1, 1], a NumPy scalar of the action's dtype (as ``np.clip``)."""
+    kind = action.dtype.type
+    return min(max(action[3], kind(-1)), kind(1))
 
 
 class _Touching(Task):
