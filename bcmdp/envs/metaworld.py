@@ -95,7 +95,10 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
 
     Meta-World declares goal bounds of [0, 0] and clips step observations (not reset ones) to the
     task's ``goal_space``; here the goal bounds are the union of each task's goal space and the goals
-    its reset observations show over all 50 variations.
+    its reset observations show over all 50 variations. A goal coordinate that is one value ``c`` for
+    every variation (assembly's goal height, for one) gets the bounds one float32 step either side of
+    ``c``: Gymnasium's and Stable-Baselines3's env checkers warn about a Box dimension whose low equals
+    its high, and a float32 copy of the space keeps the two apart.
     """
     hand = SawyerXYZEnv._HAND_SPACE
     block_low = np.concatenate([hand.low, [-1.0], np.full(14, -np.inf)])
@@ -107,6 +110,10 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
         goals = entry["reset_obs"][:, GOAL_SLICE]
         goal_low = np.minimum(goal_low, np.minimum(entry["goal_space"][0], goals.min(axis=0)))
         goal_high = np.maximum(goal_high, np.maximum(entry["goal_space"][1], goals.max(axis=0)))
+    fixed = goal_low == goal_high
+    value = goal_low[fixed].astype(np.float32)
+    goal_low[fixed] = np.nextafter(value, np.float32(-np.inf))
+    goal_high[fixed] = np.nextafter(value, np.float32(np.inf))
     low = np.concatenate([block_low, block_low, goal_low])
     high = np.concatenate([block_high, block_high, goal_high])
     return spaces.Box(low, high, dtype=np.float64)

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.types import Task
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import bcmdp  # noqa: F401
 from bcmdp.envs.common import N_VARIATIONS
@@ -75,6 +78,26 @@ def test_state_space_contains_every_reset_observation():
 def test_observation_space_goal_bounds_are_not_metaworlds_zeros():
     space = state_space(SUITES["MT10"].tasks)
     assert np.all(space.high[36:39] > space.low[36:39])
+
+
+@pytest.mark.parametrize("task", SUITES["MT50"].tasks)
+def test_every_mt1_task_passes_gymnasiums_and_sb3s_checkers_without_a_warning(task):
+    """Seven tasks have a goal coordinate shared by all 50 variations (assembly, box-close, the four
+    plate-slides, soccer); their bounds must still differ, or both checkers warn "maximum and minimum
+    values are equal". Every variation's reset observation stays inside the bounds."""
+    env = gym.make("bcmdp/MT1-v0", task=task)
+    space = env.observation_space["observation"]
+    assert np.all(space.low < space.high)
+    assert np.all(space.low.astype(np.float32) < space.high.astype(np.float32))
+    assert all(space.contains(obs) for obs in variation_table()[get_task(task).env_name]["reset_obs"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # the object slots are unbounded on purpose (an object can be pushed anywhere): Gymnasium's
+        # note on infinite bounds is the one warning left
+        warnings.filterwarnings("ignore", message=r".*value is -?infinity\. This is probably too")
+        check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(env, warn=True)
+    env.close()
 
 
 @pytest.mark.parametrize("task", ["reach", "drawer-open", "window-close", "button-press-topdown"])
