@@ -256,8 +256,15 @@ RUN_FILES = (
     "attention.png",
     "similarity.png",
     "checkpoint.pt",
+    "progress.json",
 )
 """What a run writes into its folder (besides ``eval-<split>.json`` and :data:`RUN_FOLDERS`)."""
+POSTFIX_FIELDS = ("env/s", "upd/s", "train_succ", "eval_succ", "evaluating")
+"""The progress bar's fields, in the order shown: the last episode's rates and success, the last
+evaluation's success, and the evaluation under way."""
+PROGRESS_FILE = "progress.json"
+"""Where a run is now (step, budget, the evaluation under way and its episodes done), rewritten as it
+moves: what a sweep shows of a cell while it evaluates."""
 RUN_FOLDERS = ("tb", "wandb", "videos")
 """The run folder's TensorBoard, W&B and video folders."""
 
@@ -323,6 +330,9 @@ class Trainer:
         self.stop_after_steps = stop_after_steps
         self.on_update = on_update
         self.stop = StopRequest()
+        self.bar: Any = None
+        """The tqdm progress bar while :meth:`run` shows one."""
+        self._postfix: dict[str, str] = {}
         run_dir = Path(cfg.run_dir) if cfg.run_dir else None
         state = None
         if resume:
@@ -511,6 +521,8 @@ class Trainer:
         videos = self._video_dir()
         for split in splits:
             t0 = time.perf_counter()
+            progress = self._evaluation_progress(split)
+            progress(0, None)  # under way before its first episodes end
             record = evaluate(
                 policy,
                 self.cfg.env_id,
@@ -520,6 +532,7 @@ class Trainer:
                 **evaluation_settings(self.cfg.to_dict()),
                 video_dir=None if videos is None else videos / split,
                 video_episodes=self.cfg.video_episodes,
+                progress=progress,
             )
             self.evaluations.setdefault(split, []).append((self.step, dict(record)))
             prefix = "eval" if split == self.split else f"eval_{split}"
@@ -537,6 +550,34 @@ class Trainer:
         if attention is not None:
             self.logger.attention(self.step, self.suite.tasks, attention)
         self._write_records()
+        self._write_progress(None)
+        self._show_progress(eval_succ=f"{self.latest_success:.2f}", evaluating=None)
+
+    def _evaluation_progress(self, split: str) -> Callable[[int, int | None], None]:
+        """What the evaluation of ``split`` calls as its episodes finish (``done`` of ``total``; None
+        before it knows): the progress bar's ``evaluating`` field and :data:`PROGRESS_FILE` follow it."""
+
+        def report(done: int, total: int | None) -> None:
+            self._write_progress({"split": split, "episodes_done": done, "episodes": total})
+            self._show_progress(evaluating=f"{split} {done}/{total} episodes" if total else split)
+
+        return report
+
+    def _write_progress(self, evaluating: dict[str, Any] | None) -> None:
+        payload = {"step": self.step, "total_steps": self.total_steps, "evaluating": evaluating}
+        with atomic_write(self.run_dir / PROGRESS_FILE, "w") as fh:
+            fh.write(json.dumps(payload) + "\n")
+
+    def _show_progress(self, **fields: str | None) -> None:
+        """Set (or, given None, drop) fields of the progress bar's postfix and redraw it at once."""
+        for key, value in fields.items():
+            if value is None:
+                self._postfix.pop(key, None)
+            else:
+                self._postfix[key] = value
+        if self.bar is not None:
+            shown = {k: self._postfix[k] for k in POSTFIX_FIELDS if k in self._postfix}
+            self.bar.set_postfix(shown, refresh=True)
 
     def _write_records(self) -> None:
         out = {}
@@ -658,6 +699,7 @@ class Trainer:
             self.logger.text("hparams", table)
             self.say(table)
         self.say(self.buffer.summary())
+        self._write_progress(None)  # not evaluating (whatever a killed process left)
 
         bar = None
         if cfg.progress and not self.quiet:
@@ -666,6 +708,9 @@ class Trainer:
             bar = tqdm(
                 total=self.total_steps, initial=self.step, unit="step", desc="steps/task", dynamic_ncols=True
             )
+        self.bar = bar
+        if self.latest_success is not None:  # a resumed run shows its last evaluation
+            self._show_progress(eval_succ=f"{self.latest_success:.2f}")
         self.stop.install()
         stopped = False
         t_start, step_start = time.perf_counter(), self.step
@@ -693,20 +738,19 @@ class Trainer:
                     self.save()
                 row = self._episode(bar)
                 self.logger.log("train", self.step, row)
-                if bar is not None:
-                    post = {
+                self._show_progress(
+                    **{
                         "env/s": f"{row['env_steps_per_s']:.0f}",
                         "upd/s": f"{row['updates_per_s']:.1f}",
                         "train_succ": f"{row['train_success']:.2f}",
                     }
-                    if self.latest_success is not None:
-                        post["eval_succ"] = f"{self.latest_success:.2f}"
-                    bar.set_postfix(post, refresh=False)
+                )
             path = self.save()
         finally:
             self.stop.uninstall()
             if bar is not None:
                 bar.close()
+                self.bar = None
             self.logger.flush()
         wall = time.perf_counter() - t_start
         steps = self.step - step_start

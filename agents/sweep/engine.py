@@ -41,6 +41,7 @@ from agents.sweep.state import (
     STOP_EXIT_CODES,
     STOPPED,
     Plan,
+    evaluation_under_way,
     holds_run,
     latest_step,
     log_tail,
@@ -355,7 +356,8 @@ def _drive(
             delta = min(budget, sum(done_steps[n] * tasks[n] for n in done_steps)) - bar.n
             if delta > 0:
                 bar.update(delta)  # through update(), so the rate and the ETA follow
-            bar.set_postfix_str(f"{n_done}/{len(refs)} cells", refresh=True)
+            status = "; ".join([f"{n_done}/{len(refs)} cells", *evaluating([refs[r] for r in pending])])
+            bar.set_postfix_str(status, refresh=True)
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref, force=True)
@@ -363,6 +365,18 @@ def _drive(
     finally:
         stop.uninstall()
         bar.close()
+
+
+def evaluating(plans: Sequence[Plan]) -> list[str]:
+    """``<cell>: evaluating <split> <done>/<episodes>`` for each of these cells whose trainer is in an
+    evaluation (the env-step bar stands still meanwhile)."""
+    out = []
+    for p in plans:
+        under_way = evaluation_under_way(p.run_dir)
+        if under_way is not None:
+            split, done, total = under_way
+            out.append(f"{p.cell.name}: evaluating {split} {done}/{total if total else '?'}")
+    return out
 
 
 def _result(ray: types.ModuleType, ref: Any, p: Plan) -> dict[str, Any]:

@@ -24,7 +24,7 @@ import torch
 
 from agents.checkpoint import CHECKPOINT_NAME
 from agents.sweep.grid import EXECUTION_OVERRIDES, Cell, GridError
-from agents.trainer import RUN_FILES
+from agents.trainer import PROGRESS_FILE, RUN_FILES
 from bcmdp.io import atomic_write
 
 STATE_FILE = "cell.json"
@@ -114,6 +114,16 @@ def latest_step(run_dir: Path) -> int | None:
     try:
         return int(float(row[names.index("step")]))
     except (ValueError, IndexError):
+        return None
+
+
+def evaluation_under_way(run_dir: Path) -> tuple[str, int, int | None] | None:
+    """``(split, episodes done, episodes in all)`` of the evaluation the run's trainer is in (from its
+    ``progress.json``; the total None until it is known), or None when it is not evaluating."""
+    try:
+        evaluating = json.loads((run_dir / PROGRESS_FILE).read_text()).get("evaluating")
+        return (str(evaluating["split"]), int(evaluating["episodes_done"]), evaluating["episodes"])
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):  # none yet, or not evaluating
         return None
 
 

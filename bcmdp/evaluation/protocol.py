@@ -671,6 +671,7 @@ def _run_in_workers(
             process.start()
             processes.append(process)
     advance, close_bar = _progress_bar(progress, len(plan.tasks) * plan.episodes)
+    reported = [0] * len(processes)  # episodes each worker has said it finished
     outcomes: dict[int, dict[str, Any]] = {}
     start = time.perf_counter()
     try:
@@ -687,7 +688,8 @@ def _run_in_workers(
                     ) from None
                 continue
             if kind == "progress":
-                advance(payload)
+                advance(payload - reported[index])
+                reported[index] = payload
             elif kind == "done":
                 outcomes[index] = payload
             elif kind == "setup":
@@ -750,7 +752,10 @@ def _worker_main(index: int, job: _WorkerJob, rows: np.ndarray, messages: Any) -
         messages.put(("setup", index, f"{type(err).__name__}: {err}"))
         return
     try:
-        outcome = _run(policy, envs, job.plan, progress=lambda done, total: None, rows=rows)
+        def report(done: int, total: int) -> None:  # each finished round of this worker's episodes
+            messages.put(("progress", index, done))
+
+        outcome = _run(policy, envs, job.plan, progress=report, rows=rows)
         messages.put(("done", index, outcome))
     except Exception as err:
         try:

@@ -433,3 +433,22 @@ def test_a_run_that_left_its_experiment_is_adopted_only_into_its_labelled_cell(t
     assert [r.method for r in find_runs(tmp_path / "by-hand")] == [
         f"{plain_name}+embedding_transform=center"  # its context; its evaluation cadence is not named
     ]
+
+
+def test_the_sweep_shows_which_cells_are_evaluating_and_how_far(tmp_path):
+    """A cell's bar of env steps stands still while its trainer evaluates; the sweep's status line
+    names the cell, the split and the episodes done, read from the trainer's own progress file."""
+    from agents.trainer import Trainer
+    from tests._runs import tiny_config
+
+    (cell,) = expand([tiny_grid(presets=("care-toy",), seeds=(0,))])
+    p = engine.plan_cells([cell], tmp_path)[0]
+    trainer = Trainer(tiny_config(p.run_dir), quiet=True)
+    assert engine.evaluating([p]) == []
+    trainer._evaluation_progress("all")(0, None)
+    assert engine.evaluating([p]) == [f"{cell.name}: evaluating all 0/?"]
+    trainer._evaluation_progress("all")(12, 24)
+    assert engine.evaluating([p]) == [f"{cell.name}: evaluating all 12/24"]
+    trainer.run()  # its evaluations end with the file saying it is not evaluating
+    trainer.close()
+    assert engine.evaluating([p]) == []

@@ -323,3 +323,24 @@ def test_a_sac_run_writes_no_meaningless_similarity_figure(tmp_path):
     assert main([*argv, "--set", "num_threads=1", "--set", "buffer_capacity=2400"]) == 0
     assert (run / "interpret.json").is_file()
     assert not (run / "similarity.png").exists() and not (run / "attention.png").exists()
+
+
+def test_the_progress_bar_follows_each_evaluation_and_ends_on_the_final_one(tmp_path, capsys):
+    """While it evaluates, the bar says which split and how many episodes are done; after the final
+    evaluation its last line shows that evaluation's success (not the one before it)."""
+    from agents.trainer import PROGRESS_FILE, Trainer
+
+    run = tmp_path / "run"
+    cfg = tiny_config(run, steps_per_task=100, eval_every=50, eval_episodes=2, progress=True)
+    trainer = Trainer(cfg)
+    summary = trainer.run()
+    trainer.close()
+    err = capsys.readouterr().err
+    assert "evaluating=all" in err and "evaluating=all 12/24 episodes" in err
+    final = err.rindex("evaluating=all 24/24 episodes")  # the final evaluation's last round
+    after = err[final:].split("\r")[1:]  # the redraws after it
+    assert after and all(f"eval_succ={summary['success']:.2f}" in line for line in after)
+    assert "evaluating" not in after[-1]
+    assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [0, 50, 100]
+    progress = json.loads((run / PROGRESS_FILE).read_text())
+    assert progress == {"step": 100, "total_steps": 100, "evaluating": None}

@@ -344,6 +344,24 @@ def test_workers_need_a_sync_vector_env() -> None:
 # -- policies and adapters ------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_progress_moves_per_finished_round_in_workers_too(workers) -> None:
+    """Each round of lockstep episodes reports its episodes as it ends, from worker processes as from
+    the evaluating one (workers run whole episodes, so a round is the finest step there is)."""
+    calls: list[tuple[int, int]] = []
+    evaluate(
+        "zeros",
+        "bcmdp/MT10-ZS-v0",
+        split="test",
+        episodes_per_task=3,
+        max_episode_steps=5,
+        workers=workers,
+        progress=lambda done, total: calls.append((done, total)),
+    )
+    per_call = 2 if workers == 1 else 1  # one process: both tasks' episodes end together
+    assert calls == [(done, 6) for done in range(per_call, 7, per_call)]
+
+
 def test_importing_evaluation_imports_neither_torch_nor_metaworld() -> None:
     code = (
         "import sys, bcmdp.evaluation, bcmdp.evaluation.report, bcmdp.cli\n"
