@@ -12,6 +12,18 @@ the imports). The pieces:
 See ``docs/agents.md`` for the architecture, the hyperparameter table and every switch.
 """
 
-from agents.registry import PRESETS, make_agent
+from __future__ import annotations
+
+from typing import Any
 
 __all__ = ["PRESETS", "make_agent"]
+
+
+def __getattr__(name: str) -> Any:
+    """``agents.PRESETS`` and ``agents.make_agent``, imported on first use: the registry imports torch,
+    which a light submodule (``python -m agents.train --help``) must not wait for."""
+    if name in __all__:
+        from agents import registry
+
+        return getattr(registry, name)
+    raise AttributeError(f"module 'agents' has no attribute {name!r}")

@@ -26,9 +26,8 @@ from typing import Annotated
 
 import tyro
 
-from agents.checkpoint import CheckpointError, load_checkpoint
-from agents.registry import PRESETS
-from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
+from agents.train_config import TrainConfig
+from bcmdp.console import plain_warnings
 
 PROG = "python -m agents.train"
 
@@ -71,6 +70,9 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     """The config to resume ``run_dir`` with: the saved one, with the fields a resume may change applied
     from the command line. A given field that would change anything else is an error naming it (nothing
     is silently ignored). Returns the config and notes on what was applied."""
+    from agents.checkpoint import load_checkpoint
+    from agents.trainer import RESUMABLE_CHANGES
+
     state = load_checkpoint(run_dir)
     saved = TrainConfig.from_dict(json.loads(state["config"]["train"]))
     conflicts, notes = [], []
@@ -108,8 +110,16 @@ class RunFinished(Exception):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = parse(argv)
+    with plain_warnings(PROG):
+        return _main(list(sys.argv[1:] if argv is None else argv))
+
+
+def _main(argv: list[str]) -> int:
+    args = parse(argv)  # --help and usage errors end here, before torch is imported
+    from agents.checkpoint import CheckpointError
+    from agents.registry import PRESETS
+    from agents.trainer import NonFiniteTransition, Trainer
+
     if args.list_presets:
         for name, config in PRESETS.items():
             print(f"{name:16s} {type(config).__name__}")

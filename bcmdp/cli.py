@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from bcmdp._errors import RenderingUnavailable
+from bcmdp.console import plain_warnings
 from bcmdp.embeddings import DEFAULT_MODEL, EmbeddingError, embed_tasks, embedding_dim
 from bcmdp.evaluation import (
     DEFAULT_PROTOCOL,
@@ -382,7 +383,8 @@ def _stdout_gone() -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        with plain_warnings(f"bcmdp {args.command}"):
+            args.func(args)
         sys.stdout.flush()
     except BrokenPipeError:
         return _stdout_gone()

@@ -4,8 +4,10 @@
   entry-point group) and imports torch only lazily, to compute new embedding tables;
 - ``agents`` reaches bcmdp only through its public modules;
 - the module-level import graph of both packages has no cycle, and no function-local import of the
-  project's own modules dodges one (the only lazy imports are of heavy optional dependencies, and of
-  the one module that imports MuJoCo).
+  project's own modules dodges one: the graph stays acyclic with the lazy imports counted, and the only
+  lazy imports are of heavy optional dependencies and of project modules that load one when imported
+  (the one module that imports MuJoCo; the torch modules that ``agents``' package re-exports and its
+  command line import after parsing, so that ``python -m agents.train --help`` does not load torch).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ PUBLIC = {
     "bcmdp.evaluation",
     "bcmdp.experiments",
     "bcmdp.io",
+    "bcmdp.console",
 }
 DYNAMIC = {"import_module", "__import__", "find_spec", "import_string"}
 HEAVY = {
@@ -44,8 +47,6 @@ HEAVY = {
     "ray",
 }
 """Third-party packages that may be imported inside a function (slow to import, or optional)."""
-LAZY_INTERNAL = {"bcmdp.envs.metaworld"}
-"""Project modules that may be imported inside a function: they import MuJoCo."""
 
 
 def module_name(path: Path) -> str:
@@ -149,20 +150,44 @@ def test_bcmdp_loads_no_torch_agents_or_mujoco_for_envs_and_evaluation() -> None
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
 
 
-def _graph() -> dict[str, set[str]]:
+def _graph(lazy: bool = False) -> dict[str, set[str]]:
+    """Project module -> the project modules it imports at module level (and, with ``lazy``, inside
+    functions too)."""
     graph: dict[str, set[str]] = {}
     for package in ("bcmdp", "agents"):
         for path in files(package):
             name = module_name(path)
             edges = graph.setdefault(name, set())
             for mod, top in imports(path):
-                if top and mod.split(".")[0] in ("bcmdp", "agents") and is_module(mod) and mod != name:
+                ours = mod.split(".")[0] in ("bcmdp", "agents") and is_module(mod)
+                if (top or lazy) and ours and mod != name:
                     edges.add(mod)
     return graph
 
 
-def test_module_import_graph_has_no_cycle() -> None:
+def heavy_project_modules() -> set[str]:
+    """Project modules whose import loads a :data:`HEAVY` package: directly at module level, or through a
+    project module they import at module level."""
     graph = _graph()
+    heavy = {
+        module_name(path)
+        for package in ("bcmdp", "agents")
+        for path in files(package)
+        if any(top and mod.split(".")[0] in HEAVY for mod, top in imports(path))
+    }
+    grew = True
+    while grew:
+        grew = False
+        for name, edges in graph.items():
+            if name not in heavy and edges & heavy:
+                heavy.add(name)
+                grew = True
+    return heavy
+
+
+@pytest.mark.parametrize("lazy", [False, True], ids=["module level", "lazy imports too"])
+def test_module_import_graph_has_no_cycle(lazy) -> None:
+    graph = _graph(lazy)
     state: dict[str, int] = {}
     stack: list[str] = []
 
@@ -184,18 +209,39 @@ def test_module_import_graph_has_no_cycle() -> None:
     assert len(graph) > 40  # the checker read the packages
 
 
+HEAVY_PROJECT_MODULES = heavy_project_modules()
+
+
+def test_heavy_project_modules_are_found() -> None:
+    assert {"bcmdp.envs.metaworld", "agents.trainer", "agents.registry"} <= HEAVY_PROJECT_MODULES
+    assert not {"bcmdp", "bcmdp.evaluation", "agents", "agents.train", "agents.train_config"} & (
+        HEAVY_PROJECT_MODULES
+    )
+
+
 @pytest.mark.parametrize("path", files("bcmdp") + files("agents"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_function_local_imports_are_only_heavy_or_optional(path: Path) -> None:
     for mod, top in imports(path):
         root = mod.split(".")[0]
         if top or root in HEAVY or root not in ("bcmdp", "agents") and root in sys.stdlib_module_names:
             continue
-        if mod in LAZY_INTERNAL or any(mod.startswith(m + ".") for m in LAZY_INTERNAL):
-            continue
+        owner = mod if is_module(mod) else mod.rpartition(".")[0]  # a module, or the module of a name
+        if owner in HEAVY_PROJECT_MODULES:
+            continue  # a project module that loads a heavy package when imported
         assert root not in ("bcmdp", "agents"), (
             f"{path.relative_to(ROOT)} imports {mod} inside a function: move it to the top (a cycle it "
             "dodges is a layering fault to fix)"
         )
+
+
+def test_the_training_command_line_loads_no_torch_to_parse_its_arguments() -> None:
+    code = (
+        "import sys, agents.train\n"
+        "agents.train.parse(['--steps-per-task', '10'])\n"
+        "print(sorted(m for m in ('torch', 'agents.trainer', 'agents.registry') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
 
 
 def test_no_global_rng_in_agents() -> None:

@@ -177,3 +177,22 @@ def test_report_plots_show_a_zero_and_count_seeds_in_words(tmp_path, saved_figur
     tops = [c for c in bars.collections if np.allclose(c.get_colors()[0], zeros_colour)]
     assert tops and all(seg[0][1] == 0.0 for seg in tops[0].get_segments())
     assert bars.get_ylim()[0] < 0 and profile.get_ylim()[0] < 0
+
+
+def test_a_notice_is_one_plain_line_not_a_python_warning(tmp_path) -> None:
+    """A warning the evaluation raises (here: actions clipped into the action space) reaches the user of
+    the command line as one line ``bcmdp evaluate: warning: ...``, without Python's file, line number,
+    category and source line."""
+    policy = tmp_path / "big.py"
+    policy.write_text(
+        "import numpy as np\n\n\ndef act(obs):\n"
+        "    return np.full((len(obs['observation']), 2), 3.0, dtype=np.float32)\n"
+    )
+    cmd = [sys.executable, "-m", "bcmdp.cli", "evaluate", "--policy", f"{policy}:act", *ENV]
+    cmd += ["--episodes", "1", "--no-progress", "--out", str(tmp_path / "r.json")]
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("bcmdp evaluate: warning: policy action [3.0, 3.0] for task")
+    assert "clipped into it" in lines[0] and "Warning" not in lines[0] and ".py:" not in lines[0]

@@ -25,16 +25,27 @@ from agents.sweep import engine
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
 from agents.sweep.results import ResultsError, adopt, export
+from bcmdp.console import plain_warnings
 
 PROG = "python -m agents.sweep"
-COMMANDS = ("run", "report", "export", "adopt")
+COMMANDS = {
+    "run": "run a grid of trainer runs on Ray (the default when no command is named; options above)",
+    "report": "the paper's tables, learning curves and heatmaps from run folders",
+    "export": "copy the finished runs' small records and final policies, for committing",
+    "adopt": "make run folders started by hand cells of a sweep (a link, the run untouched)",
+}
+"""Each command of the sweep's command line, with the line ``--help`` gives it."""
 
 
 def run_parser() -> argparse.ArgumentParser:
+    listing = "\n".join(f"  {name:8s}{line}" for name, line in COMMANDS.items())
     p = argparse.ArgumentParser(
         prog=f"{PROG} [run]",
-        description="Run a grid of trainer runs (presets x seeds x env ids x splits x budgets x experiments) "
-        "on Ray, one cell per CPU core. Rerunning skips finished cells and resumes the others.",
+        usage=f"{PROG} [run] [options]\n       {PROG} {{report,export,adopt}} ... (see commands below)",
+        description="Run a grid of trainer runs (presets x seeds x env ids x splits x budgets x\n"
+        "experiments) on Ray, one cell per CPU core. Rerunning skips finished cells and resumes the others.",
+        epilog=f"commands:\n{listing}\n\n`{PROG} COMMAND --help` shows a command's own options.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", help="a sweep file (TOML, see docs/sweep.md); command-line lists add a grid")
     p.add_argument("--root", help="the sweep's folder (each cell's run folder is under it)")
@@ -253,7 +264,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and argv[0] in COMMANDS else "run"
     rest = argv[1:] if argv and argv[0] in COMMANDS else argv
-    return {"run": cmd_run, "report": cmd_report, "export": cmd_export, "adopt": cmd_adopt}[command](rest)
+    with plain_warnings(f"{PROG} {command}"):
+        return {"run": cmd_run, "report": cmd_report, "export": cmd_export, "adopt": cmd_adopt}[command](rest)
 
 
 if __name__ == "__main__":

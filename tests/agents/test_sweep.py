@@ -452,3 +452,19 @@ def test_the_sweep_shows_which_cells_are_evaluating_and_how_far(tmp_path):
     trainer.run()  # its evaluations end with the file saying it is not evaluating
     trainer.close()
     assert engine.evaluating([p]) == []
+
+
+def test_help_lists_every_command_with_a_line(capsys):
+    from agents.sweep.cli import COMMANDS
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert set(COMMANDS) == {"run", "report", "export", "adopt"}
+    for name, line in COMMANDS.items():
+        assert f"  {name:8s}{line}" in out.splitlines()
+    for name in ("report", "export", "adopt"):  # each command's own help answers too
+        with pytest.raises(SystemExit):
+            main([name, "--help"])
+        assert f"usage: python -m agents.sweep {name}" in capsys.readouterr().out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -344,3 +345,15 @@ def test_the_progress_bar_follows_each_evaluation_and_ends_on_the_final_one(tmp_
     assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [0, 50, 100]
     progress = json.loads((run / PROGRESS_FILE).read_text())
     assert progress == {"step": 100, "total_steps": 100, "evaluating": None}
+
+
+def test_the_trainers_notices_are_plain_lines(tmp_path, capsys, monkeypatch):
+    """A notice of the trainer's (here: TensorBoard missing, made so by hiding its module) prints as one
+    line ``python -m agents.train: warning: ...`` rather than a Python warning with its source."""
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # `import` of it now fails
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "care-toy", "--steps-per-task", "50", "--eval-every", "0"]
+    argv += ["--eval-episodes", "1", "--run-dir", str(tmp_path / "r"), "--no-progress", "--no-interpret"]
+    assert main([*argv, *TINY]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert "python -m agents.train: warning: tensorboard is not installed; logging to CSV only" in err
+    assert not [line for line in err if "UserWarning" in line or "run_log.py" in line]
