@@ -19,6 +19,7 @@ import numpy as np
 from bcmdp._errors import RenderingUnavailable
 from bcmdp.console import plain_warnings
 from bcmdp.embeddings import DEFAULT_MODEL, EmbeddingError, embed_tasks, embedding_dim
+from bcmdp.envs.common import N_VARIATIONS
 from bcmdp.evaluation import (
     DEFAULT_PROTOCOL,
     PolicyFailure,
@@ -95,7 +96,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     extra = {"task": args.task} if args.task else {}
     envs = gym.make_vec(env_id, max_episode_steps=args.steps, **extra)
-    obs, _ = envs.reset(seed=args.seed)
+    obs, info = envs.reset(seed=args.seed)
+    variations = np.asarray(info["variation"])
     succeeded = np.zeros(envs.num_envs, dtype=bool)
     returns = np.zeros(envs.num_envs)
     start = time.perf_counter()
@@ -106,10 +108,37 @@ def cmd_demo(args: argparse.Namespace) -> None:
         succeeded |= info["success"] > 0
     elapsed = time.perf_counter() - start
     envs.close()
-    print(f"{env_id}: one episode per task with Meta-World's scripted policies, seed {args.seed}")
-    for task, ok, ret in zip(envs.tasks, succeeded, returns):
-        print(f"  {task:24s} success={int(ok)}  return={ret:8.1f}")
+    print(
+        f"{env_id}: one episode per task with Meta-World's scripted policies, seed {args.seed}, "
+        f"{args.steps} steps"
+    )
+    for task, ok, ret, variation in zip(envs.tasks, succeeded, returns, variations):
+        print(f"  {task:24s} success={int(ok)}  return={ret:8.1f}  goal variation {variation}")
     print(f"success rate {succeeded.mean():.2f}; {args.steps * len(envs.tasks) / elapsed:.0f} env steps/s")
+    for task, variation in zip(np.asarray(envs.tasks)[~succeeded], variations[~succeeded]):
+        print(_scripted_failure(task, int(variation), args.steps, args.seed))
+
+
+def _scripted_failure(task: str, variation: int, steps: int, seed: int) -> str:
+    """Why a task shows success 0 in the demo: the scripted policy's own rate over the task's 50 goal
+    variations at this horizon, measured now (Meta-World's scripted policies do not solve every goal;
+    they are deterministic, so the demo's variation is among those it fails)."""
+    record = evaluate(
+        "oracle",
+        "bcmdp/MT1-v0",
+        env_kwargs={"task": task},
+        episodes_per_task=N_VARIATIONS,
+        max_episode_steps=steps,
+        goals="resample",
+        seed=seed,
+    )
+    (row,) = record["tasks"]
+    failed = sorted(v for v, ok in zip(row["variations"], row["successes"]) if not ok)
+    return (
+        f"{task}: success 0 is Meta-World's scripted policy failing on goal variation {variation}: it solves "
+        f"{N_VARIATIONS - len(failed)} of {task}'s {N_VARIATIONS} variations in {steps} steps, all but "
+        f"{', '.join(map(str, failed)) or 'none'} (measured just now). --seed {seed + 1} draws other goals."
+    )
 
 
 def _run_settings(args: argparse.Namespace) -> tuple[dict[str, Any], str | None]:

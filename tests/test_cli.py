@@ -62,11 +62,18 @@ def test_embed_missing_model_is_a_one_line_error(tmp_path):
 
 
 @pytest.mark.parametrize("env_id", ["bcmdp/MT10-v0"])
-def test_demo_runs_the_scripted_policies(env_id):
+def test_demo_runs_the_scripted_policies_and_explains_a_failure(env_id):
+    """At seed 0 door-open draws goal variation 40, one of the four of its 50 that Meta-World's scripted
+    policy does not solve (in 150 steps or 500): the demo says so, measured over all 50."""
     out = bcmdp("demo", env_id, "--steps", "150")
     assert out.returncode == 0, out.stderr
     rate = float(out.stdout.split("success rate ")[1].split(";")[0])
     assert rate >= 0.9, out.stdout
+    assert "door-open                success=0  return=   536.9  goal variation 40" in out.stdout
+    assert (
+        "door-open: success 0 is Meta-World's scripted policy failing on goal variation 40: it solves 46 of "
+        "door-open's 50 variations in 150 steps, all but 20, 25, 35, 40 (measured just now)" in out.stdout
+    )
 
 
 def test_help_shows_each_default_once_and_percent_signs_as_written():
