@@ -103,6 +103,21 @@ def save_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) ->
     return path
 
 
+def check_format_version(
+    path: str | os.PathLike[str],
+    version: Any,
+    newest: int,
+    what: str,
+    error: type[CheckpointError] = CheckpointError,
+) -> None:
+    """Refuse a file whose ``format_version`` is not a number this bcmdp reads (up to ``newest``)."""
+    if not isinstance(version, int) or version > newest:
+        raise error(
+            f"{path} has {what} format version {version!r}; this bcmdp reads up to {newest}. Upgrade bcmdp "
+            "to load it."
+        )
+
+
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint file or a run folder's ``checkpoint.pt`` with ``weights_only=True``.
 
@@ -123,12 +138,7 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
             f"{path} is a torch file but not a bcmdp agents checkpoint (no format tag {FORMAT!r}); "
             "pass a run folder written by `python -m agents.train` or its checkpoint.pt"
         )
-    version = data.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path} has checkpoint format version {version!r}; this bcmdp reads up to {FORMAT_VERSION}. "
-            "Upgrade bcmdp to load it."
-        )
+    check_format_version(path, data.get("format_version"), FORMAT_VERSION, "checkpoint")
     for key in ("config", "agent"):
         if key not in data:
             raise CheckpointError(f"{path} lacks the {key!r} section; the file is incomplete")

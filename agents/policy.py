@@ -37,6 +37,7 @@ import bcmdp
 from agents.checkpoint import CHECKPOINT_NAME, FORMAT, CheckpointError, load_checkpoint, to_numpy
 from agents.common.spaces import obs_spec
 from agents.envs import evaluation_settings
+from agents.policy_file import POLICY_FILE, is_policy_file, read_policy_file
 from agents.registry import config_from_dict, make_agent
 from bcmdp.embeddings import model_info
 
@@ -239,15 +240,31 @@ def _short(names: Sequence[str]) -> str:
 def load_agent(
     path: str | os.PathLike[str], device: str | torch.device = "cpu"
 ) -> tuple[Any, dict[str, Any]]:
-    """``(agent, checkpoint)`` from a run folder or a checkpoint file written by ``agents.train``."""
-    state = load_checkpoint(path)
+    """``(agent, checkpoint)`` from a run folder, a checkpoint file written by ``agents.train`` or a policy
+    file (:mod:`agents.policy_file`: only the actor and what it reads are loaded; the critics keep their
+    initial weights, and the returned dict is the file's, in the checkpoint's layout)."""
+    policy_file = policy_file_of(path)
+    state = read_policy_file(policy_file) if policy_file else load_checkpoint(path)
     if "spaces" not in state:
         raise CheckpointError(f"{path}: the checkpoint does not record the agent's spaces; it is incomplete")
     config = config_from_dict(json.loads(state["config"]["agent"]))
     obs_space, act_space = spaces_from_payload(state["spaces"])
     agent = make_agent(config, obs_space, act_space, device=device, seed=0)
-    agent.load_state_dict(state["agent"])
+    if policy_file:
+        agent.actor.load_state_dict(state["actor"]["actor"])
+        agent.actor_encoder.load_state_dict(state["actor"]["actor_encoder"])
+    else:
+        agent.load_state_dict(state["agent"])
     return agent, state
+
+
+def policy_file_of(path: str | os.PathLike[str]) -> Path | None:
+    """The policy file ``path`` is, or that a run folder without a checkpoint holds (an exported run),
+    else None (a checkpoint, a run folder with one, or neither)."""
+    path = Path(path)
+    if path.is_dir() and not (path / CHECKPOINT_NAME).is_file():
+        path = path / POLICY_FILE
+    return path if is_policy_file(path) else None
 
 
 def load_run_policy(
@@ -292,6 +309,8 @@ class RunLoader:
 
     def claims(self, spec: str) -> bool:
         path = Path(spec)
+        if policy_file_of(path) is not None:
+            return True
         if path.is_dir():
             return (path / CHECKPOINT_NAME).is_file()
         return path.is_file() and is_agents_checkpoint(path)
@@ -311,8 +330,8 @@ class RunLoader:
 
 
 def _train_config(spec: str | os.PathLike[str]) -> dict[str, Any]:
-    """The TrainConfig (as a dict) of a run folder or checkpoint: from ``config.json`` beside it when
-    there is one (cheap), else from the checkpoint."""
+    """The TrainConfig (as a dict) of a run folder, checkpoint or policy file: from ``config.json`` beside
+    it when there is one (cheap), else from the checkpoint or the policy file's header."""
     path = Path(spec)
     config = (path if path.is_dir() else path.parent) / "config.json"
     if config.is_file() and (path.is_dir() or path.name == CHECKPOINT_NAME):
@@ -320,6 +339,9 @@ def _train_config(spec: str | os.PathLike[str]) -> dict[str, Any]:
             return json.loads(config.read_text())["train"]
         except (OSError, ValueError, KeyError):
             pass  # fall back on the checkpoint itself
+    policy_file = policy_file_of(path)
+    if policy_file is not None:
+        return json.loads(read_policy_file(policy_file)["config"]["train"])
     return json.loads(load_checkpoint(spec)["config"]["train"])
 
 

@@ -21,6 +21,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from agents.policy_file import POLICY_FILE
 from agents.sweep import engine
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
@@ -215,7 +216,9 @@ def cmd_export(argv: Sequence[str]) -> int:
     p = argparse.ArgumentParser(
         prog=f"{PROG} export",
         description="Copy the small records of every finished run under ROOT (config.json, eval-*.json, "
-        "eval.csv, cell.json; no checkpoints, logs or TensorBoard files) to DEST, keeping the folder layout.",
+        "eval.csv, train.csv, cell.json; no checkpoints, logs or TensorBoard files) to DEST, keeping the "
+        "folder layout, with each run's final policy as policy.safetensors (the actor and what it reads, "
+        "from its checkpoint; `bcmdp evaluate --policy DEST/.../policy.safetensors` scores it).",
     )
     p.add_argument("root")
     p.add_argument("dest")
@@ -230,7 +233,8 @@ def cmd_export(argv: Sequence[str]) -> int:
         return 2
     for path in copied:
         print(path)
-    print(f"{len(copied)} runs exported to {args.dest}")
+    with_policy = sum((path / POLICY_FILE).is_file() for path in copied)
+    print(f"{len(copied)} runs exported to {args.dest} ({with_policy} with their final policy)")
     return 0
 
 

@@ -2,7 +2,7 @@
 
 A run folder is any folder with an ``agents.train`` ``config.json`` and at least one ``eval-<split>.json``
 record; its config says its preset, seed, env, experiment and budget, so runs started by hand, sweep
-cells and exported records are read alike. Nothing here needs the checkpoint.
+cells and exported records are read alike. Only the export reads the checkpoint (for the policy file).
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
+from agents.checkpoint import CHECKPOINT_NAME
+from agents.policy_file import POLICY_FILE, export_policy
 from agents.sweep.grid import Cell, budget_name, method_label
 from agents.sweep.state import STATE_FILE, mismatches, read_json
 from bcmdp.evaluation import ResultFileError, load_result
@@ -182,7 +184,9 @@ def export(
     root: str | os.PathLike[str], dest: str | os.PathLike[str], include_unfinished: bool = False
 ) -> list[Path]:
     """Copy each finished run's small records (``eval-<split>.json``, :data:`EXPORT_FILES`) from under
-    ``root`` to the same relative folder under ``dest``; returns the folders written."""
+    ``root`` to the same relative folder under ``dest``, with its final policy
+    (:data:`agents.policy_file.POLICY_FILE`, from its checkpoint; a run without one, e.g. an export,
+    keeps the policy file it has, if any); returns the folders written."""
     root, dest = Path(root), Path(dest)
     if dest.resolve() == root.resolve() or root.resolve() in dest.resolve().parents:
         raise ResultsError(f"export into another folder than the sweep's own ({root})")
@@ -194,9 +198,13 @@ def export(
         names = [p.name for p in sorted(run.path.glob("eval-*.json"))] + [
             n for n in EXPORT_FILES if (run.path / n).is_file()
         ]
+        if not (run.path / CHECKPOINT_NAME).is_file() and (run.path / POLICY_FILE).is_file():
+            names.append(POLICY_FILE)  # an exported run's policy, copied as it is
         for name in names:
             with open(run.path / name, "rb") as src, atomic_write(target / name) as dst:
                 shutil.copyfileobj(src, dst)
+        if (run.path / CHECKPOINT_NAME).is_file():
+            export_policy(run.path, target / POLICY_FILE)
         out.append(target)
     return out
 

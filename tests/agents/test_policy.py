@@ -176,3 +176,73 @@ def test_bcmdp_evaluate_of_a_run_uses_its_own_settings_unless_told_and_says_so(t
     new = bcmdp.evaluation.load_result(tmp_path / "new.json")
     assert (new["protocol"]["name"], new["protocol"]["goals"], new["seed"]) == ("metaworld", "resample", 0)
     assert RUN_LOADER.defaults(str(run / "checkpoint.pt"))["seed"] == 3
+
+
+def test_a_policy_file_scores_exactly_as_its_run_and_holds_no_pickle(trained, tmp_path, monkeypatch, capsys):
+    """``python -m agents.export_policy RUN OUT`` writes the actor and what it reads as safetensors; its
+    loading unpickles nothing (torch.load and pickle are barred here), and ``bcmdp evaluate --policy
+    FILE`` gives the run folder's record, on the run's own settings by default."""
+    import pickle
+
+    import torch
+
+    from agents import export_policy
+    from agents.policy_file import POLICY_FORMAT, policy_header
+
+    run, trainer = trained
+    out = tmp_path / "exported" / "care.safetensors"
+    assert export_policy.main([str(run), str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    from safetensors import safe_open
+
+    with safe_open(out, "pt") as f:  # the actor, the network it reads and the trained embedding rows
+        keys = set(f.keys())
+    nets = {name: getattr(trainer.agent, name).state_dict() for name in ("actor", "actor_encoder")}
+    assert keys == {f"{n}.{k}" for n, sd in nets.items() for k in sd} | {"context.embedding_rows"}
+    header = policy_header(out)
+    assert header["format"] == POLICY_FORMAT and header["step"] == 100 and header["preset"] == "care-toy"
+    assert RUN_LOADER.claims(str(out)) and RUN_LOADER.defaults(str(out)) == RUN_LOADER.defaults(str(run))
+
+    def barred(*args, **kwargs):
+        raise AssertionError("a policy file must load without unpickling")
+
+    with monkeypatch.context() as m:
+        for target, name in ((torch, "load"), (pickle, "load"), (pickle, "loads"), (pickle, "Unpickler")):
+            m.setattr(target, name, barred)
+        policy = load_run_policy(out)
+        for split in ("train", "test"):
+            obs = _obs(split)
+            np.testing.assert_array_equal(policy(obs), trainer.agent.act(obs, deterministic=True))
+
+    results = {}
+    for name, spec in (("file", out), ("run", run)):
+        results[name] = tmp_path / f"{name}.json"
+        argv = ["evaluate", "--policy", str(spec), "--env", "bcmdp/Toy-ZS-v0", "--split", "test"]
+        assert cli.main([*argv, "--no-progress", "--out", str(results[name])]) == 0
+    assert "using the run's own evaluation settings" in capsys.readouterr().err
+    file_record, run_record = (bcmdp.evaluation.load_result(results[k]) for k in ("file", "run"))
+    assert file_record["tasks"] == run_record["tasks"] and file_record["seed"] == run_record["seed"] == 3
+
+
+def test_an_exported_run_folder_is_evaluable_and_bad_policy_files_are_one_line_errors(trained, tmp_path):
+    """A folder without a checkpoint but with its policy file (what ``agents.sweep export`` writes) loads
+    as the run; a file that is not a policy, or a truncated one, says so."""
+    from agents import export_policy
+    from agents.policy_file import POLICY_FILE, PolicyFileError, read_policy_file
+
+    run, trainer = trained
+    folder = tmp_path / "records"
+    folder.mkdir()
+    (folder / "config.json").write_bytes((run / "config.json").read_bytes())
+    assert export_policy.main([str(run), str(folder / POLICY_FILE)]) == 0
+    assert RUN_LOADER.claims(str(folder))
+    obs = _obs("test")
+    np.testing.assert_array_equal(load_run_policy(folder)(obs), trainer.agent.act(obs, deterministic=True))
+
+    with pytest.raises(PolicyFileError, match="is not a bcmdp policy file"):
+        read_policy_file(run / "checkpoint.pt")
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes((folder / POLICY_FILE).read_bytes()[:-100])
+    with pytest.raises(PolicyFileError, match="is damaged"):
+        read_policy_file(truncated)
+    assert export_policy.main([str(tmp_path / "no-run"), str(tmp_path / "x.safetensors")]) == 2

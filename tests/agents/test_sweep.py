@@ -18,6 +18,8 @@ import pytest
 import torch
 
 from agents.checkpoint import load_checkpoint
+from agents.policy import RUN_LOADER
+from agents.policy_file import POLICY_FILE, is_policy_file
 from agents.sweep import engine
 from agents.sweep.cli import main
 from agents.sweep.grid import (
@@ -240,7 +242,9 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
     export(root, tmp_path / "exported")
     shutil.copytree(runs[0].path, plain)
     (plain / "cell.json").unlink()
-    assert not (tmp_path / "exported" / runs[0].path.relative_to(root) / "checkpoint.pt").exists()
+    exported = tmp_path / "exported" / runs[0].path.relative_to(root)
+    assert not (exported / "checkpoint.pt").exists()
+    assert is_policy_file(exported / POLICY_FILE) and RUN_LOADER.claims(str(exported))  # its final policy
     assert [r.method for r in find_runs(tmp_path / "plain")] == [runs[0].method]
     assert len(find_runs(tmp_path / "exported")) == 4
     # a hand-started run's wall time comes from its training log, never from its evaluations alone
