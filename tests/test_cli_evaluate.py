@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -196,3 +197,19 @@ def test_a_notice_is_one_plain_line_not_a_python_warning(tmp_path) -> None:
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("bcmdp evaluate: warning: policy action [3.0, 3.0] for task")
     assert "clipped into it" in lines[0] and "Warning" not in lines[0] and ".py:" not in lines[0]
+
+
+def test_report_titles_fit_in_their_figures(tmp_path, saved_figures) -> None:
+    """Three tasks and a long method name in the legend beside the axes leave narrow axes; the centred
+    title above them used to run off the figure's left edge ("er-task success: ...")."""
+    files = [tmp_path / "oracle.json", tmp_path / "mine.json"]
+    agent = f"{Path(__file__).parents[1] / 'examples' / 'my_agents.py'}:MyAgent"
+    for path, policy in zip(files, ("oracle", agent)):
+        argv = ["evaluate", "--policy", policy, *ENV, "--episodes", "1", "--method", Path(policy).name]
+        assert run(*argv, "--no-progress", "--out", str(path)) == 0
+    assert run("report", *map(str, files), "--out", str(tmp_path / "r")) == 0
+    assert len(saved_figures) == 2  # the per-task bars and the performance profile
+    for fig in saved_figures:
+        ax = fig.axes[0]
+        title, whole = ax.title.get_window_extent(), fig.bbox
+        assert title.x0 >= whole.x0 and title.x1 <= whole.x1, (ax.get_title(), title, whole)

@@ -212,6 +212,17 @@ def _pyplot() -> Any:
     return plt
 
 
+def _fit_layout(fig: Any, ax: Any) -> None:
+    """``tight_layout``, with the figure widened until the axes' title fits over the axes: over narrow
+    axes (few tasks, a wide legend beside them) a centred title ran past the figure's left edge and was
+    cut off ("ask success: ...")."""
+    fig.tight_layout()
+    overflow = ax.title.get_window_extent().width - ax.get_window_extent().width
+    if overflow > 0:
+        fig.set_figwidth(fig.get_figwidth() + overflow / fig.dpi + 0.2)
+        fig.tight_layout()
+
+
 def _save(plt: Any, fig: Any, path: Path) -> None:
     """Write the figure as a PNG atomically (a killed report leaves the old plot or the new one)."""
     with atomic_write(path) as fh:
@@ -245,7 +256,7 @@ def plot_task_success(comp: Comparison, path: Path) -> Path:
     ax.set_title(f"Per-task success: {comp.env_id} ({comp.split}, {comp.protocol['name']})")
     ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
+    _fit_layout(fig, ax)
     _save(plt, fig, path)
     return path
 
@@ -272,7 +283,7 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     ax.set_title(f"Learning curves: {comp.env_id} ({comp.split})")
     ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _fit_layout(fig, ax)
     _save(plt, fig, path)
     return path
 
@@ -295,7 +306,7 @@ def plot_task_heatmap(comp: Comparison, path: Path) -> Path:
     ax.set_ylabel("method (seeds)")
     ax.set_title(f"Final success per task, mean over seeds: {comp.env_id} ({comp.split})")
     fig.colorbar(image, ax=ax, label="success rate", fraction=0.04, pad=0.02)
-    fig.tight_layout()
+    _fit_layout(fig, ax)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -321,7 +332,7 @@ def plot_performance_profile(comp: Comparison, path: Path, seed: int = 0) -> Pat
     ax.set_title(f"Performance profile: {comp.env_id} ({comp.split})")
     ax.legend(title="method (95% CI band)", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _fit_layout(fig, ax)
     _save(plt, fig, path)
     return path
 
