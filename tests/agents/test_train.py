@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -357,3 +360,26 @@ def test_the_trainers_notices_are_plain_lines(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.splitlines()
     assert "python -m agents.train: warning: tensorboard is not installed; logging to CSV only" in err
     assert not [line for line in err if "UserWarning" in line or "run_log.py" in line]
+
+
+@pytest.mark.slow
+def test_the_documented_metaworld_check_trains_and_its_numbers_move(tmp_path):
+    """docs/training.md's "A Meta-World check in minutes", run as written: CARE on MT10 evaluates at
+    steps 0, 300, ..., 1500, its policy changes between evaluations (the random phase ends at 150), its
+    temperature falls and its critics' values rise (success is not asserted: at this budget it hinges on
+    the CPU's rounding)."""
+    doc = (Path(__file__).parents[2] / "docs" / "training.md").read_text()
+    (command,) = [line for line in doc.splitlines() if "--run-dir runs/mt10-check" in line]
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, check=True, capture_output=True)
+    run = tmp_path / "runs" / "mt10-check"
+    evals = _rows(run / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [0, 300, 600, 900, 1200, 1500]
+    returns = [float(r["all/return"]) for r in evals]
+    assert all(a != b for a, b in zip(returns, returns[1:])), returns  # a new policy at every evaluation
+    train = _rows(run / "train.csv")
+    alpha = [float(r["alpha_mean"]) for r in train]
+    q = [float(r["q_mean"]) for r in train if r.get("q_mean")]
+    assert float(train[0]["updates_per_s"]) == 0 and all(float(r["updates_per_s"]) > 0 for r in train[1:])
+    assert alpha == sorted(alpha, reverse=True) and alpha[-1] < 0.8 * alpha[0], alpha
+    assert len(q) == len(train) - 1 and q[-1] > 2 * q[0], q
