@@ -96,7 +96,7 @@ class TrainConfig(Config):
     video_episodes: int = 1
     """Episodes recorded per task when videos are recorded (one MP4 each)."""
     progress: bool = True
-    """Show a tqdm progress bar (env steps/s, updates/s, latest success)."""
+    """Show a tqdm progress bar (env steps/s, updates/s, the latest successes, the evaluation under way)."""
     agent_overrides: Annotated[
         tuple[str, ...], tyro.conf.arg(name="set", metavar="FIELD=VALUE"), tyro.conf.UseAppendAction
     ] = ()

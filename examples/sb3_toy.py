@@ -3,9 +3,8 @@
     python examples/sb3_toy.py --steps 1000 --out sac_toy.zip
     bcmdp evaluate --policy sac_toy.zip --env bcmdp/Toy-ZS-v0 --split test --out sac.json
 
-One torch thread: on a 2-core machine whose other core is busy (the env, other jobs), SB3's SAC with
-torch's default of two threads did not finish 8,000 toy steps in 15 minutes; with one thread it did
-3,000 steps in 3 minutes.
+One torch thread: on a 2-core machine whose other core is busy (the env, other jobs), 1,000 toy steps
+took 518 s with torch's default of two threads and 66 s with one (a loaded 2-vCPU AMD EPYC without AMX).
 """
 
 import argparse

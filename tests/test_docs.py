@@ -30,6 +30,8 @@ BLOCK = re.compile(r"```python\n(.*?)```", re.S)
 BASH_BLOCK = re.compile(r"```bash\n(.*?)```", re.S)
 MARK = re.compile(r"\b(slow|long|untested): *(.*)$")
 DURATION = re.compile(r"\d[\d.,]* *(s|min|minutes|h|hours|days)\b|\bdays\b")
+CPU = re.compile(r"\b(AMD EPYC|Intel Xeon|H100|H200)\b")
+"""A machine named: durations differ 3-6x between the project's CPUs (AMX or not) and with their load."""
 REPO_PATH = re.compile(r"(?<![\w./-])((?:scripts|benchmarks|tests|examples|sweeps|docs)/[\w./-]*)")
 DEFAULT_TIMEOUT_S = 150
 """A command of the default run that takes longer fails: mark it slow with its duration."""
@@ -193,6 +195,17 @@ def test_every_marked_command_says_why_or_how_long():
             assert len(c.note) > 5, f"{c.page}: `{c.text}` is marked untested without a reason"
     default_run = [c for c in commands if c.mark is None]
     assert len(default_run) >= 10 and {c.page for c in default_run} >= {"README.md", "training.md"}
+
+
+def test_every_documented_duration_names_the_machine_it_was_measured_on():
+    """A command's comment that says how long it takes names the CPU (or GPU) that took that long."""
+    unnamed = [
+        f"{c.page}: {_comment(c.text)}"
+        for page in BASH_PAGES
+        for c in bash_commands(page)
+        if DURATION.search(_comment(c.text)) and not CPU.search(_comment(c.text))
+    ]
+    assert not unnamed, "durations without their machine:\n" + "\n".join(unnamed)
 
 
 @pytest.mark.parametrize(
