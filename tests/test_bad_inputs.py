@@ -271,6 +271,17 @@ def _bad_success(r):
     r["tasks"][0]["successes"] = [2, 0]
 
 
+def _one_episode(r):
+    task = r["tasks"][0]
+    task["episodes"] = 1
+    for key in ("variations", "successes", "returns"):
+        task[key] = task[key][:1]
+
+
+def _curve(r, final):
+    r["time_series"] = {"steps_per_task": [100, 200], "success": [1.0, final]}
+
+
 REPORT_CASES = {
     "overall rate that is not the mean of the tasks": (
         lambda r: _overall(r, 0.5),
@@ -284,6 +295,19 @@ REPORT_CASES = {
     "a task from another split": (_foreign, r"not in the split \['reach-red'\]"),
     "a task under another task's id": (_wrong_id, "has task_id"),
     "success that is not 0 or 1": (_bad_success, "must hold 0 or 1"),
+    "fewer episodes than its protocol (and the title) says": (_one_episode, "has 1 episodes; its protocol"),
+    "episodes shorter than the protocol's": (
+        lambda r: r["tasks"][0].update(mean_length=10.0),
+        "mean episode length of 10.0; its protocol's episodes are 50 steps",
+    ),
+    "env keywords that contradict the protocol": (
+        lambda r: r["env_kwargs"].update(max_episode_steps=150),
+        r"record\['env_kwargs'\]\['max_episode_steps'\] is 150",
+    ),
+    "a learning curve that ends away from the final figure": (
+        lambda r: _curve(r, 0.5),
+        "time_series ends at success 0.5 .* the record's own .* success is 1.0",
+    ),
 }
 
 

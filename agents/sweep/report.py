@@ -1,13 +1,15 @@
 """``python -m agents.sweep report``: the paper's tables from run folders.
 
-Runs are grouped by (env id, evaluated split, budget, experiment), then by evaluation protocol (records
-measured differently never share a table: ``bcmdp.evaluation.compare``); within a table each method is a
-row and each run one seed. A row gives, over seeds, the paper's statistic (the best mean over training:
-the highest mean across evaluation points, with the standard error there) and the final one (each seed's
-last evaluation), each with Welch's t-test against the reference method (the suite's CARE unless told),
-the IQM of the final per-task success with its stratified-bootstrap interval, and the paper's own number
-where the table matches one of the paper's (:mod:`agents.sweep.paper`). Every statistic comes from
-``bcmdp.evaluation`` (one home); this module only arranges them.
+Runs are grouped by (env id, evaluated split, budget, experiment), then by everything else that changes
+the number: the evaluation protocol and the env settings (rewards, context; records measured
+differently never share a table, and copies of one record under other seeds are refused:
+``bcmdp.evaluation.compare``); within a table each method is a row and each run one seed. A row gives,
+over seeds, the paper's statistic (the best mean over training: the highest mean across evaluation
+points, with the standard error there) and the final one (each seed's last evaluation), each with
+Welch's t-test against the reference method (the suite's CARE unless told), the IQM of the final
+per-task success with its stratified-bootstrap interval, and the paper's own number where the table
+matches one of the paper's (:mod:`agents.sweep.paper`). Every statistic comes from ``bcmdp.evaluation``
+(one home); this module only arranges them.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import Any
 from agents.sweep.paper import CARE, SYSTEMS, PaperTable, family, paper_row, paper_table
 from agents.sweep.results import ResultsError, Run, find_runs
 from bcmdp.evaluation import Comparison, compare, plot_learning_curves, plot_task_heatmap, welch_ttest
+from bcmdp.evaluation.report import ReportError
 from bcmdp.io import atomic_write
 
 BETTER, WORSE = "*", "°"
@@ -45,17 +48,19 @@ class Table:
 
     @property
     def title(self) -> str:
+        note = self.comparison.settings_note
         return (
             f"{self.env_id.removeprefix('bcmdp/')}, split {self.split!r}, {self.budget:,} steps per task, "
-            f"experiment {self.experiment!r}"
+            f"experiment {self.experiment!r}" + (f" ({note})" if note else "")
         )
 
     @property
     def slug(self) -> str:
-        p = self.comparison.protocol
+        comp = self.comparison
+        p = comp.protocol
         name = (
             f"{self.env_id.removeprefix('bcmdp/')}_{self.split}_{self.budget}_{self.experiment}_"
-            f"{p['name']}-{p['episodes_per_task']}ep-{p['goals']}"
+            f"{p['name']}-{comp.episodes_per_task}ep-{p['goals']}" + (f"_{comp.tag}" if comp.tag else "")
         )
         return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
 
@@ -100,8 +105,13 @@ def tables(
                     f"({paths}); report folders that hold each run once"
                 )
         records = [{**record, "method": run.method} for run, record in members]
+        names = [str(run.path / f"eval-{split}.json") for run, _ in members]
         presets = {run.method: run.preset for run, _ in members}
-        for comp in compare(records):
+        try:
+            comparisons = compare(records, names=names)
+        except ReportError as err:
+            raise ResultsError(str(err)) from None
+        for comp in comparisons:
             methods = [row.method for row in comp.rows]
             ref = reference if reference in methods else default_reference(methods, presets)
             if reference is not None and reference not in methods:
@@ -212,7 +222,7 @@ def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfini
         lines += table_markdown(table)
         lines += [
             "",
-            f"Protocol `{p['name']}`: {p['episodes_per_task']} episodes per task of {p['max_episode_steps']} "
+            f"Protocol `{p['name']}`: {comp.episodes_per_task} episodes per task of {p['max_episode_steps']} "
             f"steps, goals {p['goals']}"
             + (f", overrides {p['overrides']}" if p.get("overrides") else "")
             + ". Wall time per run (~: from the logs, start-up left out): "
@@ -221,6 +231,8 @@ def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfini
             )
             + ".",
         ]
+        if comp.settings_line():
+            lines.append(comp.settings_line())
         partial = [r for rs in table.runs.values() for r in rs if not r.finished]
         if partial:
             lines.append(

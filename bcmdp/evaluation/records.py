@@ -142,6 +142,7 @@ def validate_record(record: Any) -> None:
     if "success_rate" not in record["overall"]:
         raise ValueError("record['overall'] has no 'success_rate'")
     _check_tasks(record)
+    _check_protocol_ran(record)
     overall = record["overall"]["success_rate"]
     mean = sum(t["success_rate"] for t in record["tasks"]) / len(record["tasks"])
     if not isinstance(overall, int | float) or isinstance(overall, bool) or abs(overall - mean) > _TOLERANCE:
@@ -152,6 +153,7 @@ def validate_record(record: Any) -> None:
     series = record.get("time_series")
     if series is not None:
         check_time_series(series, [t["task"] for t in record["tasks"]])
+        _check_curve_ends_at_final(record, series)
 
 
 _TOLERANCE = 1e-6
@@ -202,11 +204,75 @@ def _check_tasks(record: Mapping[str, Any]) -> None:
             )
 
 
+def _check_protocol_ran(record: Mapping[str, Any]) -> None:
+    """The record's tasks ran what its protocol section says (the report titles tables from it): that
+    many episodes per task, each to the episode length, one goal per task under fixed goals; and the env
+    keywords and settings agree with it."""
+    p = record["protocol"]
+    episodes, steps, goals = p["episodes_per_task"], p["max_episode_steps"], p["goals"]
+    for i, task in enumerate(record["tasks"]):
+        where = f"record['tasks'][{i}] ({task['task']})"
+        if task["episodes"] != episodes:
+            raise ValueError(
+                f"{where} has {task['episodes']} episodes; its protocol says {episodes} per task: the record "
+                "was edited or is corrupt"
+            )
+        if abs(task["mean_length"] - steps) > _TOLERANCE:
+            raise ValueError(
+                f"{where} has a mean episode length of {task['mean_length']}; its protocol's episodes are "
+                f"{steps} steps: the record was edited or is corrupt"
+            )
+        if goals == "fixed" and len(set(task["variations"])) > 1:
+            raise ValueError(
+                f"{where} ran goal variations {sorted(set(task['variations']))}; its protocol's fixed goals "
+                "are one per task: the record was edited or is corrupt"
+            )
+    ran = {"split": record["split"], "max_episode_steps": steps, "goals": goals}
+    for section in ("env_kwargs", "env_settings"):
+        given = record.get(section) or {}
+        for key, value in ran.items():
+            if key in given and given[key] != value:
+                raise ValueError(
+                    f"record[{section!r}][{key!r}] is {given[key]!r}, but the record is of {key} {value!r}: "
+                    "the record was edited or is corrupt"
+                )
+    overall = record["overall"]
+    for key, value in (("n_tasks", len(record["tasks"])), ("n_episodes", episodes * len(record["tasks"]))):
+        if key in overall and overall[key] != value:
+            raise ValueError(
+                f"record['overall'][{key!r}] is {overall[key]!r}; the tasks hold {value}: the record was "
+                "edited or is corrupt"
+            )
+
+
+def _check_curve_ends_at_final(record: Mapping[str, Any], series: Mapping[str, Any]) -> None:
+    """A learning curve's last point is the record's own (final) evaluation."""
+    last = series["success"][-1]
+    final = record["overall"]["success_rate"]
+    if abs(last - final) > _TOLERANCE:
+        raise ValueError(
+            f"time_series ends at success {last} (step {series['steps_per_task'][-1]}), but the record's own "
+            f"(final) success is {final}: the curve's last point must be the final evaluation; the record "
+            "was edited or is corrupt"
+        )
+    rates = {t["task"]: t["success_rate"] for t in record["tasks"]}
+    for task, values in (series.get("task_success") or {}).items():
+        if abs(values[-1] - rates[task]) > _TOLERANCE:
+            raise ValueError(
+                f"time_series['task_success'][{task!r}] ends at {values[-1]}, but the record's own success "
+                f"of {task!r} is {rates[task]}: the record was edited or is corrupt"
+            )
+
+
 def check_time_series(series: Any, tasks: Sequence[str] | None = None) -> None:
     """Check a ``time_series`` section: equal lengths, increasing steps, successes in [0, 1]."""
     if not isinstance(series, Mapping) or "steps_per_task" not in series or "success" not in series:
         raise ValueError("time_series must be an object with 'steps_per_task' and 'success' lists")
-    steps, success = list(series["steps_per_task"]), list(series["success"])
+    steps, success = series["steps_per_task"], series["success"]
+    if not isinstance(steps, list) or not isinstance(success, list):
+        raise ValueError("time_series['steps_per_task'] and ['success'] must be lists")
+    if any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in steps):
+        raise ValueError("time_series['steps_per_task'] must hold whole numbers of steps (0 or more)")
     if not steps or len(steps) != len(success):
         raise ValueError(
             f"time_series has {len(steps)} steps and {len(success)} success values; they must match (and "
@@ -214,19 +280,27 @@ def check_time_series(series: Any, tasks: Sequence[str] | None = None) -> None:
         )
     if any(b <= a for a, b in zip(steps, steps[1:])):
         raise ValueError("time_series['steps_per_task'] must be strictly increasing")
-    if any(not (isinstance(s, int | float) and 0.0 <= s <= 1.0) for s in success):
+    if any(not (_is_number(s) and 0.0 <= s <= 1.0) for s in success):
         raise ValueError("time_series['success'] values must be numbers in [0, 1]")
     per_task = series.get("task_success")
     if per_task is not None:
+        if not isinstance(per_task, Mapping):
+            raise ValueError("time_series['task_success'] must be an object of {task: [success, ...]}")
         if tasks is not None and set(per_task) - set(tasks):
             raise ValueError(
                 f"time_series['task_success'] names tasks not in the record: {set(per_task) - set(tasks)}"
             )
         for task, values in per_task.items():
-            if len(values) != len(steps):
+            if not isinstance(values, list) or len(values) != len(steps):
                 raise ValueError(
-                    f"time_series['task_success'][{task!r}] has {len(values)} values for {len(steps)} steps"
+                    f"time_series['task_success'][{task!r}] must be a list of {len(steps)} values"
                 )
+            if any(not (_is_number(s) and 0.0 <= s <= 1.0) for s in values):
+                raise ValueError(f"time_series['task_success'][{task!r}] values must be numbers in [0, 1]")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _jsonable(value: Any) -> Any:

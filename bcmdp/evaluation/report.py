@@ -1,17 +1,23 @@
 """``bcmdp report``: tables and plots from result records (one record per method and seed).
 
-Records are grouped into *comparisons*: the same env id, split, task list (an MT1 record's one task
-included) and protocol (name, episodes per task, episode length, goals). Records that differ in any of
-those are never put in one table, since their numbers are not comparable. Every record is checked on
-the way in (:func:`bcmdp.evaluation.validate_record`: rates consistent with the episodes, the split's
-tasks exactly once). Within a comparison, records are grouped by ``method``; each record is one
-seed. The Markdown table has the paper's shape (method, success mean +- standard error, significance
-mark) plus the IQM with its 95% stratified-bootstrap interval and, when time series are present, the
-best mean over training, labelled as such.
+Records are grouped into *comparisons*: everything that changes the number is the same, namely the env
+id, split, task list (an MT1 record's one task included), protocol (name, episodes per task, episode
+length, goals) and the env's ``env_settings`` (rewards, their normalisation, the context: which text,
+which embedding model and transform). Records that differ in any of those are never put in one table,
+since their numbers are not comparable; where two tables differ only in their settings, their titles
+say how. Every record is checked on the way in (:func:`bcmdp.evaluation.validate_record`: rates
+consistent with the episodes, the split's tasks exactly once, the protocol's episodes run, a learning
+curve ending at the final figure), and two records holding the same episodes under seeds that draw
+different goals are refused (a copy with its seed edited). Within a comparison, records are grouped by
+``method``; each record is one seed. The Markdown table has the paper's shape (method, success mean +-
+standard error, significance mark) plus the IQM with its 95% stratified-bootstrap interval and, when
+time series are present, the best mean over training, labelled as such.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -23,7 +29,8 @@ import numpy as np
 
 from bcmdp._errors import unknown
 from bcmdp.evaluation import stats
-from bcmdp.evaluation.records import load_result
+from bcmdp.evaluation.protocol import variation_schedule
+from bcmdp.evaluation.records import load_result, validate_record
 from bcmdp.io import atomic_write
 
 BOOTSTRAP_REPS = 2000
@@ -46,9 +53,19 @@ class MethodRow:
     significant: bool = False
 
 
+SETTINGS_SHOWN = ("reward_version", "normalize_reward", "context", "descriptions", "embedding_model",
+                  "embedding_transform")  # fmt: skip
+"""The ``env_settings`` a report prints beside each table (the others are hashes of these, or repeat
+the protocol)."""
+
+
+class ReportError(ValueError):
+    """Records that cannot be reported as given; the message names them and the fix."""
+
+
 @dataclass
 class Comparison:
-    """Every method's records for one (env id, split, protocol)."""
+    """Every method's records for one (env id, split, task list, protocol, env settings)."""
 
     env_id: str
     split: str
@@ -56,24 +73,61 @@ class Comparison:
     rows: list[MethodRow]
     reference: str | None = None
     tasks: tuple[str, ...] = ()
+    env_settings: dict[str, Any] = field(default_factory=dict)
+    """The records' ``env_settings`` (equal for all of them)."""
+    distinct: tuple[str, ...] = ()
+    """The settings in which this comparison differs from another of the same report with the same id,
+    split, tasks and protocol (named in the title)."""
+    tag: str = ""
+    """A short hash of the settings when another comparison of the report would share the slug."""
+
+    @property
+    def episodes_per_task(self) -> int:
+        """Episodes per task, as the records ran them (checked against their protocol on the way in)."""
+        return int(self.rows[0].records[0]["tasks"][0]["episodes"])
+
+    @property
+    def settings_note(self) -> str:
+        """The settings that tell this comparison from its neighbours, e.g. ``descriptions 'bcmdp'``."""
+        return ", ".join(f"{k} {_setting(self.env_settings.get(k))}" for k in self.distinct)
 
     @property
     def title(self) -> str:
         p = self.protocol
         task = f" (task {self.tasks[0]})" if len(self.tasks) == 1 else ""
+        note = f"; {self.settings_note}" if self.distinct else ""
         return (
-            f"{self.env_id}{task}, split {self.split!r}: protocol {p['name']!r} ({p['episodes_per_task']} "
-            f"episodes per task, {p['max_episode_steps']} steps, goals {p['goals']})"
+            f"{self.env_id}{task}, split {self.split!r}: protocol {p['name']!r} ({self.episodes_per_task} "
+            f"episodes per task, {p['max_episode_steps']} steps, goals {p['goals']}{note})"
         )
 
     @property
     def slug(self) -> str:
         task = f"_{self.tasks[0]}" if len(self.tasks) == 1 else ""
-        name = f"{self.env_id.removeprefix('bcmdp/')}{task}_{self.split}_{self.protocol['name']}"
+        tag = f"_{self.tag}" if self.tag else ""
+        name = f"{self.env_id.removeprefix('bcmdp/')}{task}_{self.split}_{self.protocol['name']}{tag}"
         return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
 
+    def settings_line(self) -> str:
+        """The env settings every record of the comparison was measured with, in one line."""
+        shown = [f"{k} {_setting(self.env_settings[k])}" for k in SETTINGS_SHOWN if k in self.env_settings]
+        return f"Env settings (every record): {', '.join(shown)}." if shown else ""
 
-def _protocol_key(record: Mapping[str, Any]) -> tuple:
+
+def _setting(value: Any) -> str:
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(map(str, value)) + "]"
+    if isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value):
+        return value[:12]  # a sha256
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def _settings_key(record: Mapping[str, Any]) -> str:
+    return json.dumps(record.get("env_settings") or {}, sort_keys=True)
+
+
+def _base_key(record: Mapping[str, Any]) -> tuple:
+    """What changes the number, but for the env settings."""
     p = record["protocol"]
     return (
         record["env_id"],
@@ -86,25 +140,96 @@ def _protocol_key(record: Mapping[str, Any]) -> tuple:
     )
 
 
+def comparison_key(record: Mapping[str, Any]) -> tuple:
+    """Everything that changes a record's number: records share a table exactly when their keys are equal."""
+    return (*_base_key(record), _settings_key(record))
+
+
+def _episodes(record: Mapping[str, Any]) -> tuple:
+    """A record's per-episode data: each task's goal variations, successes and returns."""
+    return tuple(
+        (t["task"], tuple(t["variations"]), tuple(t["successes"]), tuple(t["returns"]))
+        for t in sorted(record["tasks"], key=lambda t: t["task"])
+    )
+
+
+def _schedule(record: Mapping[str, Any]) -> list[list[int]]:
+    """The goal variations the protocol draws for the record's seed."""
+    p = record["protocol"]
+    ids = [t["task_id"] for t in record["tasks"]]
+    return variation_schedule(ids, p["episodes_per_task"], record["seed"], p["goals"]).tolist()
+
+
+def _check_copies(records: Sequence[Mapping[str, Any]], names: Sequence[str]) -> None:
+    """Refuse two records with the same episodes under seeds that draw different goals: one is a copy of
+    the other with its seed edited (seeds that draw the same goals may give the same episodes, as a
+    deterministic policy does on one task with fixed goals)."""
+    seen: dict[tuple, int] = {}
+    for i, rec in enumerate(records):
+        j = seen.setdefault(_episodes(rec), i)
+        other = records[j]
+        if j != i and other["seed"] != rec["seed"] and _schedule(other) != _schedule(rec):
+            raise ReportError(
+                f"{names[j]} (seed {other['seed']}) and {names[i]} (seed {rec['seed']}) hold the same "
+                "episodes (every task's goal variations, successes and returns), although the two seeds draw "
+                "different goals: one is a copy of the other with its seed changed. Report each evaluation "
+                "once"
+            )
+
+
+def _distinguish(comparisons: list[Comparison]) -> None:
+    """Name, in the titles, the settings that tell apart comparisons of the same id, split and protocol,
+    and tag their slugs so their plots do not overwrite each other."""
+    by_base: dict[tuple, list[Comparison]] = {}
+    for comp in comparisons:
+        by_base.setdefault(_base_key(comp.rows[0].records[0]), []).append(comp)
+    for group in by_base.values():
+        if len(group) < 2:
+            continue
+        keys = sorted({k for c in group for k in c.env_settings})
+        differ = [k for k in keys if len({json.dumps(c.env_settings.get(k)) for c in group}) > 1]
+        shown = [k for k in differ if k in SETTINGS_SHOWN]
+        readable = [k for k in differ if not k.endswith("_sha256")]
+        for comp in group:
+            comp.distinct = tuple(shown or readable or differ)
+            comp.tag = hashlib.sha256(json.dumps(comp.env_settings, sort_keys=True).encode()).hexdigest()[:8]
+
+
 def compare(
-    records: Sequence[Mapping[str, Any]], reference: str | None = None, seed: int = 0
+    records: Sequence[Mapping[str, Any]],
+    reference: str | None = None,
+    seed: int = 0,
+    names: Sequence[str] | None = None,
 ) -> list[Comparison]:
-    """Group records into comparisons and compute every figure of the report."""
+    """Group records into comparisons and compute every figure of the report. ``names`` (e.g. their
+    files) are what errors call the records; a :class:`ReportError` refuses records that do not make a
+    table."""
+    if names is None:
+        names = [f"record {i} ({r.get('method')!r})" for i, r in enumerate(records)]
+    for rec, name in zip(records, names):
+        try:
+            validate_record(rec)
+        except ValueError as err:
+            raise ReportError(f"{name}: {err}") from None
     groups: dict[tuple, dict[str, list[Mapping[str, Any]]]] = {}
-    for rec in records:
-        groups.setdefault(_protocol_key(rec), {}).setdefault(rec["method"], []).append(rec)
+    members: dict[tuple, list[int]] = {}
+    for i, rec in enumerate(records):
+        key = comparison_key(rec)
+        groups.setdefault(key, {}).setdefault(rec["method"], []).append(rec)
+        members.setdefault(key, []).append(i)
     methods_seen = sorted({rec["method"] for rec in records})
     if reference is not None and reference not in methods_seen:
         raise unknown("reference method", reference, methods_seen)
     out = []
     for key, methods in groups.items():
+        _check_copies([records[i] for i in members[key]], [names[i] for i in members[key]])
         first = next(iter(methods.values()))[0]
         rows = []
         for method, recs in methods.items():
             seeds = [r["seed"] for r in recs]
             if len(set(seeds)) != len(seeds):
                 dup = sorted({s for s in seeds if seeds.count(s) > 1})
-                raise ValueError(
+                raise ReportError(
                     f"method {method!r} has several records for seed(s) {dup} in {key[0]} {key[1]!r}; pass "
                     "each seed once (or give the runs different --method names)"
                 )
@@ -125,7 +250,9 @@ def compare(
                 test = stats.welch_ttest(a, b)
                 row.pvalue, row.significant = test.pvalue, test.significant()
         tasks = tuple(t["task"] for t in first["tasks"])
-        out.append(Comparison(key[0], key[1], dict(first["protocol"]), rows, ref, tasks))
+        settings = dict(first.get("env_settings") or {})
+        out.append(Comparison(key[0], key[1], dict(first["protocol"]), rows, ref, tasks, settings))
+    _distinguish(out)
     return out
 
 
@@ -188,9 +315,11 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
             "",
             f"Protocol `{p['name']}`"
             + (f" with overrides {overrides}" if overrides else "")
-            + f": {p['episodes_per_task']} episodes per task of {p['max_episode_steps']} steps, goals "
+            + f": {comp.episodes_per_task} episodes per task of {p['max_episode_steps']} steps, goals "
             f"{p['goals']}, success at any step.",
         ]
+        if comp.settings_line():
+            lines.append(_md(comp.settings_line()))
         first = comp.rows[0].records[0]
         vers = ", ".join(f"{k} {v}" for k, v in first["versions"].items() if v)
         lines.append(f"Versions (first record): {vers}; embedding {first['embedding_model'].get('model')}.")
@@ -200,6 +329,11 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
 
 
 # -- plots ---------------------------------------------------------------------------------------------
+
+
+def _note(comp: Comparison) -> str:
+    """The settings that tell the plot's comparison from another of the report: its title's second line."""
+    return f"\n{comp.settings_note}" if comp.distinct else ""
 
 
 def _pyplot() -> Any:
@@ -242,7 +376,7 @@ def plot_task_success(comp: Comparison, path: Path) -> Path:
     ax.set_ylim(_Y_LOW, 1.05)
     ax.set_xlabel("task")
     ax.set_ylabel("success rate (mean over seeds ± stderr)")
-    ax.set_title(f"Per-task success: {comp.env_id} ({comp.split}, {comp.protocol['name']})")
+    ax.set_title(f"Per-task success: {comp.env_id} ({comp.split}, {comp.protocol['name']}){_note(comp)}")
     ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -269,7 +403,7 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     ax.set_ylim(_Y_LOW, 1.05)  # a curve at 0 stays above the axis
     ax.set_xlabel("environment steps per task")
     ax.set_ylabel("mean success rate (± stderr over seeds)")
-    ax.set_title(f"Learning curves: {comp.env_id} ({comp.split})")
+    ax.set_title(f"Learning curves: {comp.env_id} ({comp.split}){_note(comp)}")
     ax.legend(title="method", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -283,7 +417,8 @@ def plot_task_heatmap(comp: Comparison, path: Path) -> Path:
     tasks = comp.rows[0].tasks
     grid = np.array([row.scores[:, [row.tasks.index(t) for t in tasks]].mean(axis=0) for row in comp.rows])
     labels = [f"{row.method} ({len(row.records)})" for row in comp.rows]
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.55 * len(tasks) + 3.0), max(2.2, 0.42 * len(labels) + 1.6)))
+    height = max(2.2, 0.42 * len(labels) + 1.6) + (0.4 if comp.distinct else 0.0)  # a second title line
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.55 * len(tasks) + 3.0), height))
     image = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
     for i in range(grid.shape[0]):
         for j in range(grid.shape[1]):
@@ -293,7 +428,7 @@ def plot_task_heatmap(comp: Comparison, path: Path) -> Path:
     ax.set_yticks(np.arange(len(labels)), labels)
     ax.set_xlabel("task")
     ax.set_ylabel("method (seeds)")
-    ax.set_title(f"Final success per task, mean over seeds: {comp.env_id} ({comp.split})")
+    ax.set_title(f"Final success per task, mean over seeds: {comp.env_id} ({comp.split}){_note(comp)}")
     fig.colorbar(image, ax=ax, label="success rate", fraction=0.04, pad=0.02)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -318,7 +453,7 @@ def plot_performance_profile(comp: Comparison, path: Path, seed: int = 0) -> Pat
     ax.set_ylim(_Y_LOW, 1.05)
     ax.set_xlabel("success-rate threshold τ")
     ax.set_ylabel("fraction of (seed, task) runs with success > τ")
-    ax.set_title(f"Performance profile: {comp.env_id} ({comp.split})")
+    ax.set_title(f"Performance profile: {comp.env_id} ({comp.split}){_note(comp)}")
     ax.legend(title="method (95% CI band)", fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -337,7 +472,7 @@ def write_report(
     if not paths:
         raise ValueError("no result files given; pass one or more files written by `bcmdp evaluate`")
     records = [load_result(p) for p in paths]
-    comparisons = compare(records, reference=reference, seed=seed)
+    comparisons = compare(records, reference=reference, seed=seed, names=[str(p) for p in paths])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     made: dict[str, list[str]] = {}

@@ -31,7 +31,7 @@ from agents.sweep.grid import (
     parse_seeds,
 )
 from agents.sweep.paper import CARE, MT_SAC, paper_row, paper_table
-from agents.sweep.report import BETTER, WORSE, _marker, write_sweep_report
+from agents.sweep.report import BETTER, WORSE, _marker, tables, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
 
@@ -358,6 +358,43 @@ def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_
         f"docs/results.md is not the report of docs/results/{folder}; rerun the report:\n"
         + "\n".join(missing)
     )
+
+
+def test_runs_of_other_context_settings_get_tables_of_their_own():
+    """Runs of one experiment whose context differs (the MT10 records with bcmdp's own text and model)
+    are measured on other observations: never one table, and the titles say what differs."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10"
+    found = tables(find_runs(records))
+    assert len(found) == 2 and len({t.slug for t in found}) == 2
+    by_text = {t.comparison.env_settings["descriptions"]: t for t in found}
+    assert sorted(by_text["bcmdp"].runs) == ["care-mt10+bcmdp-context", "care-mtrl-mt10+bcmdp-context"]
+    assert sorted(by_text["mtrl"].runs) == ["care-mt10", "care-mtrl-mt10", "sac-mt10"]
+    assert by_text["bcmdp"].title.endswith(
+        "experiment 'paper' (descriptions 'bcmdp', embedding_model 'all-MiniLM-L6-v2')"
+    )
+
+
+def test_a_run_copied_under_another_seed_is_refused(tmp_path, capsys):
+    """A run folder copied and its seed edited (config and records) is the same episodes under a seed
+    that draws other goals: refused, naming both records, instead of tabled as a second seed."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-toy"
+    run = next(r for r in find_runs(records) if r.env_id == "bcmdp/Toy-v0")
+    root = tmp_path / "runs"
+    original = root / run.path.relative_to(records)
+    shutil.copytree(run.path, original)
+    copy = original.with_name(f"s{run.seed + 7}")
+    shutil.copytree(original, copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["train"]["seed"] += 7
+    (copy / "config.json").write_text(json.dumps(config))
+    for path in copy.glob("eval-*.json"):
+        record = json.loads(path.read_text())
+        record["seed"] += 7
+        path.write_text(json.dumps(record))
+    assert main(["report", str(root), "--out", str(tmp_path / "report"), "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ") and "one is a copy of the other" in err
+    assert str(original / "eval-all.json") in err and str(copy / "eval-all.json") in err
 
 
 def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path):
