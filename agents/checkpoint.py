@@ -28,7 +28,7 @@ import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -94,12 +94,38 @@ def set_numpy_rng_state(rng: np.random.Generator, state: str) -> None:
     rng.bit_generator.state = json.loads(state)
 
 
+class _Sink:
+    """The file ``torch.save`` writes to, keeping the ``OSError`` a write raised: torch's writer turns it
+    into a ``RuntimeError`` that no longer says why (the disk was full)."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        self.fh = fh
+        self.error: OSError | None = None
+
+    def write(self, data: bytes) -> int:
+        try:
+            return self.fh.write(data)
+        except OSError as err:
+            self.error = err
+            raise
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
 def save_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
-    """Write ``payload`` (plus format tags) atomically to ``path``; returns the path."""
+    """Write ``payload`` (plus format tags) atomically to ``path``; returns the path. A file system that
+    takes no more data is a ``bcmdp.io.WriteError`` naming the file; the previous checkpoint stays."""
     path = Path(path)
     data = {"format": FORMAT, "format_version": FORMAT_VERSION, "created": time.time(), **to_safe(payload)}
     with atomic_write(path) as fh:
-        torch.save(data, fh)
+        sink = _Sink(fh)
+        try:
+            torch.save(data, sink)
+        except RuntimeError:
+            if sink.error is None:
+                raise
+            raise sink.error from None
     return path
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from agents.common.config import field_docs
 from agents.interpret import attention_image
-from bcmdp.io import atomic_write
+from bcmdp.io import NO_ROOM, atomic_write, write_error
 
 WANDB_MODES = ("off", "offline", "online")
 """``off``: no W&B; ``offline``: a local W&B run under ``run_dir/wandb`` (no network, no account);
@@ -116,8 +116,13 @@ class CSVLog:
             self.columns += new
             self._rewrite()
         else:
-            with self.path.open("a", newline="") as fh:
-                csv.DictWriter(fh, self.columns, lineterminator="\n").writerow(row)
+            try:
+                with self.path.open("a", newline="") as fh:
+                    csv.DictWriter(fh, self.columns, lineterminator="\n").writerow(row)
+            except OSError as err:
+                if err.errno in NO_ROOM:
+                    raise write_error(self.path, err) from err
+                raise
 
     def truncate_after(self, column: str, value: float) -> int:
         """Drop rows whose ``column`` exceeds ``value`` (rows a killed run wrote after its last

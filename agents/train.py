@@ -9,9 +9,10 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
-its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
-checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
-checkpoint.
+its budget, 2 for a usage or input error (a damaged checkpoint included), 1 when training diverged (a NaN
+or inf, never stored; the last checkpoint is kept), 74 when a file of the run could not be written (disk
+full; the last good checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143)
+stopped it early with a checkpoint.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import tyro
 from agents.checkpoint import CheckpointError, load_checkpoint
 from agents.registry import PRESETS
 from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError
 
 PROG = "python -m agents.train"
 
@@ -124,6 +126,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFinished as done:
         print(done, file=sys.stderr)
         return 0
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"error: {message}", file=sys.stderr)
@@ -133,6 +138,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except NonFiniteTransition as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except WriteError as err:
+        kept = trainer.kept_checkpoint()
+        print(f"error: {err}. {kept[0].upper()}{kept[1:]}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     finally:
         trainer.close()
     if summary["stopped_early"]:

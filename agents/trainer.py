@@ -619,15 +619,19 @@ class Trainer:
             if what == "action"
             else "the environment produced it"
         )
-        kept = (
-            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
-            f"--resume {self.run_dir} after changing what diverged (e.g. a lower learning rate)"
-            if self.saved_step is not None
-            else "no checkpoint was written yet"
-        )
+        kept = self.kept_checkpoint("after changing what diverged (e.g. a lower learning rate)")
         raise NonFiniteTransition(
             f"non-finite {what} {rows[i].tolist()[:6]} for task {self.tasks[i]!r} at step {self.step:,} per "
             f"task: {source}. Nothing of this step was stored; {kept}"
+        )
+
+    def kept_checkpoint(self, after: str = "after freeing space") -> str:
+        """What a failed run leaves: its last good checkpoint and how to continue from it."""
+        if self.saved_step is None:
+            return "no checkpoint was written yet"
+        return (
+            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
+            f"--resume {self.run_dir} {after}"
         )
 
     def run(self) -> dict[str, Any]:

@@ -27,7 +27,7 @@ from bcmdp.evaluation import (
     video_name,
 )
 from bcmdp.evaluation.report import write_report
-from bcmdp.io import check_writable, remove_temp_files
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError, check_writable, remove_temp_files
 from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import get_suite
 from bcmdp.tasks import all_tasks
@@ -386,6 +386,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()
     except BrokenPipeError:
         return _stdout_gone()
+    except WriteError as err:
+        if args.debug:
+            raise
+        print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     except PolicyFailure as err:
         if args.debug:
             raise

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -22,6 +23,9 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb", *, durable: boo
     ``durable=False`` skips the ``fsync`` before the rename: after a power cut the file may then be
     empty or stale, which suits caches whose readers check what they read (and is much faster).
 
+    A write the file system refuses (disk full, quota, file size limit) is a :class:`WriteError` that
+    names ``path``.
+
     >>> import tempfile, pathlib
     >>> target = pathlib.Path(tempfile.mkdtemp()) / "out.txt"
     >>> with atomic_write(target, "w") as f:
@@ -40,9 +44,37 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb", *, durable: boo
                 os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; these are plain data files
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno in NO_ROOM:
+            raise write_error(path, err) from err
         raise
+
+
+NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+"""The errors of a file system that takes no more data: disk full, quota, a file size limit."""
+WRITE_FAILED_EXIT = 74
+"""The exit status of bcmdp's commands when a :class:`WriteError` stopped them (``EX_IOERR`` of
+``sysexits.h``)."""
+
+
+class WriteError(OSError):
+    """A file could not be written because the file system takes no more data; the message names the
+    file and the fix (``errno`` and ``filename`` are the original error's and the file's)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])  # OSError's own form would be "[Errno 28] None: 'path'"
+
+
+def write_error(path: str | os.PathLike[str], err: OSError) -> WriteError:
+    """``err``, raised while writing ``path``, as a :class:`WriteError` that names the file (an
+    ``OSError`` of a failed write names none)."""
+    out = WriteError(
+        f"cannot write {path}: {err.strerror or err}; the file system takes no more data (disk full, quota "
+        "or file size limit): free space there or write elsewhere"
+    )
+    out.errno, out.filename = err.errno, os.fspath(path)
+    return out
 
 
 def remove_temp_files(folder: str | os.PathLike[str], name: str | None = None) -> list[Path]:

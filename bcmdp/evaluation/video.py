@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from bcmdp.io import WriteError
+
 MIN_SIDE = 240
 """Frames smaller than this (the toy's 96 x 96) are enlarged by a whole factor so the text stays legible."""
 EXTRA = "pip install 'bcmdp[video]'"
@@ -40,6 +42,29 @@ def check_video_dependencies() -> Any:
     except ImportError as err:
         raise ImportError(f"videos need imageio, imageio-ffmpeg and pillow: {EXTRA} ({err})") from err
     return imageio
+
+
+def complete_mp4(path: str | os.PathLike[str]) -> bool:
+    """Whether the file is a whole MP4: top-level boxes that fill it exactly, one of them the ``moov``
+    index ffmpeg writes last. (ffmpeg, as imageio runs it, leaves a file cut short when the file system
+    refuses more data, and imageio does not check its exit status.)"""
+    size, at, boxes = os.path.getsize(path), 0, set()
+    with open(path, "rb") as fh:
+        while at < size:
+            fh.seek(at)
+            head = fh.read(16)
+            if len(head) < 8:
+                return False
+            length, kind = int.from_bytes(head[:4], "big"), head[4:8]
+            if length == 1 and len(head) == 16:
+                length = int.from_bytes(head[8:16], "big")
+            elif length == 0:
+                length = size - at
+            if length < 8:
+                return False
+            boxes.add(kind)
+            at += length
+    return at == size and b"moov" in boxes
 
 
 def annotate(frame: np.ndarray, lines: list[str], success: bool) -> np.ndarray:
@@ -72,7 +97,9 @@ class VideoRecorder:
     episode index and whether it counts), :meth:`step` after every step (with the step number and each
     sub-env's success so far) and :meth:`finish` when the round ends; :meth:`close` drops unfinished
     files. Each file is written under a temporary name and renamed when its episode ends, so an
-    interrupted evaluation leaves no half-written video. ``written`` lists the finished files.
+    interrupted evaluation leaves no half-written video. ``written`` lists the finished files. A video
+    that cannot be written whole (the file system takes no more data, or ffmpeg stopped) is a
+    ``bcmdp.io.WriteError`` that names it.
     """
 
     def __init__(self, video_dir: str | os.PathLike[str], envs: Any, episodes: int = 1) -> None:
@@ -112,7 +139,8 @@ class VideoRecorder:
             if counted and e < self.episodes:
                 path = self.dir / video_name(self.tasks[i], int(e))
                 tmp = path.with_name(f".{path.stem}.tmp.mp4")
-                writer = self.imageio.get_writer(tmp, fps=self.fps, codec="libx264", macro_block_size=2)
+                with _writing(path):
+                    writer = self.imageio.get_writer(tmp, fps=self.fps, codec="libx264", macro_block_size=2)
                 self._open[i] = (writer, tmp, path, int(e))
         self.step(0, np.zeros(len(self.tasks), dtype=bool))
 
@@ -123,25 +151,55 @@ class VideoRecorder:
             return
         index = list(self._open)
         for i, frame in zip(index, self._frames(index)):
-            writer, _, _, e = self._open[i]
+            writer, _, path, e = self._open[i]
             ok = bool(success[i])
             status = f"step {t}/{self.steps}  success: {'yes' if ok else 'no'}"
             lines = [f"{self.tasks[i]}  episode {e}", status]
-            writer.append_data(annotate(frame, lines, ok))
+            with _writing(path):
+                writer.append_data(annotate(frame, lines, ok))
 
     def finish(self) -> None:
         """The round's episodes ended: close their videos and move them to their names."""
-        for writer, tmp, path, _ in self._open.values():
-            writer.close()
+        for i, (writer, tmp, path, _) in list(self._open.items()):
+            with _writing(path):
+                writer.close()
+            del self._open[i]
+            if not complete_mp4(tmp):
+                size = tmp.stat().st_size
+                tmp.unlink(missing_ok=True)
+                raise WriteError(
+                    f"cannot write {path}: ffmpeg wrote {size:,} bytes of it and stopped, an incomplete MP4 "
+                    "(the file system took no more data?): free space there or write the videos elsewhere"
+                )
             os.replace(tmp, path)
             self.written.append(path)
-        self._open.clear()
 
     def close(self) -> None:
         """Drop any video still open (an evaluation that failed or was interrupted)."""
         for writer, tmp, _, _ in self._open.values():
             try:
                 writer.close()
+            except OSError:
+                pass  # ffmpeg has stopped already: what stopped it is being raised
             finally:
                 tmp.unlink(missing_ok=True)
         self._open.clear()
+
+
+class _writing:
+    """Around a call of the MP4 writer: an ``OSError`` (ffmpeg stopped, its pipe broke) becomes a
+    one-line ``WriteError`` naming the video (imageio's own message holds ffmpeg's whole command line)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind: Any, err: Any, tb: Any) -> None:
+        if isinstance(err, OSError) and not isinstance(err, WriteError):
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise WriteError(
+                f"cannot write {self.path}: ffmpeg stopped writing it ({first}); check the free space "
+                "there, or write the videos elsewhere"
+            ) from err
