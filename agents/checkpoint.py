@@ -26,7 +26,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
@@ -136,13 +137,17 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     checkpoint, or one written by a newer format version.
     """
     path = checkpoint_path(path)
+    if path.stat().st_size == 0:
+        raise CheckpointError(
+            f"{path} is empty (0 bytes), not a checkpoint: a copy or a disk that failed left it so. Resume "
+            "from an intact run folder or start a new run."
+        )
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # truncated zip, unpickling error, a forbidden (non-weights) object, ...
         raise CheckpointError(
-            f"{path} is not a readable checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:200]}); "
-            "it may be truncated or corrupt, or not written by agents.train. Resume from an intact run "
-            "folder or start a new run."
+            f"{path} is not a readable checkpoint ({describe_error(err)}); it may be truncated or corrupt, "
+            "or not written by agents.train. Resume from an intact run folder or start a new run."
         ) from err
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(
@@ -158,4 +163,71 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     for key in ("config", "agent"):
         if key not in data:
             raise CheckpointError(f"{path} lacks the {key!r} section; the file is incomplete")
+    if "counters" in data:
+        check_counters(data, path)
     return data
+
+
+def describe_error(err: BaseException, limit: int = 200) -> str:
+    """``TypeName: the line of its message that says what is wrong`` (the type alone for no message;
+    for a ``load_state_dict`` error, its first fault rather than its heading)."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if len(lines) > 1 and lines[0].startswith("Error(s) in loading state_dict"):
+        lines = lines[1:]
+    return f"{type(err).__name__}: {lines[0][:limit]}" if lines else type(err).__name__
+
+
+def check_counters(data: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
+    """Raise :class:`CheckpointError` unless the checkpoint's step counters are those of a run of its own
+    config: whole numbers, the step within the budget (rounded up to whole episodes), the next evaluation
+    and checkpoint at most one interval ahead, the evaluations at steps already trained. An edited
+    counter would otherwise make a resume train past its budget, or loop for ever to catch up."""
+    try:
+        train = json.loads(data["config"]["train"])
+        c = data["counters"]
+        names = ("step", "episode", "next_eval", "next_checkpoint", "total_steps")
+        values = {name: c[name] for name in names}
+        horizon, budget = int(train["max_episode_steps"]), int(train["steps_per_task"])
+        every = {"next_eval": int(train["eval_every"]), "next_checkpoint": int(train["checkpoint_every"])}
+        evaluations = json.loads(data.get("evaluations") or "{}")
+        evaluated = [int(s) for records in evaluations.values() for s, _ in records]
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(
+            f"{path}: its config or counters cannot be read ({describe_error(err)}); the file was edited or "
+            "is corrupt. Resume from an intact run folder or start a new run."
+        ) from err
+    wrong = [f"{k} {v!r}" for k, v in values.items() if isinstance(v, bool) or not isinstance(v, int)]
+    if not wrong:
+        step, total = values["step"], values["total_steps"]
+        if horizon < 1 or total != -(-budget // horizon) * horizon:
+            wrong.append(f"total_steps {total:,} (its config's budget: {budget:,} in episodes of {horizon})")
+        if not 0 <= step <= total:
+            wrong.append(f"step {step:,} (the budget is {total:,})")
+        if not 0 <= values["episode"] <= step:
+            wrong.append(f"episode {values['episode']:,} at step {step:,}")
+        for name, interval in every.items():
+            if not (0 if name == "next_eval" else 1) <= values[name] <= step + max(interval, 0):
+                wrong.append(f"{name} {values[name]:,} at step {step:,} (every {interval:,})")
+        if any(s < 0 or s > step for s in evaluated):
+            wrong.append(f"evaluations at steps {sorted(set(evaluated))} beyond step {step:,}")
+    if wrong:
+        raise CheckpointError(
+            f"{path}: its counters are not those of a run ({'; '.join(wrong)}); the file was edited or is "
+            "corrupt. Resume from an intact run folder or start a new run."
+        )
+
+
+@contextmanager
+def restoring(path: str | os.PathLike[str], what: str) -> Iterator[None]:
+    """Around the code that rebuilds ``what`` (the agent, its config, the replay buffer) from the
+    checkpoint ``path``: a part that does not fit (other sizes, missing or unknown keys or fields) is a
+    :class:`CheckpointError` naming the file instead of a ``load_state_dict`` traceback."""
+    try:
+        yield
+    except CheckpointError:
+        raise
+    except (RuntimeError, KeyError, ValueError, TypeError, IndexError, AttributeError) as err:
+        raise CheckpointError(
+            f"{path}: its {what} does not fit ({describe_error(err)}); the file was edited, or written by "
+            "another version of agents. Resume from an intact run folder or start a new run."
+        ) from err

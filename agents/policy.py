@@ -34,7 +34,15 @@ import torch
 from gymnasium import spaces
 
 import bcmdp
-from agents.checkpoint import CHECKPOINT_NAME, FORMAT, CheckpointError, load_checkpoint, to_numpy
+from agents.checkpoint import (
+    CHECKPOINT_NAME,
+    FORMAT,
+    CheckpointError,
+    checkpoint_path,
+    load_checkpoint,
+    restoring,
+    to_numpy,
+)
 from agents.common.spaces import obs_spec
 from agents.envs import evaluation_settings
 from agents.registry import config_from_dict, make_agent
@@ -243,10 +251,12 @@ def load_agent(
     state = load_checkpoint(path)
     if "spaces" not in state:
         raise CheckpointError(f"{path}: the checkpoint does not record the agent's spaces; it is incomplete")
-    config = config_from_dict(json.loads(state["config"]["agent"]))
-    obs_space, act_space = spaces_from_payload(state["spaces"])
-    agent = make_agent(config, obs_space, act_space, device=device, seed=0)
-    agent.load_state_dict(state["agent"])
+    with restoring(checkpoint_path(path), "agent config"):
+        config = config_from_dict(json.loads(state["config"]["agent"]))
+        obs_space, act_space = spaces_from_payload(state["spaces"])
+        agent = make_agent(config, obs_space, act_space, device=device, seed=0)
+    with restoring(checkpoint_path(path), "agent"):
+        agent.load_state_dict(state["agent"])
     return agent, state
 
 

@@ -13,6 +13,7 @@ second one aborts at once, leaving the last good checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import shutil
@@ -37,6 +38,7 @@ from agents.checkpoint import (
     CheckpointError,
     load_checkpoint,
     numpy_rng_state,
+    restoring,
     save_checkpoint,
     set_numpy_rng_state,
     to_numpy,
@@ -342,8 +344,9 @@ class Trainer:
         self.suite.split(self.split)  # an unknown split names the closest
         self.held_out = "test" if self.suite.is_zero_shot and self.split == "train" else None
         if state is not None:
-            self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
-            self.preset = json.loads(state["config"]["preset"])
+            with restoring(run_dir / CHECKPOINT_NAME, "agent config"):
+                self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
+                self.preset = json.loads(state["config"]["preset"])
         else:
             self.preset = preset_for(cfg.agent, self.suite)
             self.agent_config = apply_overrides(get_config(self.preset), cfg.agent_overrides)
@@ -367,7 +370,11 @@ class Trainer:
         self.tasks = tuple(self.envs.tasks)
         self.n_envs = self.envs.num_envs
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        self.agent = make_agent(self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed)
+        from_checkpoint = restoring(run_dir / CHECKPOINT_NAME, "agent config") if state else None
+        with from_checkpoint or contextlib.nullcontext():  # a resumed run's config is its checkpoint's
+            self.agent = make_agent(
+                self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed
+            )
         self.runtimes: list[dict[str, Any]] = []
         """Where each stretch of the run trained: ``from_step`` and :func:`runtime_info`, one per process."""
         self.buffer = ReplayBuffer(
@@ -472,8 +479,10 @@ class Trainer:
                 f"the checkpoint was trained on tasks {state.get('tasks')}, "
                 f"this env serves {list(self.tasks)}"
             )
-        self.agent.load_state_dict(state["agent"])
-        self.buffer.load_state_dict(to_numpy(state["buffer"]))
+        with restoring(self.run_dir / CHECKPOINT_NAME, "agent"):
+            self.agent.load_state_dict(state["agent"])
+        with restoring(self.run_dir / CHECKPOINT_NAME, "replay buffer"):
+            self.buffer.load_state_dict(to_numpy(state["buffer"]))
         set_numpy_rng_state(self.rng, state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
         env_states = json.loads(state["env_rng"])

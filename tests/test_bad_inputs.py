@@ -444,6 +444,82 @@ def test_checkpoint(case, toy_run, tiny_model_dir):
         evaluate(str(toy_run), kwargs.pop("env_id"), **kwargs)
 
 
+def _edit_checkpoint(run: Path, edit) -> None:
+    import torch
+
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    edit(state)
+    torch.save(state, run / "checkpoint.pt")
+
+
+def _counter(name, value):
+    return lambda state: state["counters"].update({name: value})
+
+
+def _agent_config(**changes):
+    def edit(state):
+        config = json.loads(state["config"]["agent"])
+        state["config"]["agent"] = json.dumps({**config, **changes})
+
+    return edit
+
+
+def _tensor(state):
+    import torch
+
+    nets = state["agent"]["nets"]
+    nets[next(iter(nets))] = torch.zeros(3, 3)
+
+
+DAMAGED_CHECKPOINT_CASES = {
+    "an empty checkpoint.pt": (
+        lambda run: (run / "checkpoint.pt").write_bytes(b""),
+        "checkpoint.pt is empty (0 bytes), not a checkpoint",
+    ),
+    "a tensor of other sizes": (
+        lambda run: _edit_checkpoint(run, _tensor),
+        "its agent does not fit (RuntimeError: size mismatch for ",
+    ),
+    "an agent config the tensors no longer fit": (
+        lambda run: _edit_checkpoint(run, _agent_config(hidden_dim=32)),
+        "its agent does not fit (RuntimeError: size mismatch for ",
+    ),
+    "an agent config of another version": (
+        lambda run: _edit_checkpoint(run, _agent_config(no_such_field=1)),
+        "its agent config does not fit (ValueError: CAREConfig has no field(s) ['no_such_field']",
+    ),
+    "a step edited to 10**12 (the resume looped for ever)": (
+        lambda run: _edit_checkpoint(run, _counter("step", 10**12)),
+        "its counters are not those of a run (step 1,000,000,000,000 (the budget is 50))",
+    ),
+    "a negative step": (
+        lambda run: _edit_checkpoint(run, _counter("step", -50)),
+        "its counters are not those of a run (step -50 (the budget is 50)",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", DAMAGED_CHECKPOINT_CASES, ids=list(DAMAGED_CHECKPOINT_CASES))
+@pytest.mark.parametrize("surface", ["resume", "evaluate"])
+def test_damaged_checkpoint(case, surface, toy_run, tmp_path, capsys):
+    """A checkpoint that is empty, edited or of another version: one line naming the file and what does
+    not fit, exit status 2, from a resume and from an evaluation alike."""
+    damage, message = DAMAGED_CHECKPOINT_CASES[case]
+    run = tmp_path / "run"
+    shutil.copytree(toy_run, run)
+    damage(run)
+    if surface == "resume":
+        assert train_main(["--resume", str(run), "--steps-per-task", "100", "--no-progress"]) == 2
+        prefix = "error: "
+    else:
+        argv = ["evaluate", "--policy", str(run), "--env", "Toy-ZS-v0", "--protocol", "care", "--no-progress"]
+        assert cli_main([*argv, "--out", str(tmp_path / "r.json")]) == 2
+        prefix = "bcmdp evaluate: error: "
+    *notes, err = capsys.readouterr().err.strip().splitlines()
+    assert all(n.startswith("resume: steps_per_task") for n in notes), notes  # the budget extended
+    assert err.startswith(prefix) and str(run / "checkpoint.pt") in err and message in err, err
+
+
 def test_new_embeddings_are_evaluated_only_when_asked_and_recorded(toy_run):
     other = {"descriptions": {"reach-red": "Stay where you are."}}
     options = {"allow_new_embeddings": "true"}
