@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import bcmdp  # noqa: F401  (registers the ids)
+from agents.sweep.cli import main as sweep_main
 from agents.train import main as train_main
 from bcmdp import embeddings as E
 from bcmdp.cli import main as cli_main
@@ -397,6 +398,133 @@ def test_trainer_refuses_a_cuda_device_it_does_not_have(tmp_path, capsys):
     assert train_main([*TRAIN, "--device", "cuda", "--run-dir", str(tmp_path / "run")]) == 2
     assert "torch sees no CUDA GPU" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+# -- the sweep ------------------------------------------------------------------------------------------
+
+GRID = 'presets = ["care-toy"]\nseeds = [0]\nenv_ids = ["bcmdp/Toy-v0"]\nsteps_per_task = [100]\n'
+CELL = "Toy-v0/care-toy/bcmdp/100/s0"
+
+SWEEP_CASES = {
+    "a negative evaluation interval, which the trainer refuses": (
+        GRID + "train = { eval_every = -5 }\n",
+        f"{CELL}: agents.train would refuse it: --eval-every must be 0 (only at the end) or more, got -5",
+    ),
+    "checkpoints every 0 steps": (
+        GRID + "train = { checkpoint_every = 0 }\n",
+        f"{CELL}: agents.train would refuse it: --checkpoint-every must be at least 1, got 0",
+    ),
+    "no evaluation episodes": (
+        GRID + "train = { eval_episodes = 0 }\n",
+        f"{CELL}: agents.train would refuse it: --eval-episodes must be at least 1, got 0",
+    ),
+    "a goal mode that is a path": (
+        GRID + 'train = { goals = "../x" }\n',
+        f"{CELL}: agents.train would refuse it: unknown goals mode '../x'",
+    ),
+    "a file that is not UTF-8": (
+        GRID.encode() + b'label = "\xff\xfe"\n',
+        "is not UTF-8 text (byte 0xff at offset 94), so not a TOML file; save it as UTF-8",
+    ),
+    "presets as a list of lists": (
+        GRID.replace('["care-toy"]', '[["care-toy"]]'),
+        "presets: expected a list of names (strings), got [['care-toy']]",
+    ),
+    "a budget that is a float": (
+        GRID.replace("[100]", "[1.5]"),
+        "steps_per_task: expected a list of whole numbers or strings, got [1.5]",
+    ),
+    "grids that are not tables": (GRID + "grid = [1, 2]\n", "write each grid as a [[grid]] table"),
+    "a root that is a number": (GRID + "root = 5\n", 'root is a folder name, root = "runs/my-sweep"; got 5'),
+    "a seed range of 10**14 seeds": (
+        GRID.replace("[0]", '["0-99999999999999"]'),
+        "seed range '0-99999999999999' has 100,000,000,000,000 seeds; at most 10,000 do",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", SWEEP_CASES, ids=list(SWEEP_CASES))
+def test_sweep(case, tmp_path, capsys):
+    """A sweep file the trainer or the grid would refuse: one line, exit status 2, before any cell (every
+    cell is checked with the trainer's own checker, so none fails after others have run)."""
+    text, message = SWEEP_CASES[case]
+    config = tmp_path / "sweep.toml"
+    config.write_bytes(text if isinstance(text, bytes) else text.encode())
+    root = tmp_path / "root"
+    assert sweep_main(["--config", str(config), "--root", str(root), "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ") and message in err, err
+    assert not root.exists()
+
+
+def _run_config(edit):
+    def damage(run: Path) -> None:
+        path = run / "config.json"
+        path.write_text(edit(json.loads(path.read_text())))
+
+    return damage
+
+
+RUN_FOLDER_CASES = {
+    "a config.json whose train section is text": (
+        _run_config(lambda c: json.dumps({**c, "train": "x"})),
+        "config.json is not a readable agents.train config (its 'train' is not an object or its 'preset' not "
+        "a name): it was edited or is damaged; put back the file the trainer wrote, or move the folder away",
+    ),
+    "a config.json with a seed that is text": (
+        _run_config(lambda c: json.dumps({**c, "train": {**c["train"], "seed": "0"}})),
+        "config.json is not a readable agents.train config (train.seed is '0')",
+    ),
+    "a config.json nested 100,000 deep": (
+        _run_config(lambda c: "[" * 100_000 + "]" * 100_000),
+        "config.json is nested too deeply to be a record of a run",
+    ),
+    "a config.json that is not JSON": (_run_config(lambda c: "{not json"), "config.json is not valid JSON"),
+}
+
+
+@pytest.mark.parametrize("case", RUN_FOLDER_CASES, ids=list(RUN_FOLDER_CASES))
+@pytest.mark.parametrize("surface", ["sweep", "report", "adopt"])
+def test_run_folder(case, surface, toy_run, tmp_path, capsys):
+    """A run folder whose config.json was edited or damaged, met by a sweep (the cell's folder), its report
+    and adopt: one line naming the file, exit status 2."""
+    damage, message = RUN_FOLDER_CASES[case]
+    root = tmp_path / "root"
+    run = root / "Toy-ZS-v0_train/care-toy/bcmdp/50/s0" if surface == "sweep" else tmp_path / "run"
+    shutil.copytree(toy_run, run)
+    damage(run)
+    if surface == "sweep":
+        grid = ["--presets", "care-toy", "--seeds", "0", "--env-ids", "bcmdp/Toy-ZS-v0", "--splits", "train"]
+        argv = ["--root", str(root), *grid, "--steps-per-task", "50", "--dry-run"]
+    elif surface == "report":
+        argv = ["report", str(run), "--out", str(tmp_path / "report"), "--no-plots"]
+    else:
+        argv = ["adopt", str(run), "--root", str(root)]
+    assert sweep_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ") and message in err, err
+    assert not (tmp_path / "report").exists()
+
+
+ADOPT_CASES = {
+    "a folder without a run": (lambda run: (run / "config.json").unlink(), "has no agents.train config.json"),
+    "a folder whose config.json is another program's": (
+        _run_config(lambda c: json.dumps({"architectures": ["BertModel"]})),
+        "has no agents.train config.json; adopt a run folder",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", ADOPT_CASES, ids=list(ADOPT_CASES))
+def test_adopt(case, toy_run, tmp_path, capsys):
+    damage, message = ADOPT_CASES[case]
+    run = tmp_path / "run"
+    shutil.copytree(toy_run, run)
+    damage(run)
+    assert sweep_main(["adopt", str(run), "--root", str(tmp_path / "root")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ") and message in err, err
+    assert not (tmp_path / "root").exists()
 
 
 # -- checkpoints ------------------------------------------------------------------------------------------

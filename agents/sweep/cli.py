@@ -11,7 +11,8 @@
     python -m agents.sweep adopt RUN_DIR --root runs/mt10 --config sweeps/mt10-100k.toml  # of a labelled grid
 
 Exit status of a run: 0 when every cell is finished, 1 when a cell failed, 2 for a bad grid, 3 when cells
-are left (running in another process), 128 + the signal when Ctrl-C or SIGTERM stopped it.
+are left (running in another process), 128 + the signal when Ctrl-C or SIGTERM stopped it. ``report`` and
+``export``: 0, 2 for folders they cannot read, 74 when a file cannot be written (disk full).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from agents.sweep import engine
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
 from agents.sweep.results import ResultsError, adopt, export
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError
 
 PROG = "python -m agents.sweep"
 COMMANDS = ("run", "report", "export", "adopt")
@@ -193,9 +195,12 @@ def cmd_report(argv: Sequence[str]) -> int:
             include_unfinished=args.include_unfinished,
             plots=not args.no_plots,
         )
-    except ResultsError as err:
+    except (ResultsError, GridError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     print(f"wrote {md}")
     return 0
 
@@ -214,9 +219,12 @@ def cmd_export(argv: Sequence[str]) -> int:
     args = p.parse_args(argv)
     try:
         copied = export(args.root, args.dest, include_unfinished=args.include_unfinished)
-    except ResultsError as err:
+    except (ResultsError, GridError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     for path in copied:
         print(path)
     print(f"{len(copied)} runs exported to {args.dest}")

@@ -21,6 +21,7 @@ import tomllib
 import typing
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -28,7 +29,7 @@ import bcmdp
 from agents.common.config import apply_overrides, parse_field_value
 from agents.envs import train_suite
 from agents.registry import PRESETS, get_config, preset_for
-from agents.trainer import TrainConfig
+from agents.trainer import TrainConfig, check_config
 from bcmdp.experiments import DEFAULT_EXPERIMENT
 
 SWEEP_FIELDS = ("agent", "env_id", "split", "seed", "steps_per_task", "experiment", "agent_overrides")
@@ -96,18 +97,23 @@ def parse_budget(text: str | int) -> int:
         if not m:
             raise GridError(f"steps per task {text!r} is not a number (write 100000, 100k or 2M)")
         scale = {"": 1, "k": 1000, "m": 1_000_000}[m.group(2).lower()]
-        value = float(m.group(1)) * scale
-        if value != int(value):
+        exact = Fraction(m.group(1)) * scale  # exact: a float would round large budgets
+        if exact.denominator != 1:
             raise GridError(f"steps per task {text!r} is not a whole number of steps")
-        value = int(value)
+        value = int(exact)
     if value <= 0:
         raise GridError(f"steps per task must be positive, got {text!r}")
     return value
 
 
+MAX_SEEDS = 10_000
+"""Seeds a range may name (more is a typo: each seed is a training run)."""
+
+
 def parse_seeds(items: Sequence[str | int]) -> tuple[int, ...]:
     """Seeds from ints, ``"3"``, ranges ``"0-4"`` (inclusive) and comma lists ``"0,2,5"``."""
     out: list[int] = []
+    seen: set[int] = set()
     for item in items:
         if isinstance(item, int) and not isinstance(item, bool):
             parts = [str(item)]
@@ -120,7 +126,10 @@ def parse_seeds(items: Sequence[str | int]) -> tuple[int, ...]:
             lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
             if hi < lo:
                 raise GridError(f"seed range {part!r} is empty (write low-high)")
-            out += [s for s in range(lo, hi + 1) if s not in out]
+            if hi - lo >= MAX_SEEDS:
+                raise GridError(f"seed range {part!r} has {hi - lo + 1:,} seeds; at most {MAX_SEEDS:,} do")
+            out += [s for s in range(lo, hi + 1) if s not in seen]
+            seen.update(range(lo, hi + 1))
     return tuple(out)
 
 
@@ -176,7 +185,13 @@ class Cell:
     def settings(self) -> dict[str, Any]:
         """The cell's TrainConfig as the trainer resolves it (every setting it leaves to its experiment
         filled in for its env family)."""
+        return self.config().to_dict()
+
+    def config(self, started: bool = False) -> TrainConfig:
+        """The cell's resolved TrainConfig; ``started``: with its execution fields and preset changes too,
+        as its trainer is started."""
         train = dict(self.train)
+        extra = {**dict(self.execution), "agent_overrides": self.overrides} if started else {}
         config = TrainConfig(
             env_id=self.env_id,
             split=self.split,
@@ -185,8 +200,19 @@ class Cell:
             seed=self.seed,
             experiment=self.experiment,
             **train,
+            **extra,
         )
-        return config.resolved(train_suite(self.env_id, train.get("task"))).to_dict()
+        return config.resolved(train_suite(self.env_id, train.get("task")))
+
+    def check(self) -> None:
+        """Refuse, naming the cell, what its trainer would refuse at its start: the trainer's own
+        :func:`agents.trainer.check_config` on the cell's config (intervals, episodes, goals, protocol,
+        vector strategies, device), so that no cell fails after others have run."""
+        try:
+            check_config(self.config(started=True))
+        except (KeyError, TypeError, ValueError) as err:
+            reason = err.args[0] if err.args else err
+            raise GridError(f"{self.name}: agents.train would refuse it: {reason}") from None
 
     def train_argv(self, run_dir: str | Path, threads: int) -> list[str]:
         """``python -m agents.train`` arguments that start this cell in ``run_dir``."""
@@ -262,7 +288,7 @@ class Grid:
             if key not in GRID_KEYS:
                 raise _closest(f"key in {where}", key, GRID_KEYS)
         listed = {
-            k: _as_list(d.get(k, []), f"{where}: {k}")
+            k: _as_list(d.get(k, []), f"{where}: {k}", str)
             for k in ("presets", "env_ids", "splits", "experiments")
         }
         sets = d.get("set", {})
@@ -273,15 +299,16 @@ class Grid:
             raise GridError(
                 f"{where}: 'train' is a table of TrainConfig fields (train = {{ eval_every = 500 }})"
             )
+        budgets = _as_list(d.get("steps_per_task", []), f"{where}: steps_per_task", str | int)
         label = d.get("label")
         if label is not None and not isinstance(label, str):
             raise GridError(f"{where}: 'label' is a name, got {label!r}")
         return cls(
             presets=tuple(map(str, listed["presets"])),
-            seeds=parse_seeds(_as_list(d.get("seeds", []), f"{where}: seeds")),
+            seeds=parse_seeds(_as_list(d.get("seeds", []), f"{where}: seeds", str | int)),
             env_ids=tuple(map(str, listed["env_ids"])),
             splits=tuple(map(str, listed["splits"])),
-            steps_per_task=tuple(parse_budget(b) for b in _as_list(d.get("steps_per_task", []), where)),
+            steps_per_task=tuple(map(parse_budget, budgets)),
             experiments=tuple(map(str, listed["experiments"])),
             train=dict(train),
             overrides=tuple(f"{k}={_text(v)}" for k, v in sets.items()),
@@ -303,12 +330,14 @@ class Grid:
         )
 
 
-def _as_list(value: Any, where: str) -> list[Any]:
-    if isinstance(value, list | tuple):
-        return list(value)
-    if isinstance(value, str | int):
-        return [value]
-    raise GridError(f"{where}: expected a list, got {value!r}")
+def _as_list(value: Any, where: str, kind: Any) -> list[Any]:
+    """``value`` as a list of ``kind`` (a single value is a list of one)."""
+    items = list(value) if isinstance(value, list | tuple) else [value]
+    bad = [v for v in items if isinstance(v, bool) or not isinstance(v, kind)]
+    if bad:
+        what = "names (strings)" if kind is str else "whole numbers or strings"
+        raise GridError(f"{where}: expected a list of {what}, got {value!r}")
+    return items
 
 
 def _text(value: Any) -> str:
@@ -327,9 +356,16 @@ def load_file(path: str | Path) -> tuple[list[Grid], str | None]:
     top level (when a file has ``[[grid]]`` tables, the top level alone is not run)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise GridError(f"no sweep file {path}") from None
+    except IsADirectoryError:
+        raise GridError(f"{path} is a folder; give the sweep file (TOML)") from None
+    except UnicodeDecodeError as err:
+        raise GridError(
+            f"{path} is not UTF-8 text (byte {err.object[err.start]:#04x} at offset {err.start}), so not a "
+            "TOML file; save it as UTF-8"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise GridError(f"{path} is not valid TOML: {err}") from None
     for key in data:
@@ -338,11 +374,13 @@ def load_file(path: str | Path) -> tuple[list[Grid], str | None]:
     top = {k: v for k, v in data.items() if k not in ("root", "grid")}
     base = Grid.from_mapping(top, str(path))
     blocks = data.get("grid", [])
-    if not isinstance(blocks, list):
+    if not isinstance(blocks, list) or not all(isinstance(b, Mapping) for b in blocks):
         raise GridError(f"{path}: write each grid as a [[grid]] table")
     grids = [Grid.from_mapping(b, f"{path} [[grid]] {i + 1}").merged(base) for i, b in enumerate(blocks)]
     root = data.get("root")
-    return grids or [base], (str(root) if root is not None else None)
+    if root is not None and not isinstance(root, str):
+        raise GridError(f'{path}: root is a folder name, root = "runs/my-sweep"; got {root!r}')
+    return grids or [base], root
 
 
 def _train_fields() -> dict[str, Any]:
@@ -448,6 +486,7 @@ def expand(grids: Sequence[Grid]) -> list[Cell]:
     cells: dict[PurePosixPath, Cell] = {}
     for n, grid in enumerate(grids, 1):
         for cell in _grid_cells(grid, f"grid {n}" if len(grids) > 1 else "the grid"):
+            cell.check()
             old = cells.setdefault(cell.path, cell)
             if old.identity() != cell.identity():
                 raise GridError(

@@ -16,8 +16,14 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
-from agents.sweep.grid import Cell, budget_name, method_label
-from agents.sweep.state import STATE_FILE, mismatches, read_json
+from agents.sweep.grid import Cell, GridError, budget_name, method_label
+from agents.sweep.state import (
+    RUN_CONFIG_REQUIRED,
+    STATE_FILE,
+    mismatches,
+    read_run_config,
+    read_state,
+)
 from bcmdp.evaluation import ResultFileError, load_result
 from bcmdp.experiments import ENV_KEYWORDS
 from bcmdp.io import atomic_write
@@ -126,8 +132,11 @@ def context_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
 
 def read_run(path: Path) -> Run | None:
     """The run in ``path``, or None when the folder holds no trainer run with an evaluation."""
-    config = read_json(path / "config.json")
-    if not isinstance(config, dict) or "train" not in config or "preset" not in config:
+    try:
+        config = read_run_config(path / "config.json", (*RUN_CONFIG_REQUIRED, "max_episode_steps"))
+    except GridError as err:
+        raise ResultsError(str(err)) from None
+    if config is None:
         return None
     records = {}
     for rec_path in sorted(path.glob("eval-*.json")):
@@ -139,7 +148,11 @@ def read_run(path: Path) -> Run | None:
             records[record["split"]] = dict(record)
     if not records:
         return None
-    return Run(path, config, records, read_json(path / STATE_FILE) or {})
+    try:
+        state = read_state(path) or {}
+    except GridError as err:
+        raise ResultsError(str(err)) from None
+    return Run(path, config, records, state)
 
 
 def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
@@ -229,8 +242,8 @@ def adopt(
     such a run's folder, so it is refused rather than filed as the experiment's own cell.
     """
     run_dir = Path(run_dir).resolve()
-    config = read_json(run_dir / "config.json")
-    if not isinstance(config, dict) or "train" not in config:
+    config = read_run_config(run_dir / "config.json")
+    if config is None:
         raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
     if cells is None:
         cell = cell_of(config)

@@ -15,7 +15,7 @@ import csv
 import io
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,20 +37,76 @@ STOP_EXIT_CODES = (130, 143)
 """``agents.train`` exits 128 + the signal when Ctrl-C or SIGTERM stopped it with a checkpoint."""
 
 
-def read_json(path: Path) -> dict[str, Any] | None:
+def read_json(path: Path) -> Any:
+    """The JSON in ``path``, or None when there is no such file."""
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(encoding="utf-8"))
     except (FileNotFoundError, NotADirectoryError):
         return None
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise GridError(
             f"{path} is not valid JSON ({err}); delete it or the folder to start the cell again"
+        ) from None
+    except RecursionError:
+        raise GridError(
+            f"{path} is nested too deeply to be a record of a run: it was edited or is damaged; put back the "
+            "file the trainer or the sweep wrote, or move the folder away"
         ) from None
 
 
 def read_state(run_dir: Path) -> dict[str, Any] | None:
     """The cell's ``cell.json``, or None."""
-    return read_json(run_dir / STATE_FILE)
+    state = read_json(run_dir / STATE_FILE)
+    if state is not None and not isinstance(state, dict):
+        raise GridError(f"{run_dir / STATE_FILE} is not a cell's record (a JSON object); delete it")
+    return state
+
+
+RUN_CONFIG_TYPES = {
+    "env_id": str,
+    "seed": int,
+    "steps_per_task": int,
+    "max_episode_steps": int,
+    "split": (str, type(None)),
+    "task": (str, type(None)),
+    "experiment": str,
+    "agent_overrides": list,
+}
+"""The fields of a run's ``config.json`` ``train`` section the sweep reads, and their JSON types."""
+RUN_CONFIG_REQUIRED = ("env_id", "seed", "steps_per_task")
+
+
+def read_run_config(path: Path, required: Sequence[str] = RUN_CONFIG_REQUIRED) -> dict[str, Any] | None:
+    """A run folder's ``config.json``: None when there is none or it is another program's (no ``train``
+    and ``preset``); a :class:`GridError` naming the file when it claims to be one and is malformed (a
+    field of :data:`RUN_CONFIG_TYPES` of another type, or one of ``required`` missing)."""
+    config = read_json(path)
+    if not isinstance(config, dict) or "train" not in config or "preset" not in config:
+        return None
+    train = config["train"]
+    problem = None
+    if not isinstance(train, dict) or not isinstance(config["preset"], str):
+        problem = "its 'train' is not an object or its 'preset' not a name"
+    elif not isinstance(config.get("deviations") or {}, dict) or any(
+        not isinstance(v, list) or len(v) != 2 for v in (config.get("deviations") or {}).values()
+    ):
+        problem = "its 'deviations' is not an object of [experiment's, run's] pairs"
+    else:
+        for key, kind in RUN_CONFIG_TYPES.items():
+            if (key in train or key in required) and (
+                isinstance(train.get(key), bool) or not isinstance(train.get(key), kind)
+            ):
+                problem = f"train.{key} is {train.get(key)!r}"
+                break
+        else:
+            if not all(isinstance(o, str) for o in train.get("agent_overrides", [])):
+                problem = "train.agent_overrides is not a list of FIELD=VALUE texts"
+    if problem:
+        raise GridError(
+            f"{path} is not a readable agents.train config ({problem}): it was edited or is damaged; put "
+            "back the file the trainer wrote, or move the folder away"
+        )
+    return config
 
 
 def write_state(run_dir: Path, state: Mapping[str, Any]) -> None:
@@ -216,7 +272,12 @@ def plan(cell: Cell, root: Path, retry_failed: bool = False) -> Plan:
     pid = live_trainer(run_dir) if run_dir.exists() else None
     if pid is not None:
         return Plan(cell, run_dir, "running", note=f"an agents.train process, pid {pid}, trains in it")
-    config = read_json(run_dir / "config.json")
+    config = read_run_config(run_dir / "config.json")
+    if config is None and (run_dir / "config.json").exists():
+        raise GridError(
+            f"{run_dir} holds a config.json that is not an agents.train run's, not the cell {cell.name}'s: "
+            "move that folder away, or change the grid"
+        )
     if config is not None:
         wrong = mismatches(cell, config)
         if wrong:

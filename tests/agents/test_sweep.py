@@ -180,7 +180,10 @@ def test_budgets_and_seeds_parse():
     assert [parse_budget(b) for b in ("100k", "2M", 1500, "0.5M")] == [100_000, 2_000_000, 1500, 500_000]
     assert [budget_name(n) for n in (100_000, 2_000_000, 1500)] == ["100k", "2M", "1500"]
     assert parse_seeds(["0-2", "5,7", 1]) == (0, 1, 2, 5, 7)
-    for bad in ("0", "-3", "1e3"):
+    # exact, never through a float (which made this 99,999,999,999,999,991,433,150,857,216)
+    assert parse_budget("99999999999999999999999M") == 99_999_999_999_999_999_999_999 * 10**6
+    assert parse_budget("0.000001M") == 1 and budget_name(parse_budget("12345678901234567890k")).endswith("k")
+    for bad in ("0", "-3", "1e3", "0.0000001M"):
         with pytest.raises(GridError):
             parse_budget(bad)
 
