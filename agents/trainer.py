@@ -59,7 +59,14 @@ from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
 from agents.run_log import RunLogger, hparam_table
 from agents.sac.agent import metric_floats
-from bcmdp.evaluation import check_settings, check_video_dependencies, evaluate, save_result, training_record
+from bcmdp.evaluation import (
+    check_episodes_fit,
+    check_settings,
+    check_video_dependencies,
+    evaluate,
+    save_result,
+    training_record,
+)
 from bcmdp.experiments import DEFAULT_EXPERIMENT, env_kwargs_for, get_experiment
 from bcmdp.experiments import ENV_KEYWORDS as EXPERIMENT_ENV_KEYWORDS
 from bcmdp.io import atomic_write, remove_temp_files
@@ -218,6 +225,7 @@ def check_config(cfg: TrainConfig) -> None:
         goals=cfg.goals,
         vector_strategy=cfg.vector_strategy,
     )
+    check_episodes_fit(suite.n_tasks, cfg.eval_episodes, "--eval-episodes")
     if cfg.eval_vector_strategy is not None:
         check_settings(vector_strategy=cfg.eval_vector_strategy)
     if cfg.video_every:

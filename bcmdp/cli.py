@@ -201,6 +201,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             policy_options=policy_options,
             video_dir=args.video,
             video_episodes=args.video_episodes,
+            step_timeout=args.step_timeout,
         )
     except KeyboardInterrupt:
         print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
@@ -341,6 +342,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="stop the evaluation, naming the step, when one call of the policy takes longer (default: no "
+        "limit)",
+    )
+    p.add_argument(
         "--video",
         metavar="DIR",
         default=None,
@@ -398,7 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if err.__cause__ is not None:
             print("in the policy (most recent call last):", file=sys.stderr)
             print(_policy_frames(err.__cause__), file=sys.stderr)
-        print("(--debug shows the full traceback)", file=sys.stderr)
+            print("(--debug shows the full traceback)", file=sys.stderr)
         return 2
     except (ValueError, TypeError, OSError, ImportError, EmbeddingError, RenderingUnavailable) as err:
         if args.debug:

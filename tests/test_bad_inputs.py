@@ -220,6 +220,20 @@ CLI_CASES = {
         ["evaluate", "--policy", "oracle", "--env", "Toy-v0", "--policy-option", "allow"],
         "--policy-option expects KEY=VALUE",
     ),
+    "evaluate the toy family in worker processes": (
+        ["evaluate", "--policy", "oracle", "--env", "Toy-ZS-v0", "--workers", "2"],
+        "workers=2: the toy family runs in one process",
+    ),
+    "evaluate more episodes than memory holds": (
+        ["evaluate", "--policy", "oracle", "--env", "Toy-ZS-v0", "--split", "test"]
+        + ["--episodes", "1000000000000"],
+        "episodes_per_task=1,000,000,000,000 on 3 tasks would hold about 409.3 TiB of results in memory, "
+        "more than this machine's",
+    ),
+    "evaluate with a step timeout that is no time": (
+        ["evaluate", "--policy", "oracle", "--env", "Toy-v0", "--step-timeout", "0"],
+        "step_timeout must be a positive number of seconds, got 0.0",
+    ),
 }
 
 
@@ -232,6 +246,74 @@ def test_cli(case, tmp_path, capsys):
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and err.startswith(f"bcmdp {argv[0]}: error:")
     assert not (tmp_path / "r.json").exists()
+
+
+POLICIES = """
+import ctypes, os, time
+import numpy as np
+import bcmdp
+
+calls = [0]
+DRAWER_OPEN = bcmdp.get_suite("MT10").task_id("drawer-open")
+
+def exits(obs):
+    raise SystemExit(0)
+
+def hangs(obs):
+    while True:
+        time.sleep(0.05)
+
+def in_first_worker(obs):  # its batch holds its own rows and copies of them: drawer-open's only
+    calls[0] += 1
+    return calls[0] > 2 and (np.asarray(obs["task_id"]) == DRAWER_OPEN).all()
+
+def quits_later(obs):  # the first worker's process ends under it
+    if in_first_worker(obs):
+        os._exit(3)
+    return np.zeros((len(obs["observation"]), 4))
+
+def crashes_later(obs):
+    if in_first_worker(obs):
+        ctypes.string_at(0)  # a segmentation fault
+    return np.zeros((len(obs["observation"]), 4))
+"""
+
+POLICY_CASES = {
+    "a policy that raises SystemExit(0)": (
+        ["exits", "Toy-v0"],
+        "the policy raised SystemExit in __call__(obs) at step 0 of episode 0 (one call for the 12 sub-envs, "
+        "tasks 'reach-red', 'reach-green', 'reach-blue', 'reach-yellow', ...) (exit status 0): a policy "
+        "returns actions, it does not end the program",
+    ),
+    "a policy that never returns, under --step-timeout": (
+        ["hangs", "Toy-v0", "--step-timeout", "0.3"],
+        "the policy did not return within the step timeout of 0.3 s in __call__(obs) at step 0 of episode 0",
+    ),
+    "a worker whose process exits under the policy": (
+        ["quits_later", "MT10-ZS-v0", "--split", "test", "--workers", "2", "--steps", "5"],
+        "evaluation worker 0 (tasks drawer-open) exited with status 3 before it finished: something in it "
+        "(the policy, or a library it calls) ended the process; evaluate with workers=1 to see it in this "
+        "process",
+    ),
+    "a worker that segfaults": (
+        ["crashes_later", "MT10-ZS-v0", "--split", "test", "--workers", "2", "--steps", "5"],
+        "evaluation worker 0 (tasks drawer-open) was killed by SIGSEGV before it finished",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", POLICY_CASES, ids=list(POLICY_CASES))
+def test_policy_failure(case, tmp_path, capsys):
+    """What the policy does wrong stops the evaluation with exit status 2 and a first line that says what
+    and when (the policy's own frames follow where it raised), never a silent exit 0 or a hang."""
+    (fn, env, *more), message = POLICY_CASES[case]
+    (tmp_path / "policies.py").write_text(POLICIES)
+    out = tmp_path / "r.json"
+    argv = ["evaluate", "--policy", f"{tmp_path / 'policies.py'}:{fn}", "--env", env, "--episodes", "1"]
+    assert cli_main([*argv, *more, "--no-progress", "--out", str(out)]) == 2
+    first = capsys.readouterr().err.splitlines()[0]
+    assert first.startswith(f"bcmdp evaluate: error: {message}"), first
+    assert not out.exists()
 
 
 # -- bcmdp report -----------------------------------------------------------------------------------------

@@ -22,7 +22,9 @@ import contextlib
 import multiprocessing
 import os
 import pickle
+import signal
 import sys
+import threading
 import time
 import traceback
 import warnings
@@ -143,6 +145,39 @@ def check_settings(
     return preset
 
 
+EPISODE_BYTES = 150
+"""Memory one episode's results take while an evaluation runs and in its record (measured: 135 bytes
+per episode for 60,000 episodes of the toy, arrays and record together)."""
+
+
+def check_episodes_fit(n_tasks: int, episodes: int, option: str = "episodes_per_task") -> None:
+    """Refuse, before anything is built, an evaluation whose per-episode results alone would not fit in
+    this machine's memory (a typo such as ``--episodes 1000000000000``); ``option`` names the setting."""
+    need = int(n_tasks) * int(episodes) * EPISODE_BYTES
+    have = _physical_memory()
+    if have is not None and need > have:
+        raise ValueError(
+            f"{option}={episodes:,} on {n_tasks} tasks would hold about {_size(need)} of results in "
+            f"memory, more than this machine's {_size(have)}: evaluate fewer episodes (the metaworld "
+            "protocol's 50 cover each goal variation once)"
+        )
+
+
+def _physical_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):  # not POSIX: no estimate
+        return None
+
+
+def _size(n: int) -> str:
+    units = ("bytes", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB")
+    value, unit = float(n), 0
+    while value >= 1024 and unit < len(units) - 1:
+        value, unit = value / 1024, unit + 1
+    return f"{value:,.1f} {units[unit]}"
+
+
 def variation_schedule(task_ids: Any, episodes: int, seed: int, goals: str = "resample") -> np.ndarray:
     """The goal variation of every evaluation episode: an ``(n_tasks, episodes)`` int array.
 
@@ -188,6 +223,11 @@ def _worker_count(workers: int | None, family: str, n_tasks: int, vector_strateg
     if workers is not None:
         if int(workers) < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
+        if int(workers) > 1 and family == "toy":
+            raise ValueError(
+                f"workers={workers}: the toy family runs in one process (its vector env steps every task at "
+                "once in numpy, nothing to split); leave workers unset or pass 1"
+            )
         if int(workers) > 1 and vector_strategy == "async":
             raise ValueError(
                 "workers > 1 runs a sync vector env in each worker; leave vector_strategy unset (or 'sync') "
@@ -220,6 +260,7 @@ def evaluate(
     policy_options: Mapping[str, str] | None = None,
     video_dir: str | os.PathLike[str] | None = None,
     video_episodes: int = 1,
+    step_timeout: float | None = None,
 ) -> EvaluationResult:
     """Evaluate ``policy`` on every task of ``env_id``'s ``split`` under a protocol; returns the record.
 
@@ -250,11 +291,16 @@ def evaluate(
         video_dir: write ``<task>-episode<e>.mp4`` of the first ``video_episodes`` episodes of every task
             there (:mod:`bcmdp.evaluation.video`; the ``video`` extra). The record is the same with or
             without videos; rendering runs in this process, so the vector env is sync.
+        step_timeout: seconds one call of the policy (or its ``reset``) may take; a call that takes
+            longer stops the evaluation with a :class:`PolicyFailure` naming the step (POSIX, from the main
+            thread: the alarm signal interrupts the policy's Python code, not a native call that never
+            returns). Default: no limit.
 
     An exception the policy itself raises becomes a :class:`PolicyFailure` naming the step and episode,
     with the policy's exception (and its traceback) as ``__cause__``.
     """
     env_id = resolve_id(env_id)
+    _check_step_timeout(step_timeout)
     preset = check_settings(
         protocol=protocol,
         episodes_per_task=episodes_per_task,
@@ -300,6 +346,7 @@ def evaluate(
     tasks = suite.split(split)
     task_ids = [suite.task_id(t) for t in tasks]
     n_tasks = len(tasks)
+    check_episodes_fit(n_tasks, episodes)
     if video_dir is not None:  # videos render in this process: one sync vector env
         workers = _video_workers(workers, vector_strategy, suite.family, n_tasks)
     n_workers = _worker_count(workers, suite.family, n_tasks, vector_strategy)
@@ -325,6 +372,7 @@ def evaluate(
         make_kwargs=make_kwargs,
         trust_pickle=bool(trust_pickle),
         policy_options={str(k): str(v) for k, v in (policy_options or {}).items()},
+        step_timeout=None if step_timeout is None else float(step_timeout),
     )
 
     # Sub-envs build their simulators on first reset, so this env is cheap: it gives the policy its
@@ -424,6 +472,8 @@ class _EpisodePlan:
     """The keywords of ``gymnasium.make_vec`` (given to the policy loader as ``env_kwargs``)."""
     trust_pickle: bool
     policy_options: Mapping[str, str]
+    step_timeout: float | None = None
+    """Seconds a policy call may take (None: no limit)."""
 
 
 def _policy_context(envs: gym.vector.VectorEnv, env_id: str, plan: _EpisodePlan) -> PolicyContext:
@@ -536,7 +586,7 @@ def _run(
                             f"got {got[mask].tolist()}"
                         )
             if hasattr(policy, "reset"):
-                _call_policy(policy.reset, np.ones(n, dtype=bool), "reset(mask)", 0, r, copies, sub_tasks)
+                _call_policy(policy.reset, np.ones(n, dtype=bool), "reset(mask)", 0, r, plan, sub_tasks)
             ret = np.zeros(len(own))
             hit = np.zeros(len(own), dtype=bool)
             length = np.zeros(len(own), dtype=np.int64)
@@ -544,7 +594,7 @@ def _run(
                 recorder.start(episode, valid, steps)
             for t in range(steps):
                 batch = obs if rows is None else _whole_batch(obs, fill)
-                raw = _call_policy(policy, batch, "__call__(obs)", t, r, copies, sub_tasks)
+                raw = _call_policy(policy, batch, "__call__(obs)", t, r, plan, sub_tasks)
                 actions = _check_actions(raw, shape, sub_tasks, t, r, copies, own)[own]
                 outside = (actions < low) | (actions > high)
                 if outside.any():
@@ -603,22 +653,77 @@ def _run(
 
 
 def _call_policy(
-    fn: Callable[[Any], Any], arg: Any, what: str, step: int, round_: int, copies: int, tasks: tuple[str, ...]
+    fn: Callable[[Any], Any],
+    arg: Any,
+    what: str,
+    step: int,
+    round_: int,
+    plan: _EpisodePlan,
+    tasks: tuple[str, ...],
 ) -> Any:
-    """``fn(arg)``; an exception from the policy's own code becomes a :class:`PolicyFailure` that says when
-    it happened (the original, with its traceback, is the ``__cause__``)."""
+    """``fn(arg)``; an exception from the policy's own code (``SystemExit`` included: a policy does not end
+    the program), or a call longer than the plan's ``step_timeout``, becomes a :class:`PolicyFailure` that
+    says when it happened (the original, with its traceback, is the ``__cause__``)."""
     try:
-        return fn(arg)
+        with _deadline(plan.step_timeout):
+            return fn(arg)
     except (KeyboardInterrupt, PolicyFailure):
         raise
-    except Exception as err:
+    except (Exception, SystemExit, _StepTimeout) as err:
         shown = ", ".join(repr(t) for t in tasks[:4]) + (", ..." if len(tasks) > 4 else "")
-        first = round_ * copies
-        episodes = f"episode {first}" if copies == 1 else f"episodes {first}-{first + copies - 1}"
+        first = round_ * plan.copies
+        episodes = f"episode {first}" if plan.copies == 1 else f"episodes {first}-{first + plan.copies - 1}"
+        if isinstance(err, _StepTimeout):
+            happened = f"did not return within the step timeout of {plan.step_timeout:g} s"
+        else:
+            happened = f"raised {type(err).__name__}"
+        if isinstance(err, SystemExit):
+            detail = f" (exit status {err.code!r}): a policy returns actions, it does not end the program"
+        else:
+            detail = f": {err}" if str(err) else ""
         raise PolicyFailure(
-            f"the policy raised {type(err).__name__} in {what} at step {step} of {episodes} (one call for "
-            f"the {len(tasks)} sub-envs, tasks {shown}): {err}"
+            f"the policy {happened} in {what} at step {step} of {episodes} (one call for the {len(tasks)} "
+            f"sub-envs, tasks {shown}){detail}"
         ) from err
+
+
+class _StepTimeout(BaseException):
+    """A policy call ran past the step timeout (a ``BaseException``, so that the policy's own ``except
+    Exception`` does not swallow it)."""
+
+    def __str__(self) -> str:
+        return ""
+
+
+def _check_step_timeout(seconds: float | None) -> None:
+    if seconds is None:
+        return
+    if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not seconds > 0:
+        raise ValueError(f"step_timeout must be a positive number of seconds, got {seconds!r}")
+    if not hasattr(signal, "setitimer") or threading.current_thread() is not threading.main_thread():
+        raise ValueError(
+            "step_timeout needs the alarm signal, which only a POSIX system's main thread has: call "
+            "evaluate() from the main thread, or leave step_timeout unset"
+        )
+
+
+@contextlib.contextmanager
+def _deadline(seconds: float | None) -> Iterator[None]:
+    """Raise :class:`_StepTimeout` in the block when it runs longer than ``seconds`` (None: no limit)."""
+    if seconds is None:
+        yield
+        return
+
+    def expire(signum: int, frame: Any) -> None:
+        raise _StepTimeout
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 # -- worker processes -----------------------------------------------------------------------------------
@@ -669,6 +774,7 @@ def _run_in_workers(
             processes.append(process)
     advance, close_bar = _progress_bar(progress, len(plan.tasks) * plan.episodes)
     outcomes: dict[int, dict[str, Any]] = {}
+    started: set[int] = set()
     start = time.perf_counter()
     try:
         while len(outcomes) < len(processes):
@@ -677,13 +783,13 @@ def _run_in_workers(
             except Exception:  # queue.Empty: check that every worker is still alive
                 dead = [i for i, p in enumerate(processes) if not p.is_alive() and i not in outcomes]
                 if dead:
-                    raise RuntimeError(
-                        f"evaluation worker {dead[0]} exited (code {processes[dead[0]].exitcode}) without "
-                        "a result; a script that calls evaluate() with workers needs an "
-                        '`if __name__ == "__main__":` guard, or pass workers=1'
-                    ) from None
+                    i = dead[0]
+                    tasks = [plan.tasks[k] for k in groups[i]]
+                    raise WorkerDied(_worker_death(i, tasks, processes[i].exitcode, i in started)) from None
                 continue
-            if kind == "progress":
+            if kind == "started":
+                started.add(index)
+            elif kind == "progress":
                 advance(payload)
             elif kind == "done":
                 outcomes[index] = payload
@@ -704,6 +810,38 @@ def _run_in_workers(
                 process.terminate()
             process.join()
     return _merge(list(outcomes.values()), time.perf_counter() - start)
+
+
+class WorkerDied(PolicyFailure):
+    """An evaluation worker process ended without a result (it crashed, or something in it called exit);
+    the message says how it ended and what to do."""
+
+
+def _worker_death(index: int, tasks: list[str], exitcode: int | None, started: bool) -> str:
+    """Why worker ``index`` (running ``tasks``) ended without a result, from its exit code and whether it
+    had started (imported the caller's script and begun its work), and the fix."""
+    shown = ", ".join(tasks[:3]) + (", ..." if len(tasks) > 3 else "")
+    where = f"evaluation worker {index} (tasks {shown})"
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        return (
+            f"{where} was killed by {name} before it finished: a crash in native code (the policy, torch, "
+            "MuJoCo) or the system's out-of-memory killer; evaluate with workers=1 to see it in this process "
+            "(python -X faulthandler shows where a crash happens)"
+        )
+    if not started:
+        return (
+            f"{where} exited with status {exitcode} while starting: a script that calls evaluate() with "
+            'workers needs an `if __name__ == "__main__":` guard (each worker imports the script; the '
+            "worker's own error is above), or pass workers=1"
+        )
+    return (
+        f"{where} exited with status {exitcode} before it finished: something in it (the policy, or a "
+        "library it calls) ended the process; evaluate with workers=1 to see it in this process"
+    )
 
 
 @contextlib.contextmanager
@@ -737,6 +875,7 @@ def _merge(outcomes: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
 
 def _worker_main(index: int, job: _WorkerJob, rows: np.ndarray, messages: Any) -> None:
     """One worker: build the env, load the policy, run the episodes of ``rows``, send the outcome."""
+    messages.put(("started", index, None))
     try:
         spec = pickle.loads(job.policy)
         envs = gym.make_vec(
