@@ -82,6 +82,26 @@ ENV_CASES = {
         ValueError,
         "did you mean 'task'",
     ),
+    "reset to a task of another family": (
+        lambda: gym.make("bcmdp/Toy-v0").reset(options={"task": "reach-rde"}),
+        ValueError,
+        "unknown task for suite Toy 'reach-rde'; did you mean 'reach-red'",
+    ),
+    "reset with a negative seed": (
+        lambda: gym.make("bcmdp/Toy-v0").reset(seed=-1),
+        gym.error.Error,
+        "Seed must be greater or equal to zero",
+    ),
+    "reset with a goal seed that is text": (
+        lambda: gym.make("bcmdp/Toy-v0").reset(options={"goal_seed": "0"}),
+        ValueError,
+        r"options\['goal_seed'\] must be an int of 0 or more, got '0'",
+    ),
+    "reset to a goal variation that does not exist": (
+        lambda: gym.make("bcmdp/MT1-v0", task="reach").reset(options={"variation": 50}),
+        ValueError,
+        r"options\['variation'\] must be an int in \[0, 50\), got 50",
+    ),
 }
 
 
@@ -90,6 +110,59 @@ def test_env(case):
     make, error, message = ENV_CASES[case]
     with pytest.raises(error, match=message):
         make()
+
+
+REFUSED_RESETS = [
+    {"seed": 5, "options": {"taks": "x"}},
+    {"seed": 5, "options": {"task": "nope"}},
+    {"seed": 5, "options": {"variation": 99}},
+    {"seed": 5, "options": {"goal_seed": -3}},
+    {"seed": -1},
+]
+
+
+@pytest.mark.parametrize(("env_id", "kwargs"), [("bcmdp/Toy-v0", {}), ("bcmdp/MT1-v0", {"task": "reach"})])
+def test_a_refused_reset_changes_nothing(env_id, kwargs):
+    """Every reset argument is checked before the reset touches the env (its seed included): after any
+    number of refused resets, the env goes on as one that never saw them."""
+    refused, plain = gym.make(env_id, **kwargs), gym.make(env_id, **kwargs)
+    try:
+        for env in (refused, plain):
+            env.reset(seed=0)
+        for bad in REFUSED_RESETS:
+            with pytest.raises((ValueError, gym.error.Error)):
+                refused.reset(**bad)
+        for _ in range(3):  # the task sampler and the goal draws continue where they were
+            a, b = refused.reset()[0], plain.reset()[0]
+            np.testing.assert_array_equal(a["observation"], b["observation"])
+            assert a["task_id"] == b["task_id"]
+    finally:
+        refused.close()
+        plain.close()
+
+
+def test_a_refused_first_reset_and_gymnasiums_checker():
+    """Gymnasium 1.4's passive env checker (added by gym.make) marks its first reset as checked before it
+    calls the env; when the env refuses that reset, every later step fails in the checker, whatever the
+    env does, so docs/quickstart.md gives the workaround. This test fails once Gymnasium fixes it: then
+    the quickstart's paragraph is to go."""
+    env = gym.make("bcmdp/Toy-v0")
+    with pytest.raises(ValueError, match="unknown task for suite Toy"):
+        env.reset(options={"task": "nope"})
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match="cannot unpack non-iterable NoneType object"):
+        env.step(np.zeros(2))
+    env.unwrapped.step(np.zeros(2))  # the env itself is fine: only the checker's record is missing
+    env.close()
+    # the workarounds: a new env after a refused first reset; a refused reset after a good one is harmless
+    env = gym.make("bcmdp/Toy-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown task for suite Toy"):
+        env.reset(options={"task": "nope"})
+    env.reset(seed=1)
+    for _ in range(3):
+        env.step(np.zeros(2))
+    env.close()
 
 
 # -- the vector env -------------------------------------------------------------------------------------

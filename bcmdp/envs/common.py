@@ -129,9 +129,12 @@ def env_tasks(suite: Suite, split: str | None, task: str | None) -> tuple[str, .
 
 
 def task_in_suite(suite: Suite, task: str) -> str:
-    """Short name of ``task``, checked to belong to ``suite``."""
-    name = get_task(task).name
-    if name not in suite.tasks:
+    """Short name of ``task``, checked to belong to ``suite`` (an unknown name is offered the suite's)."""
+    try:
+        name = get_task(task).name
+    except ValueError:
+        name = None
+    if name is None or name not in suite.tasks:
         raise unknown(f"task for suite {suite.name}", task, suite.tasks)
     return name
 
@@ -185,6 +188,24 @@ def check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> di
     for key in options:
         if key not in valid:
             raise unknown("reset option", key, valid)
+    return options
+
+
+def check_reset_options(options: Mapping[str, Any] | None, suite: Suite) -> dict[str, Any]:
+    """A checked copy of a single env's ``reset(options=...)``: the keys, the task (its short name, of
+    the suite), the variation and the goal seed. An env checks them before its reset changes anything
+    (its seed included), so a refused reset leaves the env as it was."""
+    options = check_options(options, RESET_OPTIONS)
+    if options.get("task") is not None:
+        options["task"] = task_in_suite(suite, options["task"])
+    variation = options.get("variation")
+    for task in variation if isinstance(variation, Mapping) else [""]:
+        requested_variation(options, get_task(str(task)).name if task else task)
+    goal_seed = options.get("goal_seed")
+    if goal_seed is not None and (
+        isinstance(goal_seed, bool) or not isinstance(goal_seed, int | np.integer) or goal_seed < 0
+    ):
+        raise ValueError(f"options['goal_seed'] must be an int of 0 or more, got {goal_seed!r}")
     return options
 
 

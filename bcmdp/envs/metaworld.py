@@ -34,13 +34,12 @@ from bcmdp._errors import RenderingUnavailable, unknown
 from bcmdp.context import CONTEXT_KWARGS, TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
-    RESET_OPTIONS,
     Settings,
     TaskSampler,
     check_action,
     check_goals,
     check_normalize_reward,
-    check_options,
+    check_reset_options,
     check_vector_strategy,
     checked_keywords,
     env_settings,
@@ -339,8 +338,8 @@ class MetaWorldBCMDP(gym.Env):
 
     # -- gymnasium API ----------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = check_reset_options(options, self.suite)  # before anything changes
         super().reset(seed=seed)
-        options = check_options(options, RESET_OPTIONS)
         if seed is not None:
             self.sampler.reseed()
         self._goal_seed = goal_seed_after_reset(self._goal_seed, seed, options, self.goals, self.np_random)

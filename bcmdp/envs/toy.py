@@ -52,12 +52,12 @@ from gymnasium.vector.utils import batch_space
 from bcmdp._errors import unknown
 from bcmdp.context import TaskContexts
 from bcmdp.envs.common import (
-    RESET_OPTIONS,
     Settings,
     TaskSampler,
     check_action,
     check_goals,
     check_options,
+    check_reset_options,
     check_vector_actions,
     check_vector_strategy,
     checked_keywords,
@@ -304,8 +304,8 @@ class ToyBCMDP(gym.Env):
     ) -> tuple[dict[str, Any], dict[str, Any]]:
         """Start an episode; ``options={"task": name}`` picks its task (the sampler is not advanced) and
         ``options={"variation": i}`` (or ``{"variation": {task: i}}``) its goal variation."""
+        options = check_reset_options(options, self.suite)  # before anything changes
         super().reset(seed=seed)
-        options = check_options(options, RESET_OPTIONS)
         if seed is not None:
             self.sampler.reseed()
         self._goal_seed = goal_seed_after_reset(self._goal_seed, seed, options, self.goals, self.np_random)
