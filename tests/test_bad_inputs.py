@@ -1,9 +1,11 @@
 """Bad input on every surface of bcmdp gets a clear error that names the fix, before anything is lost.
 
-One parametrised table per surface: the env, the vector env, ``evaluate``, ``bcmdp report``, the
-trainer's command line, checkpoints and the embedding cache. Each row is an input a careless or hostile
-user gave once, and the words of the error that must tell them what to do. A new class of fault gets a
-row in the table of its surface.
+One parametrised table per surface: the env, the vector env, ``evaluate`` (its command line and the
+policy's failures), ``bcmdp report``, the trainer's command line, the sweep (its files and the run folders
+it meets, in its plan, its report and ``adopt``), ``adopt``, checkpoints (damaged ones from ``--resume``
+and ``evaluate``) and the embedding cache. Each row is an input a careless or hostile user gave once, and
+the words of the error that must tell them what to do. A new class of fault gets a row in the table of
+its surface; docs/design.md lists the faults and the tests that show each promise.
 """
 
 from __future__ import annotations

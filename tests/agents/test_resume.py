@@ -1,10 +1,15 @@
-"""Exact resume: a toy run interrupted by Ctrl-C and resumed matches an uninterrupted one step for step."""
+"""Exact resume: a toy run interrupted by Ctrl-C (or killed with SIGKILL) and resumed matches an
+uninterrupted one step for step."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
+import subprocess
+import sys
+import time
 import warnings
 
 import gymnasium as gym
@@ -14,6 +19,7 @@ import torch
 
 import bcmdp  # noqa: F401
 from agents.checkpoint import load_checkpoint, save_checkpoint
+from agents.sweep.state import latest_step
 from agents.trainer import TrainConfig, Trainer
 from tests._runs import tiny_config
 
@@ -178,3 +184,40 @@ def test_a_run_records_where_it_trained_and_says_when_a_resume_changes_precision
     runtimes = json.loads((run / "config.json").read_text())["runtimes"]
     stretches = [(r["from_step"], r["precision"]) for r in runtimes]
     assert stretches == [(0, other), (stopped_at, first["precision"])]
+
+
+def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path):
+    """A real SIGKILL of `python -m agents.train` between two checkpoints (nothing is flushed, no handler
+    runs): the resume starts from the last checkpoint, drops what the killed run logged after it, and ends
+    with the records and logs of a run left alone."""
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "care-toy", "--steps-per-task", "200", "--seed", "2"]
+    argv += ["--eval-every", "100", "--eval-episodes", "2", "--checkpoint-every", "100"]
+    argv += ["--goals", "resample"]
+    argv += ["--no-progress", "--no-interpret", "--no-tensorboard", *[a for o in TINY for a in ("--set", o)]]
+    train = [sys.executable, "-m", "agents.train", *argv]
+    killed, alone = tmp_path / "killed", tmp_path / "alone"
+    proc = subprocess.Popen([*train, "--run-dir", str(killed)], stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while (latest_step(killed) or 0) < 150 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    kept = load_checkpoint(killed)["counters"]["step"]
+    assert kept == 100 and latest_step(killed) > kept  # it had logged past its last checkpoint
+
+    resume = [sys.executable, "-m", "agents.train", "--resume", str(killed), "--no-progress"]
+    assert subprocess.run(resume, stdout=subprocess.DEVNULL).returncode == 0
+    assert subprocess.run([*train, "--run-dir", str(alone)], stdout=subprocess.DEVNULL).returncode == 0
+    a, b = (json.loads((run / "eval-all.json").read_text()) for run in (killed, alone))
+    assert a["tasks"] == b["tasks"] and a["time_series"] == b["time_series"]
+
+    def episodes(run):  # train.csv without its timing columns
+        timing = ("wall_s", "env_steps_per_s", "updates_per_s")
+        rows = csv.DictReader((run / "train.csv").read_text().splitlines())
+        return [{k: v for k, v in r.items() if k not in timing} for r in rows]
+
+    assert episodes(killed) == episodes(alone) and len(episodes(alone)) == 4  # each episode once, same losses
