@@ -23,8 +23,14 @@ from typing import Any
 
 from agents.sweep.paper import CARE, SYSTEMS, PaperTable, family, paper_row, paper_table
 from agents.sweep.results import ResultsError, Run, find_runs
-from bcmdp.evaluation import Comparison, compare, plot_learning_curves, plot_task_heatmap, welch_ttest
-from bcmdp.evaluation.report import ReportError
+from bcmdp.evaluation import (
+    Comparison,
+    ReportError,
+    compare,
+    plot_learning_curves,
+    plot_task_heatmap,
+    welch_ttest,
+)
 from bcmdp.io import atomic_write
 
 BETTER, WORSE = "*", "°"

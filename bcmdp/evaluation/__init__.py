@@ -51,7 +51,13 @@ from bcmdp.evaluation.records import (
     validate_record,
     with_time_series,
 )
-from bcmdp.evaluation.report import Comparison, compare, plot_learning_curves, plot_task_heatmap
+from bcmdp.evaluation.report import (
+    Comparison,
+    ReportError,
+    compare,
+    plot_learning_curves,
+    plot_task_heatmap,
+)
 from bcmdp.evaluation.stats import (
     final_and_best,
     iqm,
@@ -81,6 +87,7 @@ __all__ = [
     "PolicyLoadError",
     "EvaluationProtocol",
     "RandomPolicy",
+    "ReportError",
     "ResultFileError",
     "SB3Policy",
     "VideoRecorder",
