@@ -73,9 +73,35 @@ def test_report_with_time_series_draws_learning_curves(tmp_path) -> None:
     )
     md = (tmp_path / "report.md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| learner"))
-    assert "| 0.000 ± 0.000 |" in row and "| 1.000 ± 0.000 (2000) |" in row  # final vs best, both shown
-    assert "best mean over training" in md
+    assert "| 0.000 ± 0.000 |" in row and "| 1.000 ± 0.000 † (2000) |" in row  # final vs best, both shown
+    assert "best mean over training, every evaluation (steps/task)" in md  # too short for 10,000 steps
+    assert "† Best over training over fewer than 10 seeds: biased upward" in md
     assert (tmp_path / "Toy-ZS-v0_test_metaworld_curves.png").stat().st_size > 10_000
+
+
+def test_report_gives_the_best_over_training_at_both_cadences(tmp_path) -> None:
+    """Records evaluated every 10,000 steps per task (150-step episodes): the best over training at the
+    paper's cadence and at the released loop's (0, 30,000, 60,000), from the same records."""
+    from bcmdp.envs.toy import oracle_action
+    from bcmdp.evaluation import evaluate, save_result, training_record
+
+    scale = {0: 0.0, 10050: 0.0, 20100: 0.0, 30000: 0.0, 40050: 1.0, 50100: 0.0, 60000: 0.0}
+    for seed in range(2):
+        evals = [
+            (steps, evaluate(lambda o, s=s: s * oracle_action(o), "Toy-ZS-v0", split="test", seed=seed))
+            for steps, s in scale.items()
+        ]
+        save_result(training_record(evals), tmp_path / f"learner_{seed}.json")
+    files = [str(tmp_path / f"learner_{s}.json") for s in range(2)]
+    assert run("report", *files, "--out", str(tmp_path), "--no-plots") == 0
+    md = (tmp_path / "report.md").read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| method"))
+    assert "every 10,000 steps (the paper's cadence)" in header and "every 30,000 steps" in header
+    assert "every evaluation" not in header  # the same points as the paper's cadence
+    cells = [c.strip() for c in next(line for line in md.splitlines() if line.startswith("| ")
+             and not line.startswith("| method")).split("|")]  # fmt: skip
+    assert cells[6] == "1.000 ± 0.000 † (40050)"
+    assert cells[7].endswith("† (0)") and not cells[7].startswith("1.000")  # never at 40,050
 
 
 def test_report_keeps_different_protocols_apart(tmp_path) -> None:

@@ -122,11 +122,16 @@ TABLES: tuple[PaperTable, ...] = (
 """Every table of the paper that compares methods at a budget (the ablation tables are left out: no
 preset builds their rows)."""
 
+MT_SAC_ONE_HOT = "Multi-task SAC + one-hot id (not in the paper)"
+NOT_IN_PAPER = (MT_SAC_ONE_HOT,)
+"""Systems the report names although no table of the paper has them."""
+
 SYSTEMS = {
-    # bcmdp's multi-task SAC (one-hot task id, as Meta-World's MT-SAC that the paper cites) and the
-    # released code's state-only baseline both stand for the paper's "Multi-task SAC"
-    "sac": MT_SAC,
+    # the released command of the paper's "Multi-task SAC" row (agent=state_sac: the identity encoder,
+    # no task encoder) gives the networks the state alone
     "sac-notask": MT_SAC,
+    # Meta-World's MT-SAC appends a one-hot task id: a row the paper does not have
+    "sac": MT_SAC_ONE_HOT,
     "sac-te": MT_SAC_TE,
     "mh-sac": MH_SAC,
     "pcgrad": PCGRAD,
@@ -137,7 +142,8 @@ SYSTEMS = {
     "care-mlp-critic": CARE,
     "sac-single": PER_TASK,
 }
-"""Preset family (a preset's name without ``-toy`` / ``-mt10`` / ``-mt50``) -> the paper's row."""
+"""Preset family (a preset's name without ``-toy`` / ``-mt10`` / ``-mt50``) -> the system it runs: a row
+of the paper's tables, or one of :data:`NOT_IN_PAPER`."""
 
 SUITE_SUFFIXES = ("-toy", "-mt10", "-mt50")
 
@@ -157,7 +163,13 @@ def paper_table(env_id: str, split: str, steps_per_task: int) -> PaperTable | No
     )
 
 
+def system(preset: str) -> str | None:
+    """The system ``preset`` runs (:data:`SYSTEMS`), or None for a preset of no listed system."""
+    return SYSTEMS.get(family(preset))
+
+
 def paper_row(table: PaperTable | None, preset: str) -> PaperRow | None:
-    """The paper's row of ``table`` that ``preset`` runs, or None."""
-    system = SYSTEMS.get(family(preset))
-    return table.row(system) if table is not None and system is not None else None
+    """The paper's row of ``table`` that ``preset`` runs, or None (no such table, or not that system's
+    row: ``sac-*`` is in none)."""
+    name = system(preset)
+    return table.row(name) if table is not None and name is not None else None

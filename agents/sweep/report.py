@@ -3,8 +3,9 @@
 Runs are grouped by (env id, evaluated split, budget, experiment), then by evaluation protocol (records
 measured differently never share a table: ``bcmdp.evaluation.compare``); within a table each method is a
 row and each run one seed. A row gives, over seeds, the paper's statistic (the best mean over training:
-the highest mean across evaluation points, with the standard error there) and the final one (each seed's
-last evaluation), each with Welch's t-test against the reference method (the suite's CARE unless told),
+the highest mean across evaluation points, with the standard error there; at the paper's cadence and at
+the released loop's, from the same records, ``bcmdp.evaluation.best_cadences``) and the final one (each
+seed's last evaluation), each with Welch's t-test against the reference method (the suite's CARE unless told),
 the IQM of the final per-task success with its stratified-bootstrap interval, and the paper's own number
 where the table matches one of the paper's (:mod:`agents.sweep.paper`). Every statistic comes from
 ``bcmdp.evaluation`` (one home); this module only arranges them.
@@ -19,9 +20,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from agents.sweep.paper import CARE, SYSTEMS, PaperTable, family, paper_row, paper_table
+from agents.sweep.paper import CARE, NOT_IN_PAPER, PaperTable, family, paper_row, paper_table, system
 from agents.sweep.results import ResultsError, Run, find_runs
-from bcmdp.evaluation import Comparison, compare, plot_learning_curves, plot_task_heatmap, welch_ttest
+from bcmdp.evaluation import (
+    CADENCE_NAMES,
+    FEW_SEEDS,
+    FEW_SEEDS_NOTE,
+    PAPER_SEEDS,
+    Comparison,
+    best_cadences,
+    best_figure,
+    compare,
+    few_seeds,
+    plot_learning_curves,
+    plot_task_heatmap,
+    welch_ttest,
+)
 from bcmdp.io import atomic_write
 
 BETTER, WORSE = "*", "°"
@@ -63,7 +77,7 @@ class Table:
 def default_reference(methods: Sequence[str], presets: Mapping[str, str]) -> str | None:
     """The method the t-tests compare against: the one running the paper's CARE preset family
     (``care``) if present, else the shortest-named CARE variant, else none."""
-    cares = [m for m in methods if SYSTEMS.get(family(presets[m])) == CARE]
+    cares = [m for m in methods if system(presets[m]) == CARE]
     exact = [m for m in cares if family(presets[m]) == "care" and m == presets[m]]
     pool = exact or cares
     return min(pool, key=lambda m: (len(m), m)) if pool else None
@@ -140,46 +154,47 @@ def _pm(mean: float, se: float, digits: int = 2) -> str:
 def table_markdown(table: Table) -> list[str]:
     comp = table.comparison
     ref_row = next((r for r in comp.rows if r.method == table.reference), None)
-    header = [
-        "method",
-        "seeds",
-        "best mean over training (the paper's statistic)",
-        "at step",
-        "final",
-        "IQM of final per-task success [95% CI]",
-    ]
+    cadences = best_cadences([r.figures for r in comp.rows])
+    header = ["method", "seeds"]
+    for cadence in cadences:
+        header += [f"best mean over training, {CADENCE_NAMES[cadence]}", "at step"]
+    header += ["final", "IQM of final per-task success [95% CI]"]
     if table.paper is not None:
-        header.append(f"paper (`{table.paper.label}`, 10 seeds)")
+        header.append(f"paper (`{table.paper.label}`, {PAPER_SEEDS} seeds)")
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
     for row in comp.rows:
-        best, final = row.figures["best"], row.figures["final"]
+        final = row.figures["final"]
         is_ref = row is ref_row
-        ref_best = (
-            ref_row.figures["best"]["values"] if ref_row and ref_row.figures["best"] and not is_ref else None
-        )
-        ref_final = ref_row.figures["final"]["values"] if ref_row and not is_ref else None
         name = f"{row.method} (ref)" if is_ref else row.method
         cells = [name, str(final["n_seeds"])]
-        if best is not None:
-            mark, _ = _marker(best["values"], ref_best)
-            cells += [
-                _pm(best["mean"], best["stderr"]) + (f" {mark}" if mark else ""),
-                f"{best['steps_per_task']:,}",
-            ]
-        else:
-            cells += ["n/a", ""]
+        for cadence in cadences:
+            best = best_figure(row.figures, cadence)
+            ref_best = best_figure(ref_row.figures, cadence) if ref_row and not is_ref else None
+            if best is None:
+                cells += ["n/a", ""]
+                continue
+            mark, _ = _marker(best["values"], ref_best["values"] if ref_best else None)
+            marks = "".join(f" {m}" for m in (mark, FEW_SEEDS if few_seeds(best) else "") if m)
+            cells += [_pm(best["mean"], best["stderr"]) + marks, f"{best['steps_per_task']:,}"]
+        ref_final = ref_row.figures["final"]["values"] if ref_row and not is_ref else None
         mark, _ = _marker(final["values"], ref_final)
         cells.append(_pm(final["mean"], final["stderr"]) + (f" {mark}" if mark else ""))
         cells.append(f"{row.iqm:.2f} [{row.iqm_ci[0]:.2f}, {row.iqm_ci[1]:.2f}]")
         if table.paper is not None:
-            paper = paper_row(table.paper, table.runs[row.method][0].preset)
-            cells.append(
-                f"{_pm(paper.mean, paper.stderr)}{' *' if paper.marked else ''} ({paper.system})"
-                if paper
-                else ""
-            )
+            cells.append(_paper_cell(table.paper, table.runs[row.method][0].preset))
         lines.append("| " + " | ".join(cells) + " |")
+    if any(few_seeds(best_figure(r.figures, c)) for r in comp.rows for c in cadences):
+        lines += ["", FEW_SEEDS_NOTE]
     return lines
+
+
+def _paper_cell(paper: PaperTable, preset: str) -> str:
+    """The paper's figure for the row ``preset`` runs; the system's name where the paper has no such row."""
+    row = paper_row(paper, preset)
+    if row is not None:
+        return f"{_pm(row.mean, row.stderr)}{' *' if row.marked else ''} ({row.system})"
+    name = system(preset)
+    return f"none: {name}" if name in NOT_IN_PAPER else ""
 
 
 def _wall(run: Run) -> str:
@@ -197,13 +212,19 @@ def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfini
         "",
         "Success is the fraction of evaluation episodes solved at any step, averaged over the split's tasks; "
         "each run is one seed. **Best mean over training**: the highest mean over seeds across evaluation "
-        "points, with the standard error over seeds at that point (the CARE paper's statistic; optimistic). "
+        "points, with the standard error over seeds at that point (the CARE paper's statistic; optimistic), "
+        "at the paper's stated cadence (every 10,000 steps per task) and at the released code's effective "
+        "one (every 30,000: its loop evaluates only at multiples of both its 150-step episodes and 10,000), "
+        "both from the same records (at every evaluation where the runs are too short for those); "
+        f"`{FEW_SEEDS}`: taken over fewer than the paper's {PAPER_SEEDS} seeds, so biased upward against it. "
         "**Final**: mean ± standard error over seeds of each seed's last evaluation. Markers: `*` the "
         "reference method (ref) is better by Welch's two-sided t-test at p < 0.05 on those per-seed values "
         f"(the paper's mark), `{WORSE}` this method is better than the reference. **IQM**: interquartile "
         "mean of all (seed, task) final success rates with a 95% stratified bootstrap interval (Agarwal et "
         "al. 2021). **Paper**: the paper's best mean ± s.e. over its 10 seeds for the row the preset runs, "
-        "its `*` as printed; its runs used Meta-World v1 (see docs/fidelity.md).",
+        "its `*` as printed; its runs used Meta-World v1 (see docs/fidelity.md). The paper's \"Multi-task "
+        "SAC\" is the state-only `sac-notask-*` (its released command gives the network no task input); "
+        "`sac-*`, which reads a one-hot task id, is a row the paper does not have.",
     ]
     for table in tables:
         comp = table.comparison

@@ -52,6 +52,15 @@ from bcmdp.evaluation.records import (
 )
 from bcmdp.evaluation.report import Comparison, compare, plot_learning_curves, plot_task_heatmap
 from bcmdp.evaluation.stats import (
+    CADENCE_NAMES,
+    CADENCES,
+    FEW_SEEDS,
+    FEW_SEEDS_NOTE,
+    PAPER_SEEDS,
+    best_cadences,
+    best_figure,
+    best_over_training,
+    few_seeds,
     final_and_best,
     iqm,
     mean_stderr,
@@ -62,8 +71,13 @@ from bcmdp.evaluation.stats import (
 from bcmdp.evaluation.video import VideoRecorder, check_video_dependencies, video_name
 
 __all__ = [
+    "CADENCES",
+    "CADENCE_NAMES",
     "DEFAULT_PROTOCOL",
+    "FEW_SEEDS",
+    "FEW_SEEDS_NOTE",
     "N_VARIATIONS",
+    "PAPER_SEEDS",
     "PROTOCOLS",
     "SCHEMA",
     "SCHEMA_FILE",
@@ -85,11 +99,15 @@ __all__ = [
     "VideoRecorder",
     "ZeroPolicy",
     "as_policy",
+    "best_cadences",
+    "best_figure",
+    "best_over_training",
     "check_settings",
     "check_video_dependencies",
     "comparable",
     "compare",
     "evaluate",
+    "few_seeds",
     "final_and_best",
     "get_protocol",
     "iqm",

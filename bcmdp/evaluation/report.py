@@ -7,7 +7,9 @@ the way in (:func:`bcmdp.evaluation.validate_record`: rates consistent with the 
 tasks exactly once). Within a comparison, records are grouped by ``method``; each record is one
 seed. The Markdown table has the paper's shape (method, success mean +- standard error, significance
 mark) plus the IQM with its 95% stratified-bootstrap interval and, when time series are present, the
-best mean over training, labelled as such.
+best mean over training at the paper's cadence and the released loop's (or at every evaluation where
+the records are too short for those), labelled as such, with ``stats.FEW_SEEDS`` beside each taken
+over fewer seeds than the paper's.
 """
 
 from __future__ import annotations
@@ -146,6 +148,11 @@ def _pm(mean: float, se: float) -> str:
     return f"{mean:.3f} ± {se:.3f}" if math.isfinite(se) else f"{mean:.3f} ± n/a"
 
 
+def _best_cell(best: Mapping[str, Any]) -> str:
+    few = f" {stats.FEW_SEEDS}" if stats.few_seeds(best) else ""
+    return f"{_pm(best['mean'], best['stderr'])}{few} ({best['steps_per_task']})"
+
+
 def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str]] | None = None) -> str:
     """The report as Markdown: one section and table per comparison."""
     lines = ["# Evaluation report", ""]
@@ -153,17 +160,20 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
         "Success is the fraction of episodes solved at any step, averaged over the split's tasks; each "
         "record is one seed. **final**: mean ± standard error over seeds of each seed's last evaluation. "
         "**best mean over training**: the highest mean over seeds across evaluation points (the CARE paper's "
-        "figure; optimistic, shown only where time series exist). **IQM**: interquartile mean of all "
-        f"(seed, task) success rates with a 95% stratified bootstrap interval ({BOOTSTRAP_REPS} resamples, "
-        "Agarwal et al. 2021). `*`: Welch's two-sided t-test against the reference method (marked ref) on "
-        "the final per-seed success gives p < 0.05."
+        "figure; optimistic, shown only where time series exist), at the paper's cadence (every 10,000 steps "
+        "per task) and at the released code's effective one (every 30,000: its loop evaluates only at "
+        "multiples of both its 150-step episodes and 10,000), both from the same records, or at every "
+        f"evaluation where the records are too short for those; `{stats.FEW_SEEDS}`: over fewer than the "
+        f"paper's {stats.PAPER_SEEDS} seeds, so biased upward against its figure. **IQM**: interquartile "
+        "mean of all (seed, task) success rates with a 95% stratified bootstrap interval "
+        f"({BOOTSTRAP_REPS} resamples, Agarwal et al. 2021). `*`: Welch's two-sided t-test against the "
+        "reference method (marked ref) on the final per-seed success gives p < 0.05."
     )
     for comp in comparisons:
         lines += ["", f"## {comp.title}", ""]
-        has_best = any(r.figures["best"] is not None for r in comp.rows)
+        cadences = stats.best_cadences([r.figures for r in comp.rows])
         header = ["method", "seeds", "success (final, mean ± stderr)", "sig.", "p vs ref"]
-        if has_best:
-            header.append("best mean over training (steps/task)")
+        header += [f"best mean over training, {stats.CADENCE_NAMES[c]} (steps/task)" for c in cadences]
         header.append("IQM [95% CI]")
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + "|".join(["---"] * len(header)) + "|")
@@ -175,15 +185,15 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
                 mark = "*" if row.significant else ""
                 pval = f"{row.pvalue:.3g}" if row.pvalue is not None else "n/a (< 2 seeds)"
             cells = [_md(row.method), str(final["n_seeds"]), _pm(final["mean"], final["stderr"]), mark, pval]
-            if has_best:
-                best = row.figures["best"]
-                cells.append(
-                    f"{_pm(best['mean'], best['stderr'])} ({best['steps_per_task']})" if best else "n/a"
-                )
+            for cadence in cadences:
+                best = stats.best_figure(row.figures, cadence)
+                cells.append(_best_cell(best) if best else "n/a")
             cells.append(f"{row.iqm:.3f} [{row.iqm_ci[0]:.3f}, {row.iqm_ci[1]:.3f}]")
             lines.append("| " + " | ".join(cells) + " |")
         p = comp.protocol
         overrides = p.get("overrides") or {}
+        if any(stats.few_seeds(stats.best_figure(r.figures, c)) for r in comp.rows for c in cadences):
+            lines += ["", stats.FEW_SEEDS_NOTE]
         lines += [
             "",
             f"Protocol `{p['name']}`"

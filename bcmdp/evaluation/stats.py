@@ -10,7 +10,8 @@
 - :func:`performance_profile`: the fraction of (run, task) scores above each threshold.
 - :func:`final_and_best`: the "final" figure (mean over seeds of each seed's last evaluation) and the
   "best mean over training" (the maximum over evaluation points of the mean over seeds: the paper's
-  reported number), always returned labelled.
+  reported number), always returned labelled, over every evaluation point and at each cadence of
+  :data:`CADENCES` (:func:`best_over_training`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,33 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 SIGNIFICANCE_LEVEL = 0.05
+
+PAPER_SEEDS = 10
+"""Seeds behind every figure of the CARE paper's tables. A best over training taken over fewer seeds is
+biased upward against the paper's: the maximum over evaluation points of a noisier mean is higher in
+expectation."""
+PAPER_CADENCE = 10_000
+"""The paper's stated evaluation cadence: every 10,000 env steps per task."""
+RELEASED_CADENCE = 30_000
+"""The released code's effective cadence: its loop (facebookresearch/mtrl, ``mtrl/experiment/
+multitask.py``, ``Experiment.run``) evaluates only at a step that starts an episode (``step %
+max_episode_steps == 0``, 150 steps) and is a multiple of ``eval_freq`` (10,000): every lcm(150, 10,000)
+= 30,000 steps per task."""
+CADENCES = (PAPER_CADENCE, RELEASED_CADENCE)
+"""The cadences every report gives the best over training at, besides every evaluation point."""
+FEW_SEEDS = "†"
+"""The mark beside a best over training taken over fewer than :data:`PAPER_SEEDS` seeds."""
+FEW_SEEDS_NOTE = (
+    f"{FEW_SEEDS} Best over training over fewer than {PAPER_SEEDS} seeds: biased upward against the CARE "
+    f"paper's {PAPER_SEEDS}-seed figure (the maximum over evaluation points of a noisier mean is higher in "
+    "expectation)."
+)
+"""What :data:`FEW_SEEDS` means, for the line under a table that has it."""
+CADENCE_NAMES = {
+    None: "every evaluation",
+    PAPER_CADENCE: "every 10,000 steps (the paper's cadence)",
+    RELEASED_CADENCE: "every 30,000 steps (the released loop's)",
+}
 
 
 def mean_stderr(values: ArrayLike) -> tuple[float, float]:
@@ -218,31 +246,93 @@ def learning_curves(records: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, n
     return np.asarray(common), np.asarray(rows, dtype=np.float64)
 
 
+def at_cadence(steps: Sequence[int], every: int) -> list[int]:
+    """Indices of the evaluation points a run evaluated every ``every`` steps per task would have: for
+    each multiple ``m`` of ``every`` up to the last point, the first point at or after ``m`` and before
+    ``m + every`` (a trainer evaluates at the first episode boundary after each multiple: 10,050 for
+    10,000 with 150-step episodes). Empty when some such interval holds no point (records made at a
+    coarser cadence do not have that one)."""
+    first: dict[int, int] = {}
+    for i, step in enumerate(steps):
+        first.setdefault(int(step) // every, i)
+    if not first or sorted(first) != list(range(max(first) + 1)):
+        return []
+    return [first[m] for m in sorted(first)]
+
+
+def best_over_training(
+    records: Sequence[Mapping[str, Any]], every: int | None = None
+) -> dict[str, Any] | None:
+    """The maximum over evaluation points of the mean over seeds (the CARE paper's "best mean"), with the
+    standard error over seeds there, the step it was reached, the seeds' values there and the points it
+    was taken over (``steps``).
+
+    ``every``: only the points at that cadence (:func:`at_cadence`); None: every point the records share.
+    None when the records hold no shared time series, or (with ``every``) fewer than two points at that
+    cadence: one point is no maximum over training."""
+    curves = learning_curves(records)
+    if curves is None:
+        return None
+    steps, success = curves
+    if every is not None:
+        keep = at_cadence(steps.tolist(), every)
+        if len(keep) < 2:
+            return None
+        steps, success = steps[keep], success[:, keep]
+    means = success.mean(axis=0)
+    i = int(np.argmax(means))
+    _, se = mean_stderr(success[:, i])
+    return {
+        "label": "best mean over training",
+        "cadence": every,
+        "mean": float(means[i]),
+        "stderr": se,
+        "steps_per_task": int(steps[i]),
+        "n_seeds": len(records),
+        "values": success[:, i].tolist(),
+        "steps": steps.tolist(),
+    }
+
+
 def final_and_best(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """The two figures a method can be reported by, each labelled, over its records (one per seed).
+    """The figures a method can be reported by, each labelled, over its records (one per seed).
 
     ``final``: mean +- standard error over seeds of each record's own (last) evaluation. ``best``: the
-    maximum over evaluation points of the mean over seeds (the CARE paper's "best mean"), with the standard
-    error at that point and the step it was reached; None when the records hold no shared time series.
+    best mean over training over every shared evaluation point; ``best_every``: ``{cadence: the same at
+    that cadence}`` for each of :data:`CADENCES` (:func:`best_over_training`; None where the records do
+    not support it).
     """
     finals = [float(r["overall"]["success_rate"]) for r in records]
     mean, se = mean_stderr(finals)
-    out: dict[str, Any] = {
+    return {
         "final": {"label": "final", "mean": mean, "stderr": se, "n_seeds": len(finals), "values": finals},
-        "best": None,
+        "best": best_over_training(records),
+        "best_every": {every: best_over_training(records, every) for every in CADENCES},
     }
-    curves = learning_curves(records)
-    if curves is not None:
-        steps, success = curves
-        means = success.mean(axis=0)
-        i = int(np.argmax(means))
-        _, se_best = mean_stderr(success[:, i])
-        out["best"] = {
-            "label": "best mean over training",
-            "mean": float(means[i]),
-            "stderr": se_best,
-            "steps_per_task": int(steps[i]),
-            "n_seeds": len(records),
-            "values": success[:, i].tolist(),
-        }
-    return out
+
+
+def best_cadences(figures: Sequence[Mapping[str, Any]]) -> list[int | None]:
+    """The best-over-training figures a table of rows with these :func:`final_and_best` figures shows, by
+    cadence: each of :data:`CADENCES` that some row supports, after it every evaluation point (None)
+    unless those are, in every row, the paper cadence's points."""
+    shown: list[int | None] = [c for c in CADENCES if any(f["best_every"][c] for f in figures)]
+
+    def points(f: Mapping[str, Any], every: int | None) -> list[int] | None:
+        best = f["best"] if every is None else f["best_every"][every]
+        return None if best is None else best["steps"]
+
+    same = PAPER_CADENCE in shown and all(points(f, None) == points(f, PAPER_CADENCE) for f in figures)
+    if any(f["best"] for f in figures) and not same:
+        shown.append(None)
+    return shown
+
+
+def best_figure(figures: Mapping[str, Any], every: int | None) -> dict[str, Any] | None:
+    """The best over training of :func:`final_and_best`'s ``figures`` at cadence ``every`` (None: every
+    evaluation point)."""
+    return figures["best"] if every is None else figures["best_every"][every]
+
+
+def few_seeds(best: Mapping[str, Any] | None) -> bool:
+    """Whether a best over training (:func:`best_over_training`) is over fewer seeds than the paper's."""
+    return best is not None and best["n_seeds"] < PAPER_SEEDS

@@ -30,7 +30,16 @@ from agents.sweep.grid import (
     parse_budget,
     parse_seeds,
 )
-from agents.sweep.paper import CARE, MT_SAC, paper_row, paper_table
+from agents.sweep.paper import (
+    CARE,
+    MT_SAC,
+    MT_SAC_ONE_HOT,
+    NOT_IN_PAPER,
+    TABLES,
+    paper_row,
+    paper_table,
+    system,
+)
 from agents.sweep.report import BETTER, WORSE, _marker, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
@@ -189,7 +198,10 @@ def test_paper_numbers_and_markers():
     table = paper_table("bcmdp/MT10-v0", "all", 100_000)
     assert table is not None and table.label == "table::mt10::care_100k"
     assert paper_row(table, "care-mtrl-mt10").system == CARE and paper_row(table, "care-mt10").mean == 0.36
-    assert paper_row(table, "sac-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    # the paper's multi-task SAC is the state-only network; the one-hot id is a row the paper lacks
+    assert paper_row(table, "sac-notask-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    assert paper_row(table, "sac-mt10") is None and system("sac-mt10") == MT_SAC_ONE_HOT in NOT_IN_PAPER
+    assert all(t.row(MT_SAC_ONE_HOT) is None for t in TABLES)
     assert paper_table("bcmdp/Toy-v0", "all", 100_000) is None
     assert paper_table("bcmdp/MT10-ZS-v0", "test", 2_000_000).row(CARE).mean == 0.3
     # the reference first: `*` when it is better, `°` when the row is, nothing when the test says neither
@@ -358,6 +370,29 @@ def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_
         f"docs/results.md is not the report of docs/results/{folder}; rerun the report:\n"
         + "\n".join(missing)
     )
+
+
+def _table_rows(md: str) -> dict[str, list[str]]:
+    rows = [line.strip("|").split(" | ") for line in md.splitlines() if line.startswith("| ")]
+    return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}
+
+
+def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
+    """The committed MT10 records: the best over training at the paper's cadence (every 10,000 steps) and
+    at the released loop's (every 30,000), from the same records, each marked as biased upward (3 seeds,
+    not 10); ``sac-mt10`` set beside no paper row."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10"
+    md = write_sweep_report([records], tmp_path, plots=False).read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| method"))
+    assert "best mean over training, every 10,000 steps (the paper's cadence) | at step" in header
+    assert "best mean over training, every 30,000 steps (the released loop's) | at step" in header
+    rows = _table_rows(md)
+    care, sac = rows["care-mt10 (ref)"], rows["sac-mt10"]
+    assert care[1] == "3" and care[2:6] == ["0.37 ± 0.033 †", "100,050", "0.27 ± 0.033 †", "90,000"]
+    assert sac[1] == "3" and sac[2:6] == ["0.37 ± 0.067 †", "60,000", "0.37 ± 0.067 †", "60,000"]
+    assert sac[-1] == "none: Multi-task SAC + one-hot id (not in the paper)"
+    assert care[-1] == "0.36 ± 0.035 (CARE (SAC + Metadata + ME))"
+    assert "† Best over training over fewer than 10 seeds: biased upward against the CARE paper's" in md
 
 
 def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path):

@@ -148,3 +148,41 @@ def test_final_and_best_mean_over_training_by_hand() -> None:
     # best is the max of the MEAN curve, not the mean of each seed's max (0.8, 0.6, 0.9)
     assert best["mean"] < np.mean([0.8, 0.6, 0.9])
     assert stats.final_and_best([_record(0, 0.4, None), _record(1, 0.5, None)])["best"] is None
+
+
+MT10_STEPS = [0, 10050, 20100, 30000, 40050, 50100, 60000, 70050]
+"""Where a 150-step-episode trainer evaluating every 10,000 steps per task records."""
+
+
+def test_best_over_training_at_the_papers_and_the_released_loops_cadence_by_hand() -> None:
+    curves = [
+        [0.0, 0.1, 0.3, 0.2, 0.9, 0.4, 0.5, 0.3],
+        [0.1, 0.1, 0.2, 0.4, 0.7, 0.5, 0.5, 0.4],
+    ]  # mean: 0.05 0.1 0.25 0.3 0.8 0.45 0.5 0.35
+    records = [_record(i, c[-1], list(zip(MT10_STEPS, c))) for i, c in enumerate(curves)]
+    out = stats.final_and_best(records)
+    paper, released = out["best_every"][10_000], out["best_every"][30_000]
+    assert (paper["steps_per_task"], paper["mean"]) == (40050, pytest.approx(0.8))
+    assert paper["steps"] == MT10_STEPS and paper["values"] == [0.9, 0.7]
+    # the released loop evaluates at 0, 30,000 and 60,000 only: its best is 0.5, at 60,000
+    assert released["steps"] == [0, 30000, 60000]
+    assert (released["steps_per_task"], released["mean"]) == (60000, pytest.approx(0.5))
+    assert released["stderr"] == pytest.approx(sps.sem([0.5, 0.5]))
+    assert out["best"]["mean"] == pytest.approx(0.8) and stats.few_seeds(paper)
+    assert not stats.few_seeds({**paper, "n_seeds": stats.PAPER_SEEDS})
+    # the same points as the paper's cadence: no third column
+    assert stats.best_cadences([out]) == [10_000, 30_000]
+
+
+def test_cadences_a_record_cannot_support_give_no_figure() -> None:
+    toy = [_record(i, 0.5, [(s, 0.1 * i + s / 4000) for s in range(0, 2001, 100)]) for i in range(3)]
+    out = stats.final_and_best(toy)
+    assert out["best_every"] == {10_000: None, 30_000: None}  # one point (step 0) at either cadence
+    assert out["best"]["steps_per_task"] == 2000 and stats.best_cadences([out]) == [None]
+    coarse = [_record(0, 0.5, [(0, 0.1), (20_000, 0.4), (40_000, 0.3)])]
+    assert stats.at_cadence([0, 20_000, 40_000], 10_000) == []  # no point in (10,000, 20,000)
+    assert stats.final_and_best(coarse)["best_every"][10_000] is None
+    fine = [_record(0, 0.5, [(s, 0.9 if s == 5_000 else 0.1) for s in range(0, 60_001, 5_000)])]
+    out = stats.final_and_best(fine)
+    assert out["best"]["mean"] == 0.9 and out["best_every"][10_000]["mean"] == pytest.approx(0.1)
+    assert stats.best_cadences([out]) == [10_000, 30_000, None]
