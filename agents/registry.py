@@ -63,6 +63,8 @@ _MTRL_CARE = {
     "context_losses": ("critic",),  # task_encoder_cfg.losses_to_train: the critic (of the SAC losses)
     "encoder_losses": ("critic",),  # the actor reads a detached encoder
     "detach_attention_input": False,  # the yaml's should_detach_task-encoding is never read
+    "actor_attention": "untrained",  # the actor's own AttentionBasedExperts, in no optimiser (sac.py)
+    "target_context": "online",  # the target critic reads the online task encoder (Agent._get_target_V)
     "encoder_tau": 0.05,
     "init": "xavier_uniform",
     "log_std_bounding": "tanh",

@@ -9,6 +9,8 @@ from agents.care.manual import MAPPINGS
 from agents.sac.parts import LOSSES
 
 ATTENTIONS = ("dot", "mlp", "manual")
+ACTOR_ATTENTIONS = ("shared", "untrained")
+TARGET_CONTEXTS = ("copy", "online")
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,18 @@ class CAREConfig(ContextConfig):
     share_encoders: bool = True
     """One encoder stack (context encoder + mixture) read by actor and critic (paper and ref). False
     gives the actor its own stack, trained by the actor loss only, and the critic its own."""
+    actor_attention: str = "shared"
+    """Whose attention weights the actor's encoding uses (``attention="mlp"``): ``"shared"``, the one
+    attention of the shared encoder, trained with it (bcmdp); ``"untrained"``, an attention MLP of the
+    actor's own, initialised like the rest and trained by no loss, over the shared experts and context
+    encoding, all read without gradient (the released code: the actor's mixture encoder has its own
+    ``AttentionBasedExperts``, only its experts are tied to the critic's, and the actor's optimiser gets
+    ``actor.model``'s parameters alone; docs/fidelity.md, row 14)."""
+    target_context: str = "copy"
+    """What the target encoder (the critic target's encoding of the next observation) reads the context
+    through: ``"copy"``, its own Polyak copy of the context encoder (bcmdp); ``"online"``, the online
+    context encoder, with the experts, attention and mixture still target copies (the released code: the
+    task encoder has no target copy; docs/fidelity.md, row 15)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -80,6 +94,25 @@ class CAREConfig(ContextConfig):
             )
         if self.top_k is not None and not 1 <= self.top_k <= self.n_experts:
             raise ValueError(f"top_k must be None or in [1, n_experts={self.n_experts}], got {self.top_k}")
+        if self.actor_attention not in ACTOR_ATTENTIONS:
+            raise ValueError(
+                f"actor_attention must be one of {ACTOR_ATTENTIONS}, got {self.actor_attention!r}"
+            )
+        if self.target_context not in TARGET_CONTEXTS:
+            raise ValueError(
+                f"target_context must be one of {TARGET_CONTEXTS}, got {self.target_context!r}"
+            )
+        if self.actor_attention == "untrained":
+            if self.attention != "mlp" or not self.share_encoders:
+                raise ValueError(
+                    "actor_attention='untrained' gives the actor an attention MLP of its own beside shared "
+                    "encoders: it needs attention='mlp' and share_encoders=True"
+                )
+            if "actor" in self.encoder_losses + self.context_losses:
+                raise ValueError(
+                    "with actor_attention='untrained' the actor reads the shared encoder without gradient; "
+                    "set encoder_losses and context_losses to ('critic',)"
+                )
         for f in ("context_losses", "encoder_losses"):
             bad = set(getattr(self, f)) - set(LOSSES)
             if bad:

@@ -8,6 +8,7 @@ layer for all k experts), attention weights ``(B, k)``, output ``z = z_enc :: z_
 from __future__ import annotations
 
 import contextlib
+import copy
 from typing import Any
 
 import numpy as np
@@ -79,38 +80,59 @@ class CAREEncoder(Encoder):
         return self.context(self.context_input(context))
 
     def attention(
-        self, z_experts: torch.Tensor, z_context: torch.Tensor, task_id: torch.Tensor | None = None
+        self,
+        z_experts: torch.Tensor,
+        z_context: torch.Tensor,
+        task_id: torch.Tensor | None = None,
+        attention_mlp: nn.Module | None = None,
     ) -> torch.Tensor:
         """``(k, B, E), (B, C), (B,) -> (B, k)`` attention weights (rows sum to 1); ``task_id`` is read by
-        the manual map only."""
+        the manual map only; ``attention_mlp`` stands in for this encoder's own (the actor's, with
+        ``actor_attention="untrained"``)."""
         if self.cfg.attention == "manual":
             return self.manual_weights[task_id]
-        if self.attention_mlp is None:
+        head = self.attention_mlp if attention_mlp is None else attention_mlp
+        if head is None:
             # elementwise product and sum: an einsum here becomes B tiny matmuls
             logits = (z_experts * z_context.to(z_experts.dtype).unsqueeze(0)).sum(-1).transpose(0, 1)
         else:
-            logits = self.attention_mlp(z_context)
+            logits = head(z_context)
         return attention_weights(logits, self.cfg.top_k)
 
-    def parts(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Every intermediate: ``z_context``, ``z_experts``, ``weights``, ``z_enc`` and ``z``."""
+    def parts(
+        self, obs: dict[str, torch.Tensor], attention_mlp: nn.Module | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Every intermediate: ``z_context``, ``z_experts``, ``weights``, ``z_enc`` and ``z``
+        (``attention_mlp``: see :meth:`attention`)."""
         z_context = per_task(self.encode_context, obs, self.context_key, self.n_tasks)
         attention_input = z_context.detach() if self.cfg.detach_attention_input else z_context
         z_experts = self.experts(obs["observation"])
-        weights = self.attention(z_experts, attention_input, obs.get("task_id"))
+        weights = self.attention(z_experts, attention_input, obs.get("task_id"), attention_mlp)
         mixed = (weights.to(z_experts.dtype).transpose(0, 1).unsqueeze(-1) * z_experts).sum(0)
         z_enc = self.mixture(mixed)
         z = torch.cat([z_enc, z_context.to(z_enc.dtype)], dim=-1)
         return {"z_context": z_context, "z_experts": z_experts, "weights": weights, "z_enc": z_enc, "z": z}
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def encode(self, obs: dict[str, torch.Tensor], attention_mlp: nn.Module | None = None) -> torch.Tensor:
+        """``z`` (``attention_mlp``: see :meth:`attention`), in fp32 unless :attr:`autocast`."""
         no_autocast = (
             contextlib.nullcontext()
             if self.autocast
             else torch.autocast(obs["observation"].device.type, enabled=False)
         )
         with no_autocast:
-            return self.parts(obs)["z"]
+            return self.parts(obs, attention_mlp)["z"]
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.encode(obs)
+
+    def target_copy(self) -> Encoder:
+        """With ``target_context="online"`` the copy keeps this encoder's context modules themselves
+        (the released code's target critic reads the online task encoding); else a copy of everything."""
+        if self.cfg.target_context == "copy":
+            return super().target_copy()
+        online = (self.context_input, self.context)
+        return copy.deepcopy(self, memo={id(m): m for m in online})
 
     def route(self, grad: torch.Tensor, loss: str) -> torch.Tensor | None:
         """Keep the ``z_enc`` columns of ``d loss / d z`` if ``loss`` is in ``encoder_losses`` and the
@@ -130,6 +152,10 @@ class CAREEncoder(Encoder):
 
     def trained_by(self, loss: str) -> bool:
         return loss in self.cfg.encoder_losses or loss in self.cfg.context_losses
+
+    def actor_view(self) -> ActorAttention | None:
+        """The actor's encoder where it is not this one but shares it (``actor_attention="untrained"``)."""
+        return ActorAttention(self) if self.cfg.actor_attention == "untrained" else None
 
     # -- interpretability -------------------------------------------------------------------------
     def _contexts(self, task_embeddings: np.ndarray, task_ids: Any = None) -> dict[str, torch.Tensor]:
@@ -173,3 +199,24 @@ class CAREEncoder(Encoder):
         obs["observation"] = states_t.reshape(n * m, -1)
         w = self.parts(obs)["weights"].float()
         return w.reshape(n, m, -1).mean(1).cpu().numpy()
+
+
+class ActorAttention(Encoder):
+    """The actor's encoder with ``actor_attention="untrained"``: a shared :class:`CAREEncoder`'s experts,
+    context encoding and mixture, weighted by an attention MLP of its own that no loss trains, all without
+    gradient (mtrl at e282c3f: ``Agent.complete_init`` ties only the experts of the actor's
+    ``MixtureofExpertsEncoder`` to the critic's, its ``AttentionBasedExperts`` stays the actor's, and
+    ``Agent.get_parameters("actor")`` gives the actor's optimiser ``actor.model`` alone)."""
+
+    def __init__(self, shared: CAREEncoder) -> None:
+        super().__init__()
+        cfg = shared.cfg
+        self._shared = (shared,)
+        """Held out of this module's parameters: they are the critic's, trained with the critic."""
+        self.attention_mlp = mlp(cfg.context_dim, cfg.context_hidden, cfg.n_experts, cfg.attention_layers)
+        self.attention_mlp.requires_grad_(False)
+        self.out_dim = shared.out_dim
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        with torch.no_grad():
+            return self._shared[0].encode(obs, self.attention_mlp)

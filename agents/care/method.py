@@ -31,8 +31,9 @@ from agents.sac.parts import Method, Parts
 
 
 def build(spec: ObsSpec, cfg: CAREConfig) -> Parts:
-    actor_encoder = None if cfg.share_encoders else CAREEncoder(spec, cfg)
-    return with_heads(CAREEncoder(spec, cfg), spec, cfg, actor_encoder=actor_encoder)
+    encoder = CAREEncoder(spec, cfg)
+    actor_encoder = encoder.actor_view() if cfg.share_encoders else CAREEncoder(spec, cfg)
+    return with_heads(encoder, spec, cfg, actor_encoder=actor_encoder)
 
 
 METHOD = Method(

@@ -110,7 +110,12 @@ class SACAgent:
         init_weights(self.nets, config.init, generator=init_gen)
         self.nets.to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.encoder_target = self.encoder.target_copy()
+        online = dict(self.encoder.named_parameters())
+        # the target's own parameters, each with its online one (a parameter it shares is the online one)
+        target_own = [(t, online[n]) for n, t in self.encoder_target.named_parameters() if t is not online[n]]
+        for t, _ in target_own:
+            t.requires_grad_(False)
         if config.compile_mode is not None:
             # in place: the modules (and their state_dict keys) stay what they are
             for module in (*self.nets.values(), self.critic_target, self.encoder_target):
@@ -130,7 +135,8 @@ class SACAgent:
         actor_params = list(self.actor.parameters())
         if not self.shared_encoder:
             critic_params += enc_params
-            actor_params += list(self.actor_encoder.parameters())
+            # what no loss may train (an actor encoder's frozen attention) is in no optimiser
+            actor_params += [p for p in self.actor_encoder.parameters() if p.requires_grad]
         adam = {"fused": True} if self.device.type in FUSED_ADAM_DEVICES else {"foreach": True}
         # what each loss trains (a separate encoder stack belongs to its loss)
         self._trains = {
@@ -149,7 +155,7 @@ class SACAgent:
             )
         self._adam = adam
         self._critic_pairs = (list(self.critic_target.parameters()), list(self.critic.parameters()))
-        self._encoder_pairs = (list(self.encoder_target.parameters()), list(self.encoder.parameters()))
+        self._encoder_pairs = ([t for t, _ in target_own], [o for _, o in target_own])
         self.encoder_tau = config.tau if config.encoder_tau is None else config.encoder_tau
         self.num_updates = 0
 

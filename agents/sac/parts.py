@@ -19,6 +19,7 @@ one file that defines its config and ``build`` function and one line in :data:`a
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -85,6 +86,11 @@ class Encoder(nn.Module):
     def trained_by(self, loss: str) -> bool:
         """Whether :meth:`route` keeps any of ``loss``'s gradient (when False it returns ``None``)."""
         return True
+
+    def target_copy(self) -> Encoder:
+        """The target encoder (it encodes the critic target's next observation); the core Polyak-averages
+        those of its parameters that are not this encoder's own. Default: a copy of the whole encoder."""
+        return copy.deepcopy(self)
 
 
 @dataclass
@@ -153,7 +159,8 @@ class Parts:
     critic: nn.Module
     """``(z, action, task_id) -> (n_critics, B)`` Q values, float32."""
     actor_encoder: Encoder | None = None
-    """The actor's own encoder (trained by the actor loss only); ``None``: the actor reads ``encoder``."""
+    """The actor's own encoder (trained by the actor loss only: its parameters that require grad go to
+    the actor's optimiser); ``None``: the actor reads ``encoder``."""
     gradient: GradientRule | None = None
     """How the actor and critic losses become gradients; ``None``: :class:`MeanGradient`."""
 

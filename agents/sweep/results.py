@@ -8,6 +8,7 @@ cells and exported records are read alike. Nothing here needs the checkpoint.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import shutil
 from collections.abc import Sequence
@@ -16,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
+from agents.common.config import apply_overrides
+from agents.registry import config_from_dict, get_config
 from agents.sweep.grid import Cell, budget_name, method_label
 from agents.sweep.state import STATE_FILE, mismatches, read_json
 from bcmdp.evaluation import ResultFileError, load_result
@@ -57,12 +60,16 @@ class Run:
         """The method's name: the sweep cell's label, else the one its cell folder names, else the
         preset with its changes and any rewards or context it has away from its experiment's
         (``bcmdp.experiments.ENV_KEYWORDS``), so that such a run is never reported as one more seed of
-        the experiment's own method."""
+        the experiment's own method; and in every case with each agent field it ran away from what its
+        preset means today (:func:`preset_deviations`), so that a run made before a preset changed is
+        never one more seed of the changed preset."""
         named = self.state.get("method") or self.folder_method
         if named:
-            return named
-        label = method_label(self.preset, self.train.get("agent_overrides", ()))
-        return "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
+            label = named
+        else:
+            label = method_label(self.preset, self.train.get("agent_overrides", ()))
+            label = "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
+        return "+".join([label, *(f"{k}={ran}" for k, _, ran in preset_deviations(self.config))])
 
     @property
     def env_id(self) -> str:
@@ -122,6 +129,21 @@ def context_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
     None: not a deviation."""
     deviations = sorted((config.get("deviations") or {}).items())
     return [(k, old, new) for k, (old, new) in deviations if k in ENV_KEYWORDS and new is not None]
+
+
+def preset_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(field, the preset's value today, the run's)`` for each agent field a run's ``config.json`` ran
+    away from its preset with its ``--set`` changes as defined now. A field the preset gained after the run
+    was made is missing from its config, which therefore ran the field's default (what the field was
+    added to keep): ``care-mtrl-*`` runs made before ``actor_attention`` and ``target_context`` ran
+    ``shared`` and ``copy``. None for a config that no longer reads (a preset or field since removed)."""
+    try:
+        today = apply_overrides(get_config(config["preset"]), config["train"].get("agent_overrides", ()))
+        ran = config_from_dict(config["agent"])
+    except (KeyError, TypeError, ValueError):
+        return []
+    names = [f.name for f in dataclasses.fields(today)] if type(ran) is type(today) else []
+    return [(n, getattr(today, n), getattr(ran, n)) for n in names if getattr(today, n) != getattr(ran, n)]
 
 
 def read_run(path: Path) -> Run | None:

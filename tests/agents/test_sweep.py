@@ -395,6 +395,31 @@ def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
     assert "† Best over training over fewer than 10 seeds: biased upward against the CARE paper's" in md
 
 
+def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tmp_path):
+    """The committed care-mtrl-mt10 records ran before the preset took the released code's actor
+    attention and target context (their config.json lacks both fields): a run of today's preset is
+    reported apart from them, never as one more seed."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10" / "MT10-v0"
+    old = records / "care-mtrl-mt10" / "paper" / "100k"
+    root = tmp_path / "runs"
+    for seed in ("s0", "s1"):
+        shutil.copytree(old / seed, root / "MT10-v0" / "care-mtrl-mt10" / "paper" / "100k" / seed)
+    new = root / "MT10-v0" / "care-mtrl-mt10" / "paper" / "100k" / "s2"
+    shutil.copytree(old / "s0", new)
+    config = json.loads((new / "config.json").read_text())
+    config["train"]["seed"] = 2
+    config["agent"].update(actor_attention="untrained", target_context="online")  # as a new run writes it
+    (new / "config.json").write_text(json.dumps(config))
+    record = json.loads((new / "eval-all.json").read_text())
+    record["seed"] = 2
+    (new / "eval-all.json").write_text(json.dumps(record))
+    runs = {r.seed: r.method for r in find_runs(root)}
+    former = "care-mtrl-mt10+actor_attention=shared+target_context=copy"
+    assert runs == {0: former, 1: former, 2: "care-mtrl-mt10"}
+    rows = _table_rows(write_sweep_report([root], tmp_path / "report", plots=False).read_text())
+    assert rows[former][1] == "2" and rows["care-mtrl-mt10 (ref)"][1] == "1"
+
+
 def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path):
     records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-toy"
     run = find_runs(records)[0]

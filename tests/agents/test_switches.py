@@ -1,8 +1,12 @@
 """The switches that select the paper's or the released code's side of each difference
 (docs/fidelity.md): log-std bounding, initialisation, target-encoder rate, CARE's context encoder and
-attention head, and the care-mtrl presets that set them all."""
+attention head, the actor's untrained attention, the target's online context encoder, and the care-mtrl
+presets that set them all."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,9 +14,13 @@ import torch
 from torch import nn
 
 from agents import PRESETS, make_agent
+from agents.care.encoders import ActorAttention
 from agents.common import EnsembleLinear, ReplayBuffer, init_weights
+from agents.registry import config_from_dict
 from agents.sac.config import SACConfig
 from agents.sac.networks import bound_log_std
+
+RECORDS = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10" / "MT10-v0"
 
 SMALL = {"hidden_dim": 32, "hidden_layers": 2, "batch_per_task": 8}
 
@@ -67,6 +75,7 @@ def test_care_mtrl_builds_the_released_codes_encoder(small_spaces) -> None:
     assert (cfg.mixture_mlp, cfg.detach_attention_input) == (False, False)
     assert (cfg.context_losses, cfg.encoder_losses) == (("critic",), ("critic",))
     assert (cfg.encoder_tau, cfg.init, cfg.log_std_bounding) == (0.05, "xavier_uniform", "tanh")
+    assert (cfg.actor_attention, cfg.target_context) == ("untrained", "online")
     assert PRESETS["care-mtrl-mt50"].n_experts == 10
     agent = make_agent(cfg, *small_spaces, device="cpu", seed=0, **SMALL)
     enc = agent.encoder
@@ -86,6 +95,93 @@ def test_care_mtrl_builds_the_released_codes_encoder(small_spaces) -> None:
     obs = {"observation": torch.randn(4, 6), "embedding": torch.as_tensor(table)}
     enc.parts(obs)["z_enc"].sum().backward()
     assert enc.context[0].weight.grad is not None and enc.context[0].weight.grad.abs().sum() > 0
+
+
+def _states(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_untrained_actor_attention_is_the_actors_own_and_no_update_changes_it(small_spaces, fill) -> None:
+    """``actor_attention="untrained"`` (the released code): the actor weights the critic's experts by an
+    attention MLP of its own that no loss trains, while the critic's attention, experts and context
+    encoder learn; ``"shared"`` (bcmdp): the actor reads the one, trained attention."""
+    cfg = PRESETS["care-mtrl-mt10"].replace(**SMALL)
+    agent = make_agent(cfg, *small_spaces, device="cpu", seed=0)
+    view, enc = agent.actor_encoder, agent.encoder
+    assert isinstance(view, ActorAttention) and view.attention_mlp is not enc.attention_mlp
+    assert {id(p) for p in view.parameters()} == {id(p) for p in view.attention_mlp.parameters()}
+    in_optimisers = {id(p) for o in agent.optimizers.values() for g in o.param_groups for p in g["params"]}
+    assert not in_optimisers & {id(p) for p in view.parameters()}
+    buf = ReplayBuffer(*small_spaces, 4000)
+    fill(buf, np.random.default_rng(0), 20)
+    actor_attention, critic_attention = _states(view.attention_mlp), _states(enc.attention_mlp)
+    experts, context = _states(enc.experts), _states(enc.context)
+    for seed in range(5):
+        agent.update(buf.sample(np.random.default_rng(seed), 8))
+    for k, v in view.attention_mlp.state_dict().items():
+        torch.testing.assert_close(v, actor_attention[k], rtol=0, atol=0)  # bit for bit its initial value
+    learnt = ((critic_attention, enc.attention_mlp), (experts, enc.experts), (context, enc.context))
+    for before, module in learnt:
+        assert any(not torch.equal(v, before[k]) for k, v in module.state_dict().items())
+    # the actor's z: the shared experts and context (as they are now) under its own attention
+    obs = agent.obs_to_tensors(buf.sample(np.random.default_rng(9), 2).obs)
+    z_actor, z_critic = view(obs), enc(obs)
+    torch.testing.assert_close(z_actor, enc.parts(obs, view.attention_mlp)["z"])
+    context_cols = slice(cfg.encoder_dim, None)
+    torch.testing.assert_close(z_actor[:, context_cols], z_critic[:, context_cols])
+    assert not torch.allclose(z_actor[:, : cfg.encoder_dim], z_critic[:, : cfg.encoder_dim])
+    assert not z_actor.requires_grad
+    # the former behaviour: the actor reads the shared encoder
+    shared = make_agent(cfg.replace(actor_attention="shared"), *small_spaces, device="cpu", seed=0)
+    assert shared.actor_encoder is shared.encoder
+    with pytest.raises(ValueError, match="set encoder_losses and context_losses"):
+        cfg.replace(encoder_losses=("actor", "critic"))
+    with pytest.raises(ValueError, match="needs attention='mlp'"):
+        PRESETS["care-mt10"].replace(actor_attention="untrained")
+
+
+def test_target_context_online_reads_the_online_context_encoder(small_spaces, fill) -> None:
+    """``target_context="online"`` (the released code): the target encoder's context encoder is the online
+    one, so the target reads the online z_context, while its experts and attention stay Polyak copies at
+    ``encoder_tau``; ``"copy"`` (bcmdp): a Polyak copy of the context encoder too."""
+    cfg = PRESETS["care-mtrl-mt10"].replace(**SMALL, encoder_tau=0.5)
+    agent = make_agent(cfg, *small_spaces, device="cpu", seed=0)
+    enc, target = agent.encoder, agent.encoder_target
+    assert target.context is enc.context and target.context_input is enc.context_input
+    assert target.experts is not enc.experts and target.attention_mlp is not enc.attention_mlp
+    assert all(p.requires_grad for p in enc.parameters())  # sharing froze nothing of the online encoder
+    buf = ReplayBuffer(*small_spaces, 4000)
+    fill(buf, np.random.default_rng(0), 20)
+    agent.update(buf.sample(np.random.default_rng(1), 8))  # targets and online apart from here on
+    before = _states(target)
+    agent.update(buf.sample(np.random.default_rng(2), 8))
+    online = enc.state_dict()
+    for k, v in target.state_dict().items():
+        own = k.startswith(("experts.", "attention_mlp."))
+        expected = before[k] + 0.5 * (online[k] - before[k]) if own else online[k]
+        torch.testing.assert_close(v, expected)
+    obs = agent.obs_to_tensors(buf.sample(np.random.default_rng(3), 2).next_obs)
+    with torch.no_grad():
+        torch.testing.assert_close(target.parts(obs)["z_context"], enc.parts(obs)["z_context"])
+        assert not torch.allclose(target.parts(obs)["z_enc"], enc.parts(obs)["z_enc"])
+    # the former behaviour: the whole encoder has a target copy, the context encoder included
+    copied = make_agent(cfg.replace(target_context="copy"), *small_spaces, device="cpu", seed=0)
+    assert copied.encoder_target.context is not copied.encoder.context
+    assert len(copied._encoder_pairs[0]) == len(list(copied.encoder.parameters()))
+
+
+def test_care_mtrl_configs_from_before_the_two_switches_load_as_they_ran(small_spaces) -> None:
+    """A care-mtrl run's config.json written before ``actor_attention`` and ``target_context`` existed
+    (the committed MT10 records) reads back with bcmdp's behaviour, which is what it ran, not the preset's
+    new released-code side."""
+    saved = json.loads((RECORDS / "care-mtrl-mt10" / "paper" / "100k" / "s0" / "config.json").read_text())
+    assert "actor_attention" not in saved["agent"] and "target_context" not in saved["agent"]
+    old = config_from_dict(saved["agent"])
+    assert (old.actor_attention, old.target_context) == ("shared", "copy")
+    former = PRESETS["care-mtrl-mt10"].replace(actor_attention="shared", target_context="copy")
+    assert old == former.replace(num_threads=1)  # its one --set
+    agent = make_agent(old.replace(**SMALL), *small_spaces, device="cpu", seed=0)
+    assert agent.actor_encoder is agent.encoder and agent.encoder_target.context is not agent.encoder.context
 
 
 def test_batch_sampling_per_task_or_uniform_over_the_buffer(small_spaces, fill) -> None:
