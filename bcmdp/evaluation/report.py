@@ -222,6 +222,12 @@ def _pyplot() -> Any:
     return plt
 
 
+def _text_width(labels: Sequence[str]) -> float:
+    """Inches that the longest of ``labels`` takes beside the axes at the plots' font size, so that a
+    long method name widens the figure instead of squeezing its axes."""
+    return 0.6 + 0.075 * max((len(label) for label in labels), default=0)
+
+
 def _save(plt: Any, fig: Any, path: Path) -> None:
     """Write the figure as a PNG atomically (a killed report leaves the old plot or the new one)."""
     with atomic_write(path) as fh:
@@ -267,11 +273,11 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     if not curves:
         return None
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    for k, (row, (steps, success)) in enumerate(curves):
+    labels = [f"{row.method} ({_seeds(len(success))})" for row, (_, success) in curves]
+    fig, ax = plt.subplots(figsize=(max(7.5, 4.5 + _text_width(labels)), 4.2))
+    for k, ((_, (steps, success)), label) in enumerate(zip(curves, labels)):
         mean = success.mean(axis=0)
         style = _LINESTYLES[k % len(_LINESTYLES)]
-        label = f"{row.method} ({_seeds(len(success))})"
         line = ax.plot(steps, mean, style, marker="o", markersize=3, linewidth=1.8, label=label)[0]
         if len(success) > 1:
             se = success.std(axis=0, ddof=1) / np.sqrt(len(success))
@@ -293,7 +299,8 @@ def plot_task_heatmap(comp: Comparison, path: Path) -> Path:
     tasks = comp.rows[0].tasks
     grid = np.array([row.scores[:, [row.tasks.index(t) for t in tasks]].mean(axis=0) for row in comp.rows])
     labels = [f"{row.method} ({len(row.records)})" for row in comp.rows]
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.55 * len(tasks) + 3.0), max(2.2, 0.42 * len(labels) + 1.6)))
+    width = max(5.0, 0.55 * len(tasks) + 3.0, 0.55 * len(tasks) + 0.9 + _text_width(labels))
+    fig, ax = plt.subplots(figsize=(width, max(2.2, 0.42 * len(labels) + 1.6)))
     image = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
     for i in range(grid.shape[0]):
         for j in range(grid.shape[1]):
