@@ -27,7 +27,7 @@ from bcmdp.evaluation import (
     video_name,
 )
 from bcmdp.evaluation.report import write_report
-from bcmdp.io import check_writable, remove_temp_files
+from bcmdp.io import check_writable, remove_temp_files, write_target
 from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import get_suite
 from bcmdp.tasks import all_tasks
@@ -176,7 +176,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             raise ValueError(f"--policy-option expects KEY=VALUE, got {item!r}")
         policy_options[key] = value
     out = check_writable(args.out)  # before the evaluation, not after it
-    remove_temp_files(out.parent, out.name)  # left by an earlier run that was killed while writing
+    target = write_target(out)  # a symlink is written through: its target's folder has the temp files
+    remove_temp_files(target.parent, target.name)  # left by an earlier run that was killed while writing
     settings, note = _run_settings(args)
     if note:
         print(f"bcmdp evaluate: {note}", file=sys.stderr)

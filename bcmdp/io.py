@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -13,12 +14,52 @@ TEMP_SUFFIX = ".tmp"
 """The temporary file of ``atomic_write(path)`` is ``.<path name>.<random>.tmp`` beside ``path``."""
 
 
+class NotARegularFile(FileExistsError):
+    """Something other than a regular file (a folder, FIFO, device, socket, symlink loop) is where a file
+    would be written: nothing is replaced, and the message names the path."""
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISFIFO, "a named pipe (FIFO)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISLNK, "a symlink that never reaches a file (a loop)"),
+)
+
+
+def write_target(path: str | os.PathLike[str]) -> Path:
+    """The file a write to ``path`` replaces: ``path`` itself, or for a symlink the file it finally points
+    to (written through, the link kept, as ``cp`` and editors do; a dangling link's target is created).
+    A path that exists and is not a regular file is a :class:`NotARegularFile`, so that a device, a pipe
+    or a folder is never replaced by a file."""
+    path = Path(path)
+    target = Path(os.path.realpath(path)) if path.is_symlink() else path
+    try:
+        mode = os.lstat(target).st_mode
+    except (FileNotFoundError, NotADirectoryError):  # nothing there yet (the writer says what else fails)
+        return target
+    if stat.S_ISREG(mode):
+        return target
+    kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+    via = f" (where the symlink {path} leads)" if target != path else ""
+    if stat.S_ISDIR(mode):
+        raise NotARegularFile(f"{target}{via} is a folder; give a file name, e.g. {target / 'result.json'}")
+    raise NotARegularFile(
+        f"{target}{via} is {kind}, not a regular file; bcmdp writes only regular files and replaces "
+        "nothing else: give another path"
+    )
+
+
 @contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "wb", *, durable: bool = True) -> Iterator[IO]:
     """Open a temporary file beside ``path``; when the block ends without error, flush it to disk and
     rename it over ``path`` (``os.replace``), else delete it.
 
     A crash or Ctrl-C at any moment leaves either the old file or the new one, never a partial one.
+    Before anything is written, ``path`` is checked with :func:`write_target`: a folder, FIFO, device or
+    socket there is refused, and a symlink is written through to its target (the link stays).
     ``durable=False`` skips the ``fsync`` before the rename: after a power cut the file may then be
     empty or stale, which suits caches whose readers check what they read (and is much faster).
 
@@ -29,7 +70,7 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb", *, durable: boo
     >>> target.read_text()
     'done'
     """
-    path = Path(path)
+    path = write_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
     try:
@@ -66,12 +107,11 @@ def remove_temp_files(folder: str | os.PathLike[str], name: str | None = None) -
 
 
 def check_writable(path: str | os.PathLike[str]) -> Path:
-    """``path`` if a file can be written there (its folder exists or can be made, and takes a file), else
-    an ``OSError`` that says why; checked before a long computation whose result goes there."""
+    """``path`` if a file can be written there (nothing but a regular file or a symlink to one is there,
+    see :func:`write_target`, and its folder exists or can be made, and takes a file), else an ``OSError``
+    that says why; checked before a long computation whose result goes there."""
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(f"{path} is a folder; give a file name, e.g. {path / 'result.json'}")
-    parent = path.parent
+    parent = write_target(path).parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=parent):
@@ -79,6 +119,8 @@ def check_writable(path: str | os.PathLike[str]) -> Path:
     except OSError as err:
         raise OSError(f"cannot write {path}: {err.strerror or err}") from None
     return path
+
+
 def cache_root() -> Path:
     """bcmdp's cache folder: ``$BCMDP_CACHE_DIR``, else ``$XDG_CACHE_HOME/bcmdp``, else ``~/.cache/bcmdp``."""
     explicit = os.environ.get("BCMDP_CACHE_DIR")

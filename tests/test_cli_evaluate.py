@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 import textwrap
@@ -177,3 +179,30 @@ def test_report_plots_show_a_zero_and_count_seeds_in_words(tmp_path, saved_figur
     tops = [c for c in bars.collections if np.allclose(c.get_colors()[0], zeros_colour)]
     assert tops and all(seg[0][1] == 0.0 for seg in tops[0].get_segments())
     assert bars.get_ylim()[0] < 0 and profile.get_ylim()[0] < 0
+
+
+def test_out_that_is_not_a_regular_file_is_refused_before_evaluating_and_a_link_is_written_through(
+    tmp_path, capsys
+) -> None:
+    policy = tmp_path / "noisy.py"  # importing it would leave a mark: the evaluation had begun
+    policy.write_text(
+        f"from pathlib import Path\nPath({str(tmp_path / 'imported')!r}).write_text('x')\n"
+        "def act(obs):\n    return obs['observation'][:, :2] * 0\n"
+    )
+    argv = ["evaluate", "--policy", f"{policy}:act", *ENV, "--episodes", "1", "--no-progress"]
+    fifo = tmp_path / "result.json"
+    os.mkfifo(fifo)
+    assert run(*argv, "--out", str(fifo)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"bcmdp evaluate: error: {fifo} is a named pipe (FIFO), not a regular file; bcmdp writes only "
+        "regular files and replaces nothing else: give another path"
+    )
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode) and not (tmp_path / "imported").exists()
+
+    real = tmp_path / "results" / "mine.json"
+    real.parent.mkdir()
+    link = tmp_path / "latest.json"
+    link.symlink_to(real)
+    assert run(*argv, "--out", str(link)) == 0
+    assert link.is_symlink() and load_result(real)["method"]

@@ -25,6 +25,7 @@ from agents.sweep import engine
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
 from agents.sweep.results import ResultsError, adopt, export
+from bcmdp.io import NotARegularFile
 
 PROG = "python -m agents.sweep"
 COMMANDS = ("run", "report", "export", "adopt")
@@ -193,7 +194,7 @@ def cmd_report(argv: Sequence[str]) -> int:
             include_unfinished=args.include_unfinished,
             plots=not args.no_plots,
         )
-    except ResultsError as err:
+    except (ResultsError, NotARegularFile) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"wrote {md}")
