@@ -38,6 +38,7 @@ from agents.checkpoint import CHECKPOINT_NAME, FORMAT, CheckpointError, load_che
 from agents.common.spaces import obs_spec
 from agents.envs import evaluation_settings
 from agents.registry import config_from_dict, make_agent
+from agents.run_folder import read_summary
 from bcmdp.embeddings import model_info
 
 EMBEDDING_ATOL = 1e-4
@@ -306,21 +307,9 @@ class RunLoader:
 
     def defaults(self, spec: str) -> dict[str, Any]:
         """The run's own evaluation settings (protocol, episodes, steps, goals, seed, env keywords): what
-        its periodic evaluations used, so by default it is scored on its training goals."""
-        return evaluation_settings(_train_config(spec))
-
-
-def _train_config(spec: str | os.PathLike[str]) -> dict[str, Any]:
-    """The TrainConfig (as a dict) of a run folder or checkpoint: from ``config.json`` beside it when
-    there is one (cheap), else from the checkpoint."""
-    path = Path(spec)
-    config = (path if path.is_dir() else path.parent) / "config.json"
-    if config.is_file() and (path.is_dir() or path.name == CHECKPOINT_NAME):
-        try:
-            return json.loads(config.read_text())["train"]
-        except (OSError, ValueError, KeyError):
-            pass  # fall back on the checkpoint itself
-    return json.loads(load_checkpoint(spec)["config"]["train"])
+        its periodic evaluations used, so by default it is scored on its training goals. They are read
+        from the checkpoint (the agent that is evaluated), never from the editable ``config.json``."""
+        return evaluation_settings(read_summary(spec).train)
 
 
 RUN_LOADER = RunLoader()

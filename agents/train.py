@@ -28,6 +28,7 @@ import tyro
 
 from agents.checkpoint import CheckpointError, load_checkpoint
 from agents.registry import PRESETS
+from agents.run_folder import RunFolderInUse, is_finished, total_steps
 from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
 
 PROG = "python -m agents.train"
@@ -92,10 +93,10 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     if "steps_per_task" not in given:
         changes["steps_per_task"] = -1  # the trainer keeps the saved budget
     step, total = int(state["counters"]["step"]), int(state["counters"]["total_steps"])
-    budget = cfg.steps_per_task if "steps_per_task" in given else total
+    if "steps_per_task" in given:
+        total = total_steps(cfg.steps_per_task, saved.max_episode_steps or 1)
     evaluations = json.loads(state.get("evaluations") or "{}").get(state.get("split"), [])
-    evaluated = bool(evaluations) and int(evaluations[-1][0]) == step  # else its final evaluation failed
-    if step >= budget and evaluated:
+    if is_finished(step, total, [int(s) for s, _ in evaluations]):
         raise RunFinished(
             f"{run_dir} is finished: it trained {step:,} steps per task (its budget). To train it further, "
             f"give a larger budget: {PROG} --resume {run_dir} --steps-per-task {2 * step}"
@@ -124,7 +125,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFinished as done:
         print(done, file=sys.stderr)
         return 0
-    except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
+    except (
+        CheckpointError,
+        FileNotFoundError,
+        FileExistsError,
+        RunFolderInUse,
+        KeyError,
+        ValueError,
+        TypeError,
+    ) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"error: {message}", file=sys.stderr)
         return 2

@@ -7,15 +7,15 @@ per task), the transitions into the per-task replay buffer, one update on 128 tr
 A run folder holds ``config.json``, ``hparams.md``, ``train.csv``, ``eval.csv``, ``evaluations.json``
 (a ``bcmdp.evaluation`` record per split with the learning curve), ``eval-<split>.json``, ``tb/``
 (TensorBoard), ``checkpoint.pt`` and, at the end, the interpretability figures (``attention.png``,
-``similarity.png``). Ctrl-C or SIGTERM finishes the current episode, writes the checkpoint and stops; a
-second one aborts at once, leaving the last good checkpoint.
+``similarity.png``); :mod:`agents.run_folder` lists them, and holds the lock (``run.lock``) that keeps
+a second trainer out of a folder while one runs there. Ctrl-C or SIGTERM finishes the current episode,
+writes the checkpoint and stops; a second one aborts at once, leaving the last good checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import signal
 import sys
 import threading
@@ -55,6 +55,13 @@ from agents.envs import (
 from agents.interpret import attention_map, buffer_states, suite_embeddings, write_figures
 from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
+from agents.run_folder import (
+    RESUMABLE_CHANGES,
+    RunLock,
+    check_run_files,
+    claim_for_new_run,
+    total_steps,
+)
 from agents.run_log import RunLogger, hparam_table
 from agents.sac.agent import metric_floats
 from bcmdp.evaluation import check_settings, check_video_dependencies, evaluate, save_result, training_record
@@ -233,35 +240,6 @@ class NonFiniteTransition(FloatingPointError):
     where, and that the last checkpoint is intact."""
 
 
-RESUMABLE_CHANGES = (
-    "run_dir",
-    "steps_per_task",
-    "progress",
-    "interpret",
-    "tensorboard",
-    "wandb",
-    "wandb_project",
-    "video_every",
-    "video_episodes",
-)
-"""TrainConfig fields a resumed run may change (the run folder, the budget and display switches)."""
-
-RUN_FILES = (
-    "config.json",
-    "hparams.md",
-    "train.csv",
-    "eval.csv",
-    "evaluations.json",
-    "interpret.json",
-    "attention.png",
-    "similarity.png",
-    "checkpoint.pt",
-)
-"""What a run writes into its folder (besides ``eval-<split>.json`` and :data:`RUN_FOLDERS`)."""
-RUN_FOLDERS = ("tb", "wandb", "videos")
-"""The run folder's TensorBoard, W&B and video folders."""
-
-
 class StopRequest:
     """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once.
     ``says`` is what the first one prints after the signal's name."""
@@ -307,7 +285,8 @@ class Trainer:
     first episode boundary at or after that many steps per task as if Ctrl-C had been pressed.
     ``on_update`` (tests) sees every update's metrics (0-d tensors, as :meth:`SACAgent.update` returns
     them). A new run refuses a folder that holds a run unless ``overwrite`` is set (then the old run's
-    files are deleted first).
+    files are deleted first), and any folder with files of a run's names that holds no run of this
+    trainer. The run folder's lock is held from construction to :meth:`close`.
     """
 
     def __init__(
@@ -353,14 +332,25 @@ class Trainer:
             run_dir = Path("runs") / f"{env}-{self.preset}-s{cfg.seed}-{stamp}"
             self.cfg = cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         self.run_dir = run_dir
+        self.lock = RunLock.acquire(run_dir)  # one writer per run folder, for the trainer's whole life
+        try:
+            self._open(state, overwrite, quiet)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _open(self, state: dict[str, Any] | None, overwrite: bool, quiet: bool) -> None:
+        """The rest of the construction, holding the run folder's lock: the folder checked and claimed
+        (or the checkpoint's run restored), envs, agent, buffer, counters and logs."""
+        cfg = self.cfg
+        check_run_files(self.run_dir, [self.split] + ([self.held_out] if self.held_out else []))
         if state is None:
-            _claim_run_dir(run_dir, overwrite)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+            claim_for_new_run(self.run_dir, overwrite)
         remove_temp_files(self.run_dir)  # left by atomic writes of an earlier process that was killed
 
         self.device = resolve_device(cfg.device)
         self.horizon = int(cfg.max_episode_steps)
-        self.total_steps = -(-cfg.steps_per_task // self.horizon) * self.horizon
+        self.total_steps = total_steps(cfg.steps_per_task, self.horizon)
         self.envs = make_train_envs(
             cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy, cfg.env_kwargs()
         )
@@ -776,24 +766,4 @@ class Trainer:
     def close(self) -> None:
         self.envs.close()
         self.logger.close()
-
-
-def _claim_run_dir(run_dir: Path, overwrite: bool) -> None:
-    """Refuse to start a new run in a folder holding one (or, with ``overwrite``, delete its files)."""
-    if not run_dir.is_dir():
-        return
-    old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
-    old += sorted(run_dir.glob("eval-*.json")) + [run_dir / d for d in RUN_FOLDERS if (run_dir / d).is_dir()]
-    if not old:
-        return
-    if not overwrite:
-        raise FileExistsError(
-            f"{run_dir} already holds a run ({', '.join(p.name for p in old[:4])}"
-            f"{', ...' if len(old) > 4 else ''}): continue it with --resume {run_dir}, choose another "
-            "--run-dir, or pass --overwrite to delete it and start again"
-        )
-    for path in old:
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink()
+        self.lock.release()

@@ -1,7 +1,10 @@
-"""A tiny training run for tests that need a real run folder (seconds on the toy suite)."""
+"""A tiny training run for tests that need a real run folder (seconds on the toy suite), and waiting for
+the processes of such tests."""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from typing import Any
 
 from agents.trainer import TrainConfig
@@ -16,6 +19,8 @@ TINY_AGENT = (
     "num_threads=1",
 )
 """Agent fields that make a CARE or SAC toy update take milliseconds."""
+CELL_AGENT = tuple(o for o in TINY_AGENT if not o.startswith("num_threads="))
+"""The same as a sweep grid's ``set`` (the sweep sets each cell's threads itself)."""
 
 
 def tiny_config(run_dir: Any, **changes: Any) -> TrainConfig:
@@ -35,3 +40,13 @@ def tiny_config(run_dir: Any, **changes: Any) -> TrainConfig:
     )
     base.update(changes)
     return TrainConfig(**base)
+
+
+def wait_for(what: str, condition: Callable[[], object], timeout: float = 240.0) -> None:
+    """Poll ``condition`` until it holds (a process reached a state); an AssertionError naming ``what``
+    after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)

@@ -3,8 +3,9 @@
 Each cell is a Ray task that runs ``python -m agents.train`` in a subprocess (its own session, so a
 terminal's Ctrl-C reaches only the sweep) with ``cpus_per_cell`` torch, OpenMP and MKL threads, its output
 appended to the cell's ``cell.log``, and ``cell.json`` written when it starts and ends. The task decides
-at the moment it runs whether to start or resume (a checkpoint in the folder means resume), so a task
-that Ray re-runs after a lost worker continues from the last checkpoint.
+at the moment it runs, holding the cell folder's lock (which the trainer takes over), whether to start or
+resume (a checkpoint in the folder means resume), so a task that Ray re-runs after a lost worker or node
+continues from the last checkpoint, and a folder that another process writes is left alone.
 
 Stopping: the first Ctrl-C or SIGTERM cancels every task; a running task then sends SIGTERM to its
 trainer, which finishes its episode, writes its checkpoint and exits (status ``stopped``); the sweep
@@ -23,6 +24,7 @@ import subprocess
 import sys
 import time
 import types
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,24 +33,35 @@ from typing import Any, TextIO
 from tqdm.auto import tqdm
 
 import bcmdp
-from agents.checkpoint import CHECKPOINT_NAME
+from agents.checkpoint import CHECKPOINT_NAME, CheckpointError
+from agents.run_folder import (
+    CheckpointSummary,
+    RunFolderInUse,
+    RunLock,
+    lock_holder,
+    read_summary,
+    run_files,
+)
 from agents.sweep.grid import Cell
 from agents.sweep.state import (
     FAILED,
     FINISHED,
     LOG_FILE,
     RUNNING,
+    STATE_FILE,
     STOP_EXIT_CODES,
     STOPPED,
     Plan,
-    holds_run,
     latest_step,
     log_tail,
+    made_by_sweep,
+    not_ours,
     plan,
     read_state,
     write_state,
 )
 from agents.trainer import StopRequest
+from bcmdp.io import write_target
 
 MAX_RETRIES = 2
 """Times Ray re-runs a cell whose worker died (each rerun resumes from the checkpoint)."""
@@ -101,19 +114,88 @@ def final_success(run_dir: Path) -> dict[str, float]:
     return out
 
 
+PREVIOUS_ATTEMPT_WAIT_S = 900.0
+"""How long a rerun of a cell waits for the trainer of the same sweep's previous attempt to release the
+folder (its worker died; it got SIGTERM and is finishing its episode and checkpoint)."""
+
+
+def _node_id() -> str | None:
+    """The Ray node this task runs on (None outside Ray)."""
+    ray = sys.modules.get("ray")
+    return ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else None
+
+
+def _lock_cell(run_dir: Path, spec: Mapping[str, Any]) -> RunLock:
+    """The cell folder's lock (a :class:`RunFolderInUse` when another writer has it). When the holder is
+    the trainer this sweep started for the cell in an attempt whose worker died, wait for it: it was sent
+    SIGTERM and is writing its checkpoint, which this attempt then resumes from."""
+    try:
+        return RunLock.acquire(run_dir)
+    except RunFolderInUse:
+        prior = read_state(run_dir) or {}
+        holder = lock_holder(run_dir) or {}
+        if not (
+            prior.get("sweep") == spec["sweep"]
+            and prior.get("status") == RUNNING
+            and (holder.get("pid"), holder.get("host")) == (prior.get("pid"), prior.get("host"))
+        ):
+            raise
+        return RunLock.acquire(run_dir, wait_s=PREVIOUS_ATTEMPT_WAIT_S)
+
+
 def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
-    """Run one cell to its end (or until cancelled) and return its ``cell.json`` state. Runs in a worker."""
+    """Run one cell to its end (or until cancelled) and return its ``cell.json`` state. Runs in a worker.
+
+    Everything is decided when the task starts, holding the cell folder's lock, which the trainer then
+    takes over: a folder another process writes is left alone (status ``running``, nothing touched); a
+    finished run is not run again; a checkpoint is resumed; a folder with a run that no sweep started for
+    this cell and no checkpoint is refused (nothing deleted)."""
     run_dir = Path(spec["run_dir"])
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = _lock_cell(run_dir, spec)
+    except RunFolderInUse as busy:
+        return {"cell": spec["name"], "status": RUNNING, "note": str(busy)}
+    with lock:
+        return _run_locked(spec, run_dir, lock)
+
+
+def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock) -> dict[str, Any]:
+    log = run_dir / LOG_FILE
+    write_target(log)  # appended to: a FIFO or a folder there is refused before anything starts
+    write_target(run_dir / STATE_FILE)
     prior = read_state(run_dir) or {}
+    try:
+        summary: CheckpointSummary | None = read_summary(run_dir)
+    except FileNotFoundError:
+        summary = None
+    except CheckpointError:  # resumed anyway: the trainer says what is wrong with it
+        summary = None
+    if summary is not None and summary.finished:
+        return {
+            "cell": spec["name"],
+            "status": FINISHED,
+            "steps_per_task": summary.step,
+            "success": final_success(run_dir),
+            "note": "finished before this task started",
+        }
     if (run_dir / CHECKPOINT_NAME).is_file():
         action, argv = "resume", list(spec["resume_argv"])
+    elif not run_files(run_dir):
+        action, argv = "start", list(spec["start_argv"])
+    elif made_by_sweep(prior, spec["identity"]):  # a run this sweep started, killed before its checkpoint
+        action, argv = "start", [*spec["start_argv"], "--overwrite"]
     else:
-        action, argv = "start", list(spec["start_argv"]) + (["--overwrite"] if holds_run(run_dir) else [])
+        error = not_ours(run_dir, spec["name"])
+        return {"cell": spec["name"], "status": FAILED, "exit_code": None, "error": error}
     command = [sys.executable, "-m", "agents.train", *argv]
     threads = str(spec["threads"])
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
-    log = run_dir / LOG_FILE
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": threads,
+        "MKL_NUM_THREADS": threads,
+        "PYTHONUNBUFFERED": "1",
+        **lock.hand_over(),
+    }
     offset = log.stat().st_size if log.exists() else 0
     state: dict[str, Any] = {
         "cell": spec["name"],
@@ -124,6 +206,8 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
         "attempt": int(prior.get("attempt", 0)) + 1,
         "command": command,
         "host": os.uname().nodename,
+        "node": _node_id(),
+        "sweep": spec["sweep"],
         "started": time.time(),
     }
     t0 = time.monotonic()
@@ -142,6 +226,7 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
             cwd=run_dir,
             start_new_session=True,
             preexec_fn=_die_with_parent,
+            pass_fds=(lock.fd,),  # the trainer takes the folder's lock over
         )
         state["pid"] = proc.pid
         signalled = False
@@ -176,6 +261,20 @@ def plan_cells(cells: Sequence[Cell], root: str | Path, retry_failed: bool = Fal
     """Every cell's next action (checked up front: a folder holding another run is an error)."""
     root = Path(root).resolve()
     return [plan(cell, root, retry_failed) for cell in cells]
+
+
+def cell_spec(p: Plan, cpus_per_cell: int, sweep_id: str) -> dict[str, Any]:
+    """What :func:`run_cell` needs to run the cell of ``p`` (plain data, sent to a worker)."""
+    return {
+        "name": p.cell.name,
+        "method": p.cell.method,
+        "identity": p.cell.identity(),
+        "run_dir": str(p.run_dir),
+        "start_argv": p.cell.train_argv(p.run_dir, cpus_per_cell),
+        "resume_argv": p.cell.resume_argv(p.run_dir),
+        "threads": cpus_per_cell,
+        "sweep": sweep_id,
+    }
 
 
 def n_tasks(cell: Cell) -> int:
@@ -274,6 +373,7 @@ def run_plans(
             ray.init(address=address, **kwargs)
         else:
             ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), **kwargs)
+    sweep_id = uuid.uuid4().hex
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
         gpus = ray.cluster_resources().get("GPU", 0)
@@ -291,15 +391,7 @@ def run_plans(
         }
         refs = {}
         for p in todo:
-            spec = {
-                "name": p.cell.name,
-                "method": p.cell.method,
-                "identity": p.cell.identity(),
-                "run_dir": str(p.run_dir),
-                "start_argv": p.cell.train_argv(p.run_dir, cpus_per_cell),
-                "resume_argv": p.cell.resume_argv(p.run_dir),
-                "threads": cpus_per_cell,
-            }
+            spec = cell_spec(p, cpus_per_cell, sweep_id)
             refs[remote.options(name=p.cell.name, **resources).remote(spec)] = p
         if on_start is not None:
             on_start()

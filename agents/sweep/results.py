@@ -2,7 +2,8 @@
 
 A run folder is any folder with an ``agents.train`` ``config.json`` and at least one ``eval-<split>.json``
 record; its config says its preset, seed, env, experiment and budget, so runs started by hand, sweep
-cells and exported records are read alike. Nothing here needs the checkpoint.
+cells and exported records are read alike. Where the folder has a checkpoint, the config must describe
+the run the checkpoint holds (an edited label is refused); otherwise nothing here needs it.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
+from agents.checkpoint import CheckpointError
+from agents.run_folder import check_config_matches, is_finished, is_train_config, total_steps
 from agents.sweep.grid import Cell, budget_name, method_label
 from agents.sweep.state import STATE_FILE, mismatches, read_json
 from bcmdp.evaluation import ResultFileError, load_result
@@ -83,8 +86,7 @@ class Run:
     @property
     def total_steps(self) -> int:
         """The budget rounded up to whole episodes (where the trainer stops)."""
-        horizon = int(self.train["max_episode_steps"])
-        return -(-self.budget // horizon) * horizon
+        return total_steps(self.budget, int(self.train["max_episode_steps"]))
 
     @property
     def last_step(self) -> int:
@@ -92,7 +94,8 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        return self.last_step >= self.total_steps
+        """Its final evaluation is on record (the trainer's rule, read from the records alone)."""
+        return is_finished(self.last_step, self.total_steps, [self.last_step])
 
     def wall_time(self) -> tuple[float | None, bool]:
         """``(seconds, exact)``: the wall time of all its attempts from the sweep's record, else (not
@@ -125,10 +128,12 @@ def context_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
 
 
 def read_run(path: Path) -> Run | None:
-    """The run in ``path``, or None when the folder holds no trainer run with an evaluation."""
+    """The run in ``path``, or None when the folder holds no trainer run with an evaluation. A
+    ``config.json`` that says another run than the folder's checkpoint is a :class:`ResultsError`."""
     config = read_json(path / "config.json")
-    if not isinstance(config, dict) or "train" not in config or "preset" not in config:
+    if not is_train_config(config):
         return None
+    _check_against_checkpoint(path, config)
     records = {}
     for rec_path in sorted(path.glob("eval-*.json")):
         try:
@@ -140,6 +145,13 @@ def read_run(path: Path) -> Run | None:
     if not records:
         return None
     return Run(path, config, records, read_json(path / STATE_FILE) or {})
+
+
+def _check_against_checkpoint(path: Path, config: dict[str, Any]) -> None:
+    try:
+        check_config_matches(path, config)
+    except CheckpointError as err:
+        raise ResultsError(str(err)) from None
 
 
 def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
@@ -230,8 +242,9 @@ def adopt(
     """
     run_dir = Path(run_dir).resolve()
     config = read_json(run_dir / "config.json")
-    if not isinstance(config, dict) or "train" not in config:
+    if not is_train_config(config):
         raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
+    _check_against_checkpoint(run_dir, config)
     if cells is None:
         cell = cell_of(config)
         changed = [f"{k}: {old!r} -> {new!r}" for k, old, new in context_deviations(config)]

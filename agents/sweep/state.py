@@ -4,9 +4,11 @@ A cell's folder is a normal run folder (``config.json``, ``checkpoint.pt``, ``ev
 plus two files of the sweep's: ``cell.json`` (status, exit code, wall time, the tail of the log; written
 atomically at each start and end) and ``cell.log`` (the trainer's output, appended per attempt).
 
-The truth about progress is the checkpoint's counters (what a resume continues from); ``cell.json`` adds
-what the checkpoint cannot say: that the last attempt failed. A folder with no ``cell.json`` (a run
-started by hand, or adopted) is judged by its checkpoint alone.
+The truth about progress is the checkpoint (what a resume continues from): its counters and the
+evaluations on record decide whether the run is finished (:func:`agents.run_folder.is_finished`, the
+trainer's own rule); ``cell.json`` adds what the checkpoint cannot say: that the last attempt failed, and
+which sweep started it. A folder with no ``cell.json`` (a run started by hand, or adopted) is judged by
+its checkpoint alone, and is never deleted. A folder whose lock a process holds is running.
 """
 
 from __future__ import annotations
@@ -20,11 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from agents.checkpoint import CHECKPOINT_NAME
+from agents.checkpoint import CheckpointError
+from agents.run_folder import (
+    check_config_matches,
+    describe_holder,
+    lock_holder,
+    read_summary,
+    run_files,
+)
 from agents.sweep.grid import EXECUTION_OVERRIDES, Cell, GridError
-from agents.trainer import RUN_FILES
 from bcmdp.io import atomic_write
 
 STATE_FILE = "cell.json"
@@ -70,31 +76,6 @@ def log_tail(run_dir: Path, lines: int = LOG_TAIL_LINES, since: int = 0) -> str:
     return "\n".join(line if len(line) <= LOG_LINE_CHARS else line[:LOG_LINE_CHARS] + " ..." for line in tail)
 
 
-def checkpoint_counters(run_dir: Path) -> tuple[int, int] | None:
-    """``(steps per task done, steps per task of the budget)`` from the run's checkpoint, or None when it
-    has none. The file is memory-mapped, so only the counters are read (not the replay buffer)."""
-    path = run_dir / CHECKPOINT_NAME
-    if not path.is_file():
-        return None
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        counters = data["counters"]
-        return int(counters["step"]), int(counters["total_steps"])
-    except Exception as err:  # a truncated or foreign file: the resume will say what is wrong
-        raise UnreadableCheckpoint(f"{path}: {type(err).__name__}: {str(err).splitlines()[0][:160]}") from err
-
-
-class UnreadableCheckpoint(ValueError):
-    """A checkpoint whose counters cannot be read."""
-
-
-def holds_run(run_dir: Path) -> bool:
-    """Whether the folder holds any file of a trainer run."""
-    return run_dir.is_dir() and (
-        any((run_dir / n).exists() for n in RUN_FILES) or any(run_dir.glob("eval-*.json"))
-    )
-
-
 def latest_step(run_dir: Path) -> int | None:
     """The ``step`` of the last row of the run's ``train.csv`` (cheap: reads the file's end only)."""
     path = run_dir / "train.csv"
@@ -115,34 +96,6 @@ def latest_step(run_dir: Path) -> int | None:
         return int(float(row[names.index("step")]))
     except (ValueError, IndexError):
         return None
-
-
-def live_trainer(run_dir: Path) -> int | None:
-    """The pid of a process on this machine that trains in ``run_dir`` (an ``agents.train`` whose
-    ``--run-dir`` or ``--resume`` is this folder), or None. Reads ``/proc``; elsewhere always None."""
-    target = run_dir.resolve()
-    proc = Path("/proc")
-    if not proc.is_dir():
-        return None
-    for entry in proc.iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            args = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
-            if not any("agents.train" in a or a.endswith("bcmdp-train") for a in args):
-                continue
-            cwd = Path(os.readlink(entry / "cwd"))
-        except OSError:
-            continue
-        for i, arg in enumerate(args):
-            value = None
-            if arg in ("--run-dir", "--resume", "--config.run-dir") and i + 1 < len(args):
-                value = args[i + 1]
-            elif arg.startswith(("--run-dir=", "--resume=")):
-                value = arg.split("=", 1)[1]
-            if value and (cwd / value).resolve() == target:
-                return int(entry.name)
-    return None
 
 
 def run_identity(config: Mapping[str, Any]) -> dict[str, Any]:
@@ -209,13 +162,31 @@ class Plan:
         return text + (f" ({self.note})" if self.note else "")
 
 
+def made_by_sweep(state: Mapping[str, Any], identity: Mapping[str, Any]) -> bool:
+    """Whether a cell's ``cell.json`` (``state``) says a sweep started this very cell in the folder (then
+    the run files there are the sweep's, and a start may delete them)."""
+    return bool(state) and state.get("identity") == json.loads(json.dumps(dict(identity)))
+
+
+def not_ours(run_dir: Path, cell_name: str) -> str:
+    """Why the sweep does not start a cell in a folder holding a run it did not make (and has nothing to
+    resume from)."""
+    names = ", ".join(p.name for p in run_files(run_dir)[:4])
+    return (
+        f"{run_dir} holds a run's files ({names}) that no sweep started for the cell {cell_name} (its "
+        "cell.json says otherwise or is missing), and no checkpoint to resume: the sweep deletes nothing it "
+        "did not make. Move that folder away (or delete it if it is expendable), or change the grid"
+    )
+
+
 def plan(cell: Cell, root: Path, retry_failed: bool = False) -> Plan:
-    """The next action for ``cell`` under the sweep ``root``; a folder that holds another run is a
-    :class:`GridError` (nothing is overwritten that the sweep did not make for this cell)."""
+    """The next action for ``cell`` under the sweep ``root``; a folder that holds another run, or a run
+    the sweep did not start and cannot resume, is a :class:`GridError` (nothing is overwritten that the
+    sweep did not make for this cell)."""
     run_dir = root / cell.path
-    pid = live_trainer(run_dir) if run_dir.exists() else None
-    if pid is not None:
-        return Plan(cell, run_dir, "running", note=f"an agents.train process, pid {pid}, trains in it")
+    holder = lock_holder(run_dir)
+    if holder is not None:
+        return Plan(cell, run_dir, "running", note=f"{describe_holder(holder)} holds its lock")
     config = read_json(run_dir / "config.json")
     if config is not None:
         wrong = mismatches(cell, config)
@@ -225,19 +196,27 @@ def plan(cell: Cell, root: Path, retry_failed: bool = False) -> Plan:
                 "folder away, or change the grid to match it"
             )
     state = read_state(run_dir) or {}
+    summary, note = None, ""
     try:
-        counters = checkpoint_counters(run_dir)
-    except UnreadableCheckpoint as err:
-        counters, note = None, f"its checkpoint is unreadable: {err}"
-    else:
-        note = ""
-    if counters is not None and counters[0] >= counters[1]:
-        return Plan(cell, run_dir, "finished", step=counters[0])
+        summary = read_summary(run_dir)
+    except FileNotFoundError:
+        pass
+    except CheckpointError as err:  # the resume says what is wrong with it
+        note = f"its checkpoint is unreadable: {err}"
+    if summary is not None and config is not None:
+        try:
+            check_config_matches(run_dir, config, summary)
+        except CheckpointError as err:
+            raise GridError(str(err)) from None
+    if summary is not None and summary.finished:
+        return Plan(cell, run_dir, "finished", step=summary.step)
+    step = summary.step if summary is not None else 0
     if state.get("status") == FAILED and not retry_failed:
-        return Plan(cell, run_dir, "failed", step=counters[0] if counters else 0,
-                    note=f"exit code {state.get('exit_code')}")  # fmt: skip
-    if counters is not None or note:
-        return Plan(cell, run_dir, "resume", step=counters[0] if counters else 0, note=note)
-    if holds_run(run_dir):
+        return Plan(cell, run_dir, "failed", step=step, note=f"exit code {state.get('exit_code')}")
+    if summary is not None or note:
+        return Plan(cell, run_dir, "resume", step=step, note=note)
+    if run_files(run_dir):
+        if not made_by_sweep(state, cell.identity()):
+            raise GridError(not_ours(run_dir, cell.name))
         return Plan(cell, run_dir, "restart")
     return Plan(cell, run_dir, "start")
