@@ -10,8 +10,8 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
 its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
-checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
-checkpoint.
+checkpoint is kept), 128 + the signal number when Ctrl-C (130), SIGTERM (143) or SIGHUP (129: its
+terminal closed, or the sweep worker that started it died) stopped it early with a checkpoint.
 """
 
 from __future__ import annotations

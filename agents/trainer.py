@@ -8,8 +8,9 @@ A run folder holds ``config.json``, ``hparams.md``, ``train.csv``, ``eval.csv``,
 (a ``bcmdp.evaluation`` record per split with the learning curve), ``eval-<split>.json``, ``tb/``
 (TensorBoard), ``checkpoint.pt`` and, at the end, the interpretability figures (``attention.png``,
 ``similarity.png``); :mod:`agents.run_folder` lists them, and holds the lock (``run.lock``) that keeps
-a second trainer out of a folder while one runs there. Ctrl-C or SIGTERM finishes the current episode,
-writes the checkpoint and stops; a second one aborts at once, leaving the last good checkpoint.
+a second trainer out of a folder while one runs there. Ctrl-C, SIGTERM or SIGHUP finishes the current
+episode, writes the checkpoint and stops; a second Ctrl-C or SIGTERM aborts at once, leaving the last good
+checkpoint.
 """
 
 from __future__ import annotations
@@ -242,9 +243,11 @@ class NonFiniteTransition(FloatingPointError):
 
 class StopRequest:
     """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once.
-    ``says`` is what the first one prints after the signal's name."""
+    SIGHUP (the terminal closed, or in a sweep the trainer's parent died: its parent-death signal) asks for
+    the same stop but never aborts, since it can follow a SIGTERM sent for the same event. ``says`` is
+    what the first one prints after the signal's name."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self, says: str = "finishing this episode, then writing the checkpoint") -> None:
         self.signum: int | None = None
@@ -266,6 +269,8 @@ class StopRequest:
         self._previous.clear()
 
     def _handle(self, signum: int, frame: types.FrameType | None) -> None:
+        if self.requested and signum == signal.SIGHUP:
+            return
         if self.requested:
             self.uninstall()
             raise KeyboardInterrupt

@@ -7,10 +7,15 @@ at the moment it runs, holding the cell folder's lock (which the trainer takes o
 resume (a checkpoint in the folder means resume), so a task that Ray re-runs after a lost worker or node
 continues from the last checkpoint, and a folder that another process writes is left alone.
 
+The trainer gets SIGHUP when the worker that started it dies (a parent-death signal) and stops at the end
+of its episode with a checkpoint, so a killed driver or a lost node costs at most that episode. A local
+Ray is started so that it does not SIGKILL the trainer first (:data:`LOCAL_RAY_CONFIG`), and with a
+reaper (:mod:`agents.sweep.reaper`) that stops what Ray would leave running after a killed driver.
+
 Stopping: the first Ctrl-C or SIGTERM cancels every task; a running task then sends SIGTERM to its
 trainer, which finishes its episode, writes its checkpoint and exits (status ``stopped``); the sweep
-waits for all of them. A second signal aborts at once (the trainers then get SIGTERM when their worker
-dies, and abort in turn). A cell that fails does not stop the others.
+waits for all of them. A second signal aborts the sweep at once (the trainers still finish their episode
+and checkpoint as their workers die). A cell that fails does not stop the others.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from agents.run_folder import (
     read_summary,
     run_files,
 )
+from agents.sweep import reaper
 from agents.sweep.grid import Cell
 from agents.sweep.state import (
     FAILED,
@@ -63,6 +69,11 @@ from agents.sweep.state import (
 from agents.trainer import StopRequest
 from bcmdp.io import write_target
 
+LOCAL_RAY_CONFIG = {"kill_child_processes_on_worker_exit": False}
+"""Ray kills a worker's child processes with SIGKILL when the worker exits (its driver died, its node was
+lost): a cell's trainer would lose the steps since its last checkpoint. Without that, the trainer gets
+SIGHUP from its parent-death signal instead, finishes its episode and checkpoints. (A cluster's nodes
+take it from their own configuration: docs/sweep.md.)"""
 MAX_RETRIES = 2
 """Times Ray re-runs a cell whose worker died (each rerun resumes from the checkpoint)."""
 POLL_S = 1.0
@@ -81,10 +92,12 @@ PR_SET_PDEATHSIG = 1
 
 
 def _die_with_parent() -> None:
-    """In the trainer's process, before exec: SIGTERM it when the worker that started it dies (Linux;
-    the function is looked up before the fork, so the child only calls it)."""
+    """In the trainer's process, before exec: SIGHUP it when the worker that started it dies (Linux; the
+    function is looked up before the fork, so the child only calls it). The trainer stops at the end of
+    its episode with a checkpoint; SIGHUP, unlike a second SIGTERM, never makes it abort, so the worker's
+    own SIGTERM (sent when Ray stops the task) and its death count as one stop."""
     if _PRCTL is not None:
-        _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
+        _PRCTL(PR_SET_PDEATHSIG, signal.SIGHUP)
 
 
 def _wait(proc: subprocess.Popen, signalled: bool = False) -> tuple[int, bool]:
@@ -116,7 +129,7 @@ def final_success(run_dir: Path) -> dict[str, float]:
 
 PREVIOUS_ATTEMPT_WAIT_S = 900.0
 """How long a rerun of a cell waits for the trainer of the same sweep's previous attempt to release the
-folder (its worker died; it got SIGTERM and is finishing its episode and checkpoint)."""
+folder (its worker died; it got SIGHUP and is finishing its episode and checkpoint)."""
 
 
 def _node_id() -> str | None:
@@ -127,8 +140,8 @@ def _node_id() -> str | None:
 
 def _lock_cell(run_dir: Path, spec: Mapping[str, Any]) -> RunLock:
     """The cell folder's lock (a :class:`RunFolderInUse` when another writer has it). When the holder is
-    the trainer this sweep started for the cell in an attempt whose worker died, wait for it: it was sent
-    SIGTERM and is writing its checkpoint, which this attempt then resumes from."""
+    the trainer this sweep started for the cell in an attempt whose worker died, wait for it: it got its
+    parent-death signal and is writing its checkpoint, which this attempt then resumes from."""
     try:
         return RunLock.acquire(run_dir)
     except RunFolderInUse:
@@ -363,6 +376,7 @@ def run_plans(
         return outcome
     ray = _import_ray()
     started_ray = not ray.is_initialized()
+    guard = None
     if started_ray:
         kwargs: dict[str, Any] = {
             "include_dashboard": False,
@@ -372,7 +386,17 @@ def run_plans(
         if address:
             ray.init(address=address, **kwargs)
         else:
-            ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), **kwargs)
+            guard = reaper.start()  # the agents of a local Ray do not die with a killed driver
+            try:
+                ray.init(
+                    address="local",
+                    num_cpus=num_cpus or os.cpu_count(),
+                    _system_config=LOCAL_RAY_CONFIG,
+                    **kwargs,
+                )
+            except BaseException:
+                reaper.stop(guard)
+                raise
     sweep_id = uuid.uuid4().hex
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
@@ -399,6 +423,7 @@ def run_plans(
     finally:
         if started_ray:
             ray.shutdown()
+            reaper.stop(guard)
     return outcome
 
 
@@ -451,7 +476,7 @@ def _drive(
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref, force=True)
-        bar.write("aborted: the cells' trainers get SIGTERM as their workers stop", file=out)
+        bar.write("aborted: the cells' trainers checkpoint and stop as their workers end", file=out)
     finally:
         stop.uninstall()
         bar.close()

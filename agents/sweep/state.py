@@ -39,8 +39,8 @@ LOG_TAIL_LINES = 25
 LOG_LINE_CHARS = 300
 
 FINISHED, STOPPED, FAILED, RUNNING = "finished", "stopped", "failed", "running"
-STOP_EXIT_CODES = (130, 143)
-"""``agents.train`` exits 128 + the signal when Ctrl-C or SIGTERM stopped it with a checkpoint."""
+STOP_EXIT_CODES = (129, 130, 143)
+"""``agents.train`` exits 128 + the signal when SIGHUP, Ctrl-C or SIGTERM stopped it with a checkpoint."""
 
 
 def read_json(path: Path) -> dict[str, Any] | None:
