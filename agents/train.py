@@ -44,7 +44,8 @@ class TrainArgs:
     """Continue the run in this folder exactly (its config is the saved one; ``--steps-per-task`` extends
     the budget)."""
     overwrite: bool = False
-    """Start a new run in a ``--run-dir`` that already holds one, deleting the old run's files."""
+    """Start a new run in a ``--run-dir`` that already holds one, deleting the files the old run wrote
+    (nothing else; a folder that holds no run of this trainer is refused)."""
     list_presets: bool = False
     """Print the agent presets and exit."""
 
