@@ -10,8 +10,8 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
 its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
-checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
-checkpoint.
+checkpoint is kept), 128 + the signal number when Ctrl-C (130), SIGTERM (143) or SIGHUP (129: its
+terminal closed, or the sweep worker that started it died) stopped it early with a checkpoint.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import tyro
 
 from agents.checkpoint import CheckpointError, load_checkpoint
 from agents.registry import PRESETS
+from agents.run_folder import RunFolderInUse, is_finished, total_steps
 from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
 
 PROG = "python -m agents.train"
@@ -43,7 +44,8 @@ class TrainArgs:
     """Continue the run in this folder exactly (its config is the saved one; ``--steps-per-task`` extends
     the budget)."""
     overwrite: bool = False
-    """Start a new run in a ``--run-dir`` that already holds one, deleting the old run's files."""
+    """Start a new run in a ``--run-dir`` that already holds one, deleting the files the old run wrote
+    (nothing else; a folder that holds no run of this trainer is refused)."""
     list_presets: bool = False
     """Print the agent presets and exit."""
 
@@ -92,10 +94,10 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     if "steps_per_task" not in given:
         changes["steps_per_task"] = -1  # the trainer keeps the saved budget
     step, total = int(state["counters"]["step"]), int(state["counters"]["total_steps"])
-    budget = cfg.steps_per_task if "steps_per_task" in given else total
+    if "steps_per_task" in given:
+        total = total_steps(cfg.steps_per_task, saved.max_episode_steps or 1)
     evaluations = json.loads(state.get("evaluations") or "{}").get(state.get("split"), [])
-    evaluated = bool(evaluations) and int(evaluations[-1][0]) == step  # else its final evaluation failed
-    if step >= budget and evaluated:
+    if is_finished(step, total, [int(s) for s, _ in evaluations]):
         raise RunFinished(
             f"{run_dir} is finished: it trained {step:,} steps per task (its budget). To train it further, "
             f"give a larger budget: {PROG} --resume {run_dir} --steps-per-task {2 * step}"
@@ -124,7 +126,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFinished as done:
         print(done, file=sys.stderr)
         return 0
-    except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
+    except (
+        CheckpointError,
+        FileNotFoundError,
+        FileExistsError,
+        RunFolderInUse,
+        KeyError,
+        ValueError,
+        TypeError,
+    ) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"error: {message}", file=sys.stderr)
         return 2
