@@ -26,7 +26,7 @@ from agents.sweep import engine
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
 from agents.sweep.results import ResultsError, adopt, export
-from bcmdp.io import WRITE_FAILED_EXIT, WriteError
+from bcmdp.io import WRITE_FAILED_EXIT, NotARegularFile, WriteError
 
 PROG = "python -m agents.sweep"
 COMMANDS = ("run", "report", "export", "adopt")
@@ -195,7 +195,7 @@ def cmd_report(argv: Sequence[str]) -> int:
             include_unfinished=args.include_unfinished,
             plots=not args.no_plots,
         )
-    except (ResultsError, GridError) as err:
+    except (ResultsError, GridError, NotARegularFile) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except WriteError as err:

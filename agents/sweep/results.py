@@ -2,12 +2,14 @@
 
 A run folder is any folder with an ``agents.train`` ``config.json`` and at least one ``eval-<split>.json``
 record; its config says its preset, seed, env, experiment and budget, so runs started by hand, sweep
-cells and exported records are read alike. Nothing here needs the checkpoint.
+cells and exported records are read alike. Where the folder has a checkpoint, the config must describe
+the run the checkpoint holds (an edited label is refused); otherwise nothing here needs it.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import shutil
 from collections.abc import Sequence
@@ -16,6 +18,10 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
+from agents.checkpoint import CheckpointError
+from agents.common.config import apply_overrides
+from agents.registry import config_from_dict, get_config
+from agents.run_folder import check_config_matches, is_finished, is_train_config, total_steps
 from agents.sweep.grid import Cell, GridError, budget_name, method_label
 from agents.sweep.state import (
     RUN_CONFIG_REQUIRED,
@@ -63,12 +69,16 @@ class Run:
         """The method's name: the sweep cell's label, else the one its cell folder names, else the
         preset with its changes and any rewards or context it has away from its experiment's
         (``bcmdp.experiments.ENV_KEYWORDS``), so that such a run is never reported as one more seed of
-        the experiment's own method."""
+        the experiment's own method; and in every case with each agent field it ran away from what its
+        preset means today (:func:`preset_deviations`), so that a run made before a preset changed is
+        never one more seed of the changed preset."""
         named = self.state.get("method") or self.folder_method
         if named:
-            return named
-        label = method_label(self.preset, self.train.get("agent_overrides", ()))
-        return "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
+            label = named
+        else:
+            label = method_label(self.preset, self.train.get("agent_overrides", ()))
+            label = "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
+        return "+".join([label, *(f"{k}={ran}" for k, _, ran in preset_deviations(self.config))])
 
     @property
     def env_id(self) -> str:
@@ -89,8 +99,7 @@ class Run:
     @property
     def total_steps(self) -> int:
         """The budget rounded up to whole episodes (where the trainer stops)."""
-        horizon = int(self.train["max_episode_steps"])
-        return -(-self.budget // horizon) * horizon
+        return total_steps(self.budget, int(self.train["max_episode_steps"]))
 
     @property
     def last_step(self) -> int:
@@ -98,7 +107,8 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        return self.last_step >= self.total_steps
+        """Its final evaluation is on record (the trainer's rule, read from the records alone)."""
+        return is_finished(self.last_step, self.total_steps, [self.last_step])
 
     def wall_time(self) -> tuple[float | None, bool]:
         """``(seconds, exact)``: the wall time of all its attempts from the sweep's record, else (not
@@ -130,14 +140,31 @@ def context_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
     return [(k, old, new) for k, (old, new) in deviations if k in ENV_KEYWORDS and new is not None]
 
 
+def preset_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(field, the preset's value today, the run's)`` for each agent field a run's ``config.json`` ran
+    away from its preset with its ``--set`` changes as defined now. A field the preset gained after the run
+    was made is missing from its config, which therefore ran the field's default (what the field was
+    added to keep): ``care-mtrl-*`` runs made before ``actor_attention`` and ``target_context`` ran
+    ``shared`` and ``copy``. None for a config that no longer reads (a preset or field since removed)."""
+    try:
+        today = apply_overrides(get_config(config["preset"]), config["train"].get("agent_overrides", ()))
+        ran = config_from_dict(config["agent"])
+    except (KeyError, TypeError, ValueError):
+        return []
+    names = [f.name for f in dataclasses.fields(today)] if type(ran) is type(today) else []
+    return [(n, getattr(today, n), getattr(ran, n)) for n in names if getattr(today, n) != getattr(ran, n)]
+
+
 def read_run(path: Path) -> Run | None:
-    """The run in ``path``, or None when the folder holds no trainer run with an evaluation."""
+    """The run in ``path``, or None when the folder holds no trainer run with an evaluation. A
+    ``config.json`` that says another run than the folder's checkpoint is a :class:`ResultsError`."""
     try:
         config = read_run_config(path / "config.json", (*RUN_CONFIG_REQUIRED, "max_episode_steps"))
     except GridError as err:
         raise ResultsError(str(err)) from None
-    if config is None:
+    if not is_train_config(config):
         return None
+    _check_against_checkpoint(path, config)
     records = {}
     for rec_path in sorted(path.glob("eval-*.json")):
         try:
@@ -153,6 +180,13 @@ def read_run(path: Path) -> Run | None:
     except GridError as err:
         raise ResultsError(str(err)) from None
     return Run(path, config, records, state)
+
+
+def _check_against_checkpoint(path: Path, config: dict[str, Any]) -> None:
+    try:
+        check_config_matches(path, config)
+    except CheckpointError as err:
+        raise ResultsError(str(err)) from None
 
 
 def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
@@ -243,8 +277,9 @@ def adopt(
     """
     run_dir = Path(run_dir).resolve()
     config = read_run_config(run_dir / "config.json")
-    if config is None:
+    if not is_train_config(config):
         raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
+    _check_against_checkpoint(run_dir, config)
     if cells is None:
         cell = cell_of(config)
         changed = [f"{k}: {old!r} -> {new!r}" for k, old, new in context_deviations(config)]

@@ -11,7 +11,9 @@ curve ending at the final figure), and two records holding the same episodes und
 different goals are refused (a copy with its seed edited). Within a comparison, records are grouped by
 ``method``; each record is one seed. The Markdown table has the paper's shape (method, success mean +-
 standard error, significance mark) plus the IQM with its 95% stratified-bootstrap interval and, when
-time series are present, the best mean over training, labelled as such.
+time series are present, the best mean over training at the paper's cadence and the released loop's
+(or at every evaluation where the records are too short for those), labelled as such, with
+``stats.FEW_SEEDS`` beside each taken over fewer seeds than the paper's.
 """
 
 from __future__ import annotations
@@ -273,6 +275,11 @@ def _pm(mean: float, se: float) -> str:
     return f"{mean:.3f} ± {se:.3f}" if math.isfinite(se) else f"{mean:.3f} ± n/a"
 
 
+def _best_cell(best: Mapping[str, Any]) -> str:
+    few = f" {stats.FEW_SEEDS}" if stats.few_seeds(best) else ""
+    return f"{_pm(best['mean'], best['stderr'])}{few} ({best['steps_per_task']})"
+
+
 def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str]] | None = None) -> str:
     """The report as Markdown: one section and table per comparison."""
     lines = ["# Evaluation report", ""]
@@ -280,17 +287,20 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
         "Success is the fraction of episodes solved at any step, averaged over the split's tasks; each "
         "record is one seed. **final**: mean ± standard error over seeds of each seed's last evaluation. "
         "**best mean over training**: the highest mean over seeds across evaluation points (the CARE paper's "
-        "figure; optimistic, shown only where time series exist). **IQM**: interquartile mean of all "
-        f"(seed, task) success rates with a 95% stratified bootstrap interval ({BOOTSTRAP_REPS} resamples, "
-        "Agarwal et al. 2021). `*`: Welch's two-sided t-test against the reference method (marked ref) on "
-        "the final per-seed success gives p < 0.05."
+        "figure; optimistic, shown only where time series exist), at the paper's cadence (every 10,000 steps "
+        "per task) and at the released code's effective one (every 30,000: its loop evaluates only at "
+        "multiples of both its 150-step episodes and 10,000), both from the same records, or at every "
+        f"evaluation where the records are too short for those; `{stats.FEW_SEEDS}`: over fewer than the "
+        f"paper's {stats.PAPER_SEEDS} seeds, so biased upward against its figure. **IQM**: interquartile "
+        "mean of all (seed, task) success rates with a 95% stratified bootstrap interval "
+        f"({BOOTSTRAP_REPS} resamples, Agarwal et al. 2021). `*`: Welch's two-sided t-test against the "
+        "reference method (marked ref) on the final per-seed success gives p < 0.05."
     )
     for comp in comparisons:
         lines += ["", f"## {comp.title}", ""]
-        has_best = any(r.figures["best"] is not None for r in comp.rows)
+        cadences = stats.best_cadences([r.figures for r in comp.rows])
         header = ["method", "seeds", "success (final, mean ± stderr)", "sig.", "p vs ref"]
-        if has_best:
-            header.append("best mean over training (steps/task)")
+        header += [f"best mean over training, {stats.CADENCE_NAMES[c]} (steps/task)" for c in cadences]
         header.append("IQM [95% CI]")
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + "|".join(["---"] * len(header)) + "|")
@@ -302,15 +312,15 @@ def markdown(comparisons: Sequence[Comparison], plots: Mapping[str, Sequence[str
                 mark = "*" if row.significant else ""
                 pval = f"{row.pvalue:.3g}" if row.pvalue is not None else "n/a (< 2 seeds)"
             cells = [_md(row.method), str(final["n_seeds"]), _pm(final["mean"], final["stderr"]), mark, pval]
-            if has_best:
-                best = row.figures["best"]
-                cells.append(
-                    f"{_pm(best['mean'], best['stderr'])} ({best['steps_per_task']})" if best else "n/a"
-                )
+            for cadence in cadences:
+                best = stats.best_figure(row.figures, cadence)
+                cells.append(_best_cell(best) if best else "n/a")
             cells.append(f"{row.iqm:.3f} [{row.iqm_ci[0]:.3f}, {row.iqm_ci[1]:.3f}]")
             lines.append("| " + " | ".join(cells) + " |")
         p = comp.protocol
         overrides = p.get("overrides") or {}
+        if any(stats.few_seeds(stats.best_figure(r.figures, c)) for r in comp.rows for c in cadences):
+            lines += ["", stats.FEW_SEEDS_NOTE]
         lines += [
             "",
             f"Protocol `{p['name']}`"
@@ -344,6 +354,12 @@ def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _text_width(labels: Sequence[str]) -> float:
+    """Inches that the longest of ``labels`` takes beside the axes at the plots' font size, so that a
+    long method name widens the figure instead of squeezing its axes."""
+    return 0.6 + 0.075 * max((len(label) for label in labels), default=0)
 
 
 def _save(plt: Any, fig: Any, path: Path) -> None:
@@ -391,11 +407,11 @@ def plot_learning_curves(comp: Comparison, path: Path) -> Path | None:
     if not curves:
         return None
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    for k, (row, (steps, success)) in enumerate(curves):
+    labels = [f"{row.method} ({_seeds(len(success))})" for row, (_, success) in curves]
+    fig, ax = plt.subplots(figsize=(max(7.5, 4.5 + _text_width(labels)), 4.2))
+    for k, ((_, (steps, success)), label) in enumerate(zip(curves, labels)):
         mean = success.mean(axis=0)
         style = _LINESTYLES[k % len(_LINESTYLES)]
-        label = f"{row.method} ({_seeds(len(success))})"
         line = ax.plot(steps, mean, style, marker="o", markersize=3, linewidth=1.8, label=label)[0]
         if len(success) > 1:
             se = success.std(axis=0, ddof=1) / np.sqrt(len(success))
@@ -417,8 +433,9 @@ def plot_task_heatmap(comp: Comparison, path: Path) -> Path:
     tasks = comp.rows[0].tasks
     grid = np.array([row.scores[:, [row.tasks.index(t) for t in tasks]].mean(axis=0) for row in comp.rows])
     labels = [f"{row.method} ({len(row.records)})" for row in comp.rows]
+    width = max(5.0, 0.55 * len(tasks) + 3.0, 0.55 * len(tasks) + 0.9 + _text_width(labels))
     height = max(2.2, 0.42 * len(labels) + 1.6) + (0.4 if comp.distinct else 0.0)  # a second title line
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.55 * len(tasks) + 3.0), height))
+    fig, ax = plt.subplots(figsize=(width, height))
     image = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
     for i in range(grid.shape[0]):
         for j in range(grid.shape[1]):

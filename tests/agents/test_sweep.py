@@ -30,10 +30,20 @@ from agents.sweep.grid import (
     parse_budget,
     parse_seeds,
 )
-from agents.sweep.paper import CARE, MT_SAC, paper_row, paper_table
+from agents.sweep.paper import (
+    CARE,
+    MT_SAC,
+    MT_SAC_ONE_HOT,
+    NOT_IN_PAPER,
+    TABLES,
+    paper_row,
+    paper_table,
+    system,
+)
 from agents.sweep.report import BETTER, WORSE, _marker, tables, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
+from bcmdp.evaluation import variation_schedule
 
 ray = pytest.importorskip("ray")
 
@@ -192,7 +202,10 @@ def test_paper_numbers_and_markers():
     table = paper_table("bcmdp/MT10-v0", "all", 100_000)
     assert table is not None and table.label == "table::mt10::care_100k"
     assert paper_row(table, "care-mtrl-mt10").system == CARE and paper_row(table, "care-mt10").mean == 0.36
-    assert paper_row(table, "sac-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    # the paper's multi-task SAC is the state-only network; the one-hot id is a row the paper lacks
+    assert paper_row(table, "sac-notask-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    assert paper_row(table, "sac-mt10") is None and system("sac-mt10") == MT_SAC_ONE_HOT in NOT_IN_PAPER
+    assert all(t.row(MT_SAC_ONE_HOT) is None for t in TABLES)
     assert paper_table("bcmdp/Toy-v0", "all", 100_000) is None
     assert paper_table("bcmdp/MT10-ZS-v0", "test", 2_000_000).row(CARE).mean == 0.3
     # the reference first: `*` when it is better, `°` when the row is, nothing when the test says neither
@@ -370,8 +383,10 @@ def test_runs_of_other_context_settings_get_tables_of_their_own():
     found = tables(find_runs(records))
     assert len(found) == 2 and len({t.slug for t in found}) == 2
     by_text = {t.comparison.env_settings["descriptions"]: t for t in found}
-    assert sorted(by_text["bcmdp"].runs) == ["care-mt10+bcmdp-context", "care-mtrl-mt10+bcmdp-context"]
-    assert sorted(by_text["mtrl"].runs) == ["care-mt10", "care-mtrl-mt10", "sac-mt10"]
+    former = "+actor_attention=shared+target_context=copy"  # care-mtrl runs made before its switches
+    bcmdp_context = ["care-mt10+bcmdp-context", f"care-mtrl-mt10+bcmdp-context{former}"]
+    assert sorted(by_text["bcmdp"].runs) == bcmdp_context
+    assert sorted(by_text["mtrl"].runs) == ["care-mt10", f"care-mtrl-mt10{former}", "sac-mt10"]
     assert by_text["bcmdp"].title.endswith(
         "experiment 'paper' (descriptions 'bcmdp', embedding_model 'all-MiniLM-L6-v2')"
     )
@@ -398,6 +413,58 @@ def test_a_run_copied_under_another_seed_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith("error: ") and "one is a copy of the other" in err
     assert str(original / "eval-all.json") in err and str(copy / "eval-all.json") in err
+
+
+def _table_rows(md: str) -> dict[str, list[str]]:
+    rows = [line.strip("|").split(" | ") for line in md.splitlines() if line.startswith("| ")]
+    return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}
+
+
+def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
+    """The committed MT10 records: the best over training at the paper's cadence (every 10,000 steps) and
+    at the released loop's (every 30,000), from the same records, each marked as biased upward (3 seeds,
+    not 10); ``sac-mt10`` set beside no paper row."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10"
+    md = write_sweep_report([records], tmp_path, plots=False).read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| method"))
+    assert "best mean over training, every 10,000 steps (the paper's cadence) | at step" in header
+    assert "best mean over training, every 30,000 steps (the released loop's) | at step" in header
+    rows = _table_rows(md)
+    care, sac = rows["care-mt10 (ref)"], rows["sac-mt10"]
+    assert care[1] == "3" and care[2:6] == ["0.37 ± 0.033 †", "100,050", "0.27 ± 0.033 †", "90,000"]
+    assert sac[1] == "3" and sac[2:6] == ["0.37 ± 0.067 †", "60,000", "0.37 ± 0.067 †", "60,000"]
+    assert sac[-1] == "none: Multi-task SAC + one-hot id (not in the paper)"
+    assert care[-1] == "0.36 ± 0.035 (CARE (SAC + Metadata + ME))"
+    assert "† Best over training over fewer than 10 seeds: biased upward against the CARE paper's" in md
+
+
+def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tmp_path):
+    """The committed care-mtrl-mt10 records ran before the preset took the released code's actor
+    attention and target context (their config.json lacks both fields): a run of today's preset is
+    reported apart from them, never as one more seed."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10" / "MT10-v0"
+    old = records / "care-mtrl-mt10" / "paper" / "100k"
+    root = tmp_path / "runs"
+    for seed in ("s0", "s1"):
+        shutil.copytree(old / seed, root / "MT10-v0" / "care-mtrl-mt10" / "paper" / "100k" / seed)
+    new = root / "MT10-v0" / "care-mtrl-mt10" / "paper" / "100k" / "s2"
+    shutil.copytree(old / "s0", new)
+    config = json.loads((new / "config.json").read_text())
+    config["train"]["seed"] = 2
+    config["agent"].update(actor_attention="untrained", target_context="online")  # as a new run writes it
+    (new / "config.json").write_text(json.dumps(config))
+    record = json.loads((new / "eval-all.json").read_text())
+    record["seed"] = 2
+    p = record["protocol"]
+    drawn = variation_schedule([t["task_id"] for t in record["tasks"]], p["episodes_per_task"], 2, p["goals"])
+    for task, variations in zip(record["tasks"], drawn.tolist()):
+        task["variations"] = variations  # the goals seed 2 draws, so not a copy of seed 0's record
+    (new / "eval-all.json").write_text(json.dumps(record))
+    runs = {r.seed: r.method for r in find_runs(root)}
+    former = "care-mtrl-mt10+actor_attention=shared+target_context=copy"
+    assert runs == {0: former, 1: former, 2: "care-mtrl-mt10"}
+    rows = _table_rows(write_sweep_report([root], tmp_path / "report", plots=False).read_text())
+    assert rows[former][1] == "2" and rows["care-mtrl-mt10 (ref)"][1] == "1"
 
 
 def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path):
