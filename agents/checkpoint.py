@@ -130,11 +130,15 @@ def save_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) ->
     return path
 
 
-def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu", mmap: bool = False
+) -> dict[str, Any]:
     """Read a checkpoint file or a run folder's ``checkpoint.pt`` with ``weights_only=True``.
 
     Raises :class:`CheckpointError` for a corrupt or truncated file, a file that is not a bcmdp agents
-    checkpoint, or one written by a newer format version.
+    checkpoint, one written by a newer format version, or one whose counters are not a run's.
+    ``mmap=True`` maps the tensors instead of reading them (for a reader that needs only the counters
+    and the config).
     """
     path = checkpoint_path(path)
     if path.stat().st_size == 0:
@@ -143,7 +147,7 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
             "from an intact run folder or start a new run."
         )
     try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
+        data = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as err:  # truncated zip, unpickling error, a forbidden (non-weights) object, ...
         raise CheckpointError(
             f"{path} is not a readable checkpoint ({describe_error(err)}); it may be truncated or corrupt, "

@@ -23,10 +23,14 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, TypeGuard
 
-import torch
-
 import bcmdp
-from agents.checkpoint import CHECKPOINT_NAME, FORMAT, CheckpointError, checkpoint_path
+from agents.checkpoint import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    checkpoint_path,
+    describe_error,
+    load_checkpoint,
+)
 from bcmdp.io import write_target
 
 RUN_FILES = (
@@ -318,12 +322,12 @@ class CheckpointSummary:
 def read_summary(path: str | os.PathLike[str]) -> CheckpointSummary:
     """The :class:`CheckpointSummary` of a checkpoint file or a run folder's ``checkpoint.pt``: a
     ``FileNotFoundError`` when there is none, a :class:`CheckpointError` when it is not a readable agents
-    checkpoint. The file is memory-mapped, so only what is read here is loaded (not the replay buffer)."""
+    checkpoint, with the same checks and messages as :func:`agents.checkpoint.load_checkpoint` (counters
+    edited out of the budget included). The file is memory-mapped, so only what is read here is loaded
+    (not the replay buffer)."""
     path = checkpoint_path(path)
+    data = load_checkpoint(path, mmap=True)
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        if data.get("format") != FORMAT:
-            raise ValueError(f"no format tag {FORMAT!r}")
         counters, config = data["counters"], data["config"]
         evaluations = json.loads(data.get("evaluations") or "{}").get(data.get("split"), [])
         return CheckpointSummary(
@@ -335,9 +339,8 @@ def read_summary(path: str | os.PathLike[str]) -> CheckpointSummary:
             preset=json.loads(config["preset"]),
             agent=json.loads(config["agent"]),
         )
-    except Exception as err:  # a truncated or foreign file, a missing section
-        first = (str(err).splitlines() or [""])[0][:160]
-        raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: {first})") from err
+    except Exception as err:  # a missing section, a config that is not JSON
+        raise CheckpointError(f"{path} is not a readable checkpoint ({describe_error(err, 160)})") from err
 
 
 def config_mismatches(config: Mapping[str, Any], summary: CheckpointSummary) -> list[str]:

@@ -21,12 +21,14 @@ import pytest
 
 import bcmdp  # noqa: F401  (registers the ids)
 from agents.sweep.cli import main as sweep_main
+from agents.sweep.grid import Grid, expand
+from agents.sweep.state import plan
 from agents.train import main as train_main
 from bcmdp import embeddings as E
 from bcmdp.cli import main as cli_main
 from bcmdp.evaluation import PolicyLoadError, evaluate, save_result, validate_record
 from bcmdp.evaluation.report import write_report
-from tests._runs import tiny_config
+from tests._runs import CELL_AGENT, tiny_config
 
 TOY_ZS_TEST = ("reach-yellow", "halfway-blue", "mirror-green")
 
@@ -803,6 +805,56 @@ def test_damaged_checkpoint(case, surface, toy_run, tmp_path, capsys):
     *notes, err = capsys.readouterr().err.strip().splitlines()
     assert all(n.startswith("resume: steps_per_task") for n in notes), notes  # the budget extended
     assert err.startswith(prefix) and str(run / "checkpoint.pt") in err and message in err, err
+
+
+SWEEP_CHECKPOINT_CASES = (
+    "an empty checkpoint.pt",
+    "a step edited to 10**12 (the resume looped for ever)",
+    "a negative step",
+)
+
+
+@pytest.mark.parametrize("case", SWEEP_CHECKPOINT_CASES)
+def test_damaged_checkpoint_in_a_sweep(case, toy_run, tmp_path):
+    """The sweep's plan reads a cell's checkpoint with the trainer's own checks: an edited step is never
+    planned as finished (10**12 steps of a 50-step budget), and the plan's one line names what is wrong;
+    the cell is resumed, where the trainer refuses it in that line (exit status 2)."""
+    damage, message = DAMAGED_CHECKPOINT_CASES[case]
+    grid = Grid(
+        presets=("care-toy",),
+        seeds=(0,),
+        env_ids=("bcmdp/Toy-ZS-v0",),
+        steps_per_task=(50,),
+        train={"eval_every": 0, "eval_episodes": 1},
+        overrides=CELL_AGENT,
+    )
+    (cell,) = expand([grid])
+    root = tmp_path / "root"
+    shutil.copytree(toy_run, root / cell.path)
+    assert plan(cell, root).action == "finished"  # the intact run
+    damage(root / cell.path)
+    planned = plan(cell, root)
+    text = planned.describe()
+    assert planned.action == "resume" and "\n" not in text and message in text, text
+
+
+@pytest.mark.parametrize("case", RUN_FOLDER_CASES, ids=list(RUN_FOLDER_CASES))
+def test_evaluate_reads_a_run_from_its_checkpoint_whatever_its_config(case, toy_run, tmp_path):
+    """``bcmdp evaluate --policy RUN`` takes the run's settings from its checkpoint, the agent it
+    evaluates: a config.json that was edited or damaged (nested 100,000 deep, a train section that is
+    text) is not read, so it is neither a traceback nor another protocol."""
+    from agents.checkpoint import load_checkpoint
+
+    damage, _ = RUN_FOLDER_CASES[case]
+    run = tmp_path / "run"
+    shutil.copytree(toy_run, run)
+    damage(run)
+    out = tmp_path / "r.json"
+    argv = ["evaluate", "--policy", str(run), "--env", "Toy-ZS-v0", "--no-progress", "--out", str(out)]
+    assert cli_main(argv) == 0
+    record, train = json.loads(out.read_text()), json.loads(load_checkpoint(toy_run)["config"]["train"])
+    ran = (record["seed"], record["protocol"]["episodes_per_task"], record["protocol"]["max_episode_steps"])
+    assert ran == (train["seed"], train["eval_episodes"], train["max_episode_steps"])
 
 
 def test_new_embeddings_are_evaluated_only_when_asked_and_recorded(toy_run):
