@@ -34,11 +34,20 @@ import torch
 from gymnasium import spaces
 
 import bcmdp
-from agents.checkpoint import CHECKPOINT_NAME, FORMAT, CheckpointError, load_checkpoint, to_numpy
+from agents.checkpoint import (
+    CHECKPOINT_NAME,
+    FORMAT,
+    CheckpointError,
+    checkpoint_path,
+    load_checkpoint,
+    restoring,
+    to_numpy,
+)
 from agents.common.spaces import obs_spec
 from agents.envs import evaluation_settings
 from agents.policy_file import POLICY_FILE, is_policy_file, read_policy_file
 from agents.registry import config_from_dict, make_agent
+from agents.run_folder import read_summary
 from bcmdp.embeddings import model_info
 
 EMBEDDING_ATOL = 1e-4
@@ -247,14 +256,17 @@ def load_agent(
     state = read_policy_file(policy_file) if policy_file else load_checkpoint(path)
     if "spaces" not in state:
         raise CheckpointError(f"{path}: the checkpoint does not record the agent's spaces; it is incomplete")
-    config = config_from_dict(json.loads(state["config"]["agent"]))
-    obs_space, act_space = spaces_from_payload(state["spaces"])
-    agent = make_agent(config, obs_space, act_space, device=device, seed=0)
-    if policy_file:
-        agent.actor.load_state_dict(state["actor"]["actor"])
-        agent.actor_encoder.load_state_dict(state["actor"]["actor_encoder"])
-    else:
-        agent.load_state_dict(state["agent"])
+    source = policy_file or checkpoint_path(path)
+    with restoring(source, "agent config"):
+        config = config_from_dict(json.loads(state["config"]["agent"]))
+        obs_space, act_space = spaces_from_payload(state["spaces"])
+        agent = make_agent(config, obs_space, act_space, device=device, seed=0)
+    with restoring(source, "agent"):
+        if policy_file:
+            agent.actor.load_state_dict(state["actor"]["actor"])
+            agent.actor_encoder.load_state_dict(state["actor"]["actor_encoder"])
+        else:
+            agent.load_state_dict(state["agent"])
     return agent, state
 
 
@@ -325,24 +337,13 @@ class RunLoader:
 
     def defaults(self, spec: str) -> dict[str, Any]:
         """The run's own evaluation settings (protocol, episodes, steps, goals, seed, env keywords): what
-        its periodic evaluations used, so by default it is scored on its training goals."""
-        return evaluation_settings(_train_config(spec))
-
-
-def _train_config(spec: str | os.PathLike[str]) -> dict[str, Any]:
-    """The TrainConfig (as a dict) of a run folder, checkpoint or policy file: from ``config.json`` beside
-    it when there is one (cheap), else from the checkpoint or the policy file's header."""
-    path = Path(spec)
-    config = (path if path.is_dir() else path.parent) / "config.json"
-    if config.is_file() and (path.is_dir() or path.name == CHECKPOINT_NAME):
-        try:
-            return json.loads(config.read_text())["train"]
-        except (OSError, ValueError, KeyError):
-            pass  # fall back on the checkpoint itself
-    policy_file = policy_file_of(path)
-    if policy_file is not None:
-        return json.loads(read_policy_file(policy_file)["config"]["train"])
-    return json.loads(load_checkpoint(spec)["config"]["train"])
+        its periodic evaluations used, so by default it is scored on its training goals. They are read
+        from the checkpoint or the policy file (the agent that is evaluated), never from the editable
+        ``config.json``."""
+        policy_file = policy_file_of(spec)
+        if policy_file is not None:
+            return evaluation_settings(json.loads(read_policy_file(policy_file)["config"]["train"]))
+        return evaluation_settings(read_summary(spec).train)
 
 
 RUN_LOADER = RunLoader()

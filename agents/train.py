@@ -9,8 +9,10 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
-its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
-checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
+its budget, 2 for a usage or input error (a damaged checkpoint included), 1 when training diverged (a NaN
+or inf, never stored; the last checkpoint is kept), 74 when a file of the run could not be written (disk
+full; the last good checkpoint is kept), 128 + the signal number when Ctrl-C (130), SIGTERM (143) or
+SIGHUP (129: its terminal closed, or the sweep worker that started it died) stopped it early with a
 checkpoint.
 """
 
@@ -28,6 +30,7 @@ import tyro
 
 from agents.train_config import TrainConfig
 from bcmdp.console import plain_warnings
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError
 
 PROG = "python -m agents.train"
 
@@ -42,7 +45,8 @@ class TrainArgs:
     """Continue the run in this folder exactly (its config is the saved one; ``--steps-per-task`` extends
     the budget)."""
     overwrite: bool = False
-    """Start a new run in a ``--run-dir`` that already holds one, deleting the old run's files."""
+    """Start a new run in a ``--run-dir`` that already holds one, deleting the files the old run wrote
+    (nothing else; a folder that holds no run of this trainer is refused)."""
     list_presets: bool = False
     """Print the agent presets and exit."""
 
@@ -71,7 +75,7 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     from the command line. A given field that would change anything else is an error naming it (nothing
     is silently ignored). Returns the config and notes on what was applied."""
     from agents.checkpoint import load_checkpoint
-    from agents.trainer import RESUMABLE_CHANGES
+    from agents.run_folder import RESUMABLE_CHANGES, is_finished, total_steps
 
     state = load_checkpoint(run_dir)
     saved = TrainConfig.from_dict(json.loads(state["config"]["train"]))
@@ -94,10 +98,10 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     if "steps_per_task" not in given:
         changes["steps_per_task"] = -1  # the trainer keeps the saved budget
     step, total = int(state["counters"]["step"]), int(state["counters"]["total_steps"])
-    budget = cfg.steps_per_task if "steps_per_task" in given else total
+    if "steps_per_task" in given:
+        total = total_steps(cfg.steps_per_task, saved.max_episode_steps or 1)
     evaluations = json.loads(state.get("evaluations") or "{}").get(state.get("split"), [])
-    evaluated = bool(evaluations) and int(evaluations[-1][0]) == step  # else its final evaluation failed
-    if step >= budget and evaluated:
+    if is_finished(step, total, [int(s) for s, _ in evaluations]):
         raise RunFinished(
             f"{run_dir} is finished: it trained {step:,} steps per task (its budget). To train it further, "
             f"give a larger budget: {PROG} --resume {run_dir} --steps-per-task {2 * step}"
@@ -118,6 +122,7 @@ def _main(argv: list[str]) -> int:
     args = parse(argv)  # --help and usage errors end here, before torch is imported
     from agents.checkpoint import CheckpointError
     from agents.registry import PRESETS
+    from agents.run_folder import RunFolderInUse
     from agents.trainer import NonFiniteTransition, Trainer
 
     if args.list_presets:
@@ -134,7 +139,18 @@ def _main(argv: list[str]) -> int:
     except RunFinished as done:
         print(done, file=sys.stderr)
         return 0
-    except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
+    except (
+        CheckpointError,
+        FileNotFoundError,
+        FileExistsError,
+        RunFolderInUse,
+        KeyError,
+        ValueError,
+        TypeError,
+    ) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"error: {message}", file=sys.stderr)
         return 2
@@ -143,6 +159,10 @@ def _main(argv: list[str]) -> int:
     except NonFiniteTransition as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except WriteError as err:
+        kept = trainer.kept_checkpoint()
+        print(f"error: {err}. {kept[0].upper()}{kept[1:]}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     finally:
         trainer.close()
     if summary["stopped_early"]:

@@ -6,16 +6,18 @@ per task), the transitions into the per-task replay buffer, one update on 128 tr
 
 A run folder holds ``config.json``, ``hparams.md``, ``train.csv``, ``eval.csv``, ``evaluations.json``
 (a ``bcmdp.evaluation`` record per split with the learning curve), ``eval-<split>.json``, ``tb/``
-(TensorBoard), ``checkpoint.pt`` and, at the end, the interpretability figures (``attention.png``,
-``similarity.png``). Ctrl-C or SIGTERM finishes the current episode, writes the checkpoint and stops; a
-second one aborts at once, leaving the last good checkpoint.
+(TensorBoard), ``checkpoint.pt``, ``progress.json`` (where the run is now) and, at the end, the
+interpretability figures (``attention.png``, ``similarity.png``); :mod:`agents.run_folder` lists them,
+and holds the lock (``run.lock``) that keeps a second trainer out of a folder while one runs there.
+Ctrl-C, SIGTERM or SIGHUP finishes the current episode, writes the checkpoint and stops; a second Ctrl-C
+or SIGTERM aborts at once, leaving the last good checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-import shutil
 import signal
 import sys
 import threading
@@ -35,6 +37,7 @@ from agents.checkpoint import (
     CheckpointError,
     load_checkpoint,
     numpy_rng_state,
+    restoring,
     save_checkpoint,
     set_numpy_rng_state,
     to_numpy,
@@ -47,10 +50,25 @@ from agents.envs import evaluation_settings, make_train_envs, train_suite
 from agents.interpret import attention_map, buffer_states, suite_embeddings, write_figures
 from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
+from agents.run_folder import (
+    PROGRESS_FILE,
+    RESUMABLE_CHANGES,
+    RunLock,
+    check_run_files,
+    claim_for_new_run,
+    total_steps,
+)
 from agents.run_log import RunLogger, hparam_table
 from agents.sac.agent import metric_floats
 from agents.train_config import TrainConfig
-from bcmdp.evaluation import check_settings, check_video_dependencies, evaluate, save_result, training_record
+from bcmdp.evaluation import (
+    check_episodes_fit,
+    check_settings,
+    check_video_dependencies,
+    evaluate,
+    save_result,
+    training_record,
+)
 from bcmdp.experiments import get_experiment
 from bcmdp.io import atomic_write, remove_temp_files
 
@@ -86,6 +104,7 @@ def check_config(cfg: TrainConfig) -> None:
         goals=cfg.goals,
         vector_strategy=cfg.vector_strategy,
     )
+    check_episodes_fit(suite.n_tasks, cfg.eval_episodes, "--eval-episodes")
     if cfg.eval_vector_strategy is not None:
         check_settings(vector_strategy=cfg.eval_vector_strategy)
     if cfg.video_every:
@@ -103,47 +122,18 @@ class NonFiniteTransition(FloatingPointError):
     where, and that the last checkpoint is intact."""
 
 
-RESUMABLE_CHANGES = (
-    "run_dir",
-    "steps_per_task",
-    "progress",
-    "interpret",
-    "tensorboard",
-    "wandb",
-    "wandb_project",
-    "video_every",
-    "video_episodes",
-)
-"""TrainConfig fields a resumed run may change (the run folder, the budget and display switches)."""
-
-RUN_FILES = (
-    "config.json",
-    "hparams.md",
-    "train.csv",
-    "eval.csv",
-    "evaluations.json",
-    "interpret.json",
-    "attention.png",
-    "similarity.png",
-    "checkpoint.pt",
-    "progress.json",
-)
-"""What a run writes into its folder (besides ``eval-<split>.json`` and :data:`RUN_FOLDERS`)."""
 POSTFIX_FIELDS = ("env/s", "upd/s", "train_succ", "eval_succ", "evaluating")
 """The progress bar's fields, in the order shown: the last episode's rates and success, the last
 evaluation's success, and the evaluation under way."""
-PROGRESS_FILE = "progress.json"
-"""Where a run is now (step, budget, the evaluation under way and its episodes done), rewritten as it
-moves: what a sweep shows of a cell while it evaluates."""
-RUN_FOLDERS = ("tb", "wandb", "videos")
-"""The run folder's TensorBoard, W&B and video folders."""
 
 
 class StopRequest:
     """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once.
-    ``says`` is what the first one prints after the signal's name."""
+    SIGHUP (the terminal closed, or in a sweep the trainer's parent died: its parent-death signal) asks for
+    the same stop but never aborts, since it can follow a SIGTERM sent for the same event. ``says`` is
+    what the first one prints after the signal's name."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self, says: str = "finishing this episode, then writing the checkpoint") -> None:
         self.signum: int | None = None
@@ -165,6 +155,8 @@ class StopRequest:
         self._previous.clear()
 
     def _handle(self, signum: int, frame: types.FrameType | None) -> None:
+        if self.requested and signum == signal.SIGHUP:
+            return
         if self.requested:
             self.uninstall()
             raise KeyboardInterrupt
@@ -184,7 +176,8 @@ class Trainer:
     first episode boundary at or after that many steps per task as if Ctrl-C had been pressed.
     ``on_update`` (tests) sees every update's metrics (0-d tensors, as :meth:`SACAgent.update` returns
     them). A new run refuses a folder that holds a run unless ``overwrite`` is set (then the old run's
-    files are deleted first).
+    files are deleted first), and any folder with files of a run's names that holds no run of this
+    trainer. The run folder's lock is held from construction to :meth:`close`.
     """
 
     def __init__(
@@ -222,8 +215,9 @@ class Trainer:
         self.suite.split(self.split)  # an unknown split names the closest
         self.held_out = "test" if self.suite.is_zero_shot and self.split == "train" else None
         if state is not None:
-            self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
-            self.preset = json.loads(state["config"]["preset"])
+            with restoring(run_dir / CHECKPOINT_NAME, "agent config"):
+                self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
+                self.preset = json.loads(state["config"]["preset"])
         else:
             self.preset = preset_for(cfg.agent, self.suite)
             self.agent_config = apply_overrides(get_config(self.preset), cfg.agent_overrides)
@@ -233,21 +227,36 @@ class Trainer:
             run_dir = Path("runs") / f"{env}-{self.preset}-s{cfg.seed}-{stamp}"
             self.cfg = cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         self.run_dir = run_dir
+        self.lock = RunLock.acquire(run_dir)  # one writer per run folder, for the trainer's whole life
+        try:
+            self._open(state, overwrite, quiet)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _open(self, state: dict[str, Any] | None, overwrite: bool, quiet: bool) -> None:
+        """The rest of the construction, holding the run folder's lock: the folder checked and claimed
+        (or the checkpoint's run restored), envs, agent, buffer, counters and logs."""
+        cfg = self.cfg
+        check_run_files(self.run_dir, [self.split] + ([self.held_out] if self.held_out else []))
         if state is None:
-            _claim_run_dir(run_dir, overwrite)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+            claim_for_new_run(self.run_dir, overwrite)
         remove_temp_files(self.run_dir)  # left by atomic writes of an earlier process that was killed
 
         self.device = resolve_device(cfg.device)
         self.horizon = int(cfg.max_episode_steps)
-        self.total_steps = -(-cfg.steps_per_task // self.horizon) * self.horizon
+        self.total_steps = total_steps(cfg.steps_per_task, self.horizon)
         self.envs = make_train_envs(
             cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy, cfg.env_kwargs()
         )
         self.tasks = tuple(self.envs.tasks)
         self.n_envs = self.envs.num_envs
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        self.agent = make_agent(self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed)
+        from_checkpoint = restoring(self.run_dir / CHECKPOINT_NAME, "agent config") if state else None
+        with from_checkpoint or contextlib.nullcontext():  # a resumed run's config is its checkpoint's
+            self.agent = make_agent(
+                self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed
+            )
         self.runtimes: list[dict[str, Any]] = []
         """Where each stretch of the run trained: ``from_step`` and :func:`runtime_info`, one per process."""
         self.buffer = ReplayBuffer(
@@ -352,8 +361,10 @@ class Trainer:
                 f"the checkpoint was trained on tasks {state.get('tasks')}, "
                 f"this env serves {list(self.tasks)}"
             )
-        self.agent.load_state_dict(state["agent"])
-        self.buffer.load_state_dict(to_numpy(state["buffer"]))
+        with restoring(self.run_dir / CHECKPOINT_NAME, "agent"):
+            self.agent.load_state_dict(state["agent"])
+        with restoring(self.run_dir / CHECKPOINT_NAME, "replay buffer"):
+            self.buffer.load_state_dict(to_numpy(state["buffer"]))
         set_numpy_rng_state(self.rng, state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
         env_states = json.loads(state["env_rng"])
@@ -530,15 +541,19 @@ class Trainer:
             if what == "action"
             else "the environment produced it"
         )
-        kept = (
-            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
-            f"--resume {self.run_dir} after changing what diverged (e.g. a lower learning rate)"
-            if self.saved_step is not None
-            else "no checkpoint was written yet"
-        )
+        kept = self.kept_checkpoint("after changing what diverged (e.g. a lower learning rate)")
         raise NonFiniteTransition(
             f"non-finite {what} {rows[i].tolist()[:6]} for task {self.tasks[i]!r} at step {self.step:,} per "
             f"task: {source}. Nothing of this step was stored; {kept}"
+        )
+
+    def kept_checkpoint(self, after: str = "after freeing space") -> str:
+        """What a failed run leaves: its last good checkpoint and how to continue from it."""
+        if self.saved_step is None:
+            return "no checkpoint was written yet"
+        return (
+            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
+            f"--resume {self.run_dir} {after}"
         )
 
     def run(self) -> dict[str, Any]:
@@ -690,24 +705,4 @@ class Trainer:
     def close(self) -> None:
         self.envs.close()
         self.logger.close()
-
-
-def _claim_run_dir(run_dir: Path, overwrite: bool) -> None:
-    """Refuse to start a new run in a folder holding one (or, with ``overwrite``, delete its files)."""
-    if not run_dir.is_dir():
-        return
-    old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
-    old += sorted(run_dir.glob("eval-*.json")) + [run_dir / d for d in RUN_FOLDERS if (run_dir / d).is_dir()]
-    if not old:
-        return
-    if not overwrite:
-        raise FileExistsError(
-            f"{run_dir} already holds a run ({', '.join(p.name for p in old[:4])}"
-            f"{', ...' if len(old) > 4 else ''}): continue it with --resume {run_dir}, choose another "
-            "--run-dir, or pass --overwrite to delete it and start again"
-        )
-    for path in old:
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink()
+        self.lock.release()

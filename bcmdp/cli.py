@@ -29,7 +29,7 @@ from bcmdp.evaluation import (
     video_name,
 )
 from bcmdp.evaluation.report import write_report
-from bcmdp.io import check_writable, remove_temp_files
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError, check_writable, remove_temp_files, write_target
 from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import get_suite
 from bcmdp.tasks import all_tasks
@@ -206,7 +206,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             raise ValueError(f"--policy-option expects KEY=VALUE, got {item!r}")
         policy_options[key] = value
     out = check_writable(args.out)  # before the evaluation, not after it
-    remove_temp_files(out.parent, out.name)  # left by an earlier run that was killed while writing
+    target = write_target(out)  # a symlink is written through: its target's folder has the temp files
+    remove_temp_files(target.parent, target.name)  # left by an earlier run that was killed while writing
     settings, note = _run_settings(args)
     if note:
         print(f"bcmdp evaluate: {note}", file=sys.stderr)
@@ -231,6 +232,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             policy_options=policy_options,
             video_dir=args.video,
             video_episodes=args.video_episodes,
+            step_timeout=args.step_timeout,
         )
     except KeyboardInterrupt:
         print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
@@ -371,6 +373,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="stop the evaluation, naming the step, when one call of the policy takes longer (default: no "
+        "limit)",
+    )
+    p.add_argument(
         "--video",
         metavar="DIR",
         default=None,
@@ -417,6 +427,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()
     except BrokenPipeError:
         return _stdout_gone()
+    except WriteError as err:
+        if args.debug:
+            raise
+        print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     except PolicyFailure as err:
         if args.debug:
             raise
@@ -424,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if err.__cause__ is not None:
             print("in the policy (most recent call last):", file=sys.stderr)
             print(_policy_frames(err.__cause__), file=sys.stderr)
-        print("(--debug shows the full traceback)", file=sys.stderr)
+            print("(--debug shows the full traceback)", file=sys.stderr)
         return 2
     except (ValueError, TypeError, OSError, ImportError, EmbeddingError, RenderingUnavailable) as err:
         if args.debug:

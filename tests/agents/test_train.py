@@ -332,7 +332,8 @@ def test_a_sac_run_writes_no_meaningless_similarity_figure(tmp_path):
 def test_the_progress_bar_follows_each_evaluation_and_ends_on_the_final_one(tmp_path, capsys):
     """While it evaluates, the bar says which split and how many episodes are done; after the final
     evaluation its last line shows that evaluation's success (not the one before it)."""
-    from agents.trainer import PROGRESS_FILE, Trainer
+    from agents.run_folder import PROGRESS_FILE
+    from agents.trainer import Trainer
 
     run = tmp_path / "run"
     cfg = tiny_config(run, steps_per_task=100, eval_every=50, eval_episodes=2, progress=True)
