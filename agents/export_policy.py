@@ -3,7 +3,8 @@
 Writes the actor and what it reads (:mod:`agents.policy_file`, safetensors, no pickle) from the run
 folder's checkpoint to ``OUT`` (default: ``RUN_DIR/policy.safetensors``), which ``bcmdp evaluate
 --policy OUT`` scores like the run itself. ``python -m agents.sweep export`` writes one beside the records
-of every run it exports. Exit status: 0 when written, 2 when the run or the output cannot be used.
+of every run it exports. Exit status: 0 when written, 2 when the run or the output cannot be used, 74
+when the file system takes no more data (disk full; nothing is left half-written).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from collections.abc import Sequence
 
 from agents.checkpoint import CheckpointError
 from agents.policy_file import POLICY_FILE, export_policy
-from bcmdp.io import check_writable
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError, check_writable
 
 PROG = "python -m agents.export_policy"
 
@@ -32,6 +33,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.out is not None:
             check_writable(args.out)
         path = export_policy(args.run, args.out)
+    except WriteError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     except (CheckpointError, OSError, KeyError, ValueError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2

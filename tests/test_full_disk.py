@@ -99,6 +99,24 @@ def test_a_full_disk_under_out_names_the_file(tmp_path, monkeypatch, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]
 
 
+def test_a_full_disk_while_exporting_a_policy_names_the_file(tmp_path, monkeypatch, capsys):
+    import agents.policy_file
+    from agents import export_policy
+
+    run, out = tmp_path / "run", tmp_path / "care.safetensors"
+    assert train_main([*TRAIN, "--steps-per-task", "50", "--run-dir", str(run)]) == 0
+    out.write_text("an older policy")
+    fill_disk_at(monkeypatch, agents.policy_file, out.name)
+    assert export_policy.main([str(run), str(out)]) == WRITE_FAILED_EXIT
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"python -m agents.export_policy: error: cannot write {out}: No space left on device; the file "
+        "system takes no more data (disk full, quota or file size limit): free space there or write elsewhere"
+    )
+    assert out.read_text() == "an older policy"
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
 LIMITED = """
 import resource, sys
 resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))
