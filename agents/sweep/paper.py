@@ -22,6 +22,16 @@ SOFT_MOD = "Soft Modularization"
 FILM = "SAC + FiLM"
 CARE = "CARE (SAC + Metadata + ME)"
 PER_TASK = "One SAC agent per task (upper bound)"
+SAC_ME = "SAC + ME"
+SAC_METADATA = "SAC + Metadata"
+CARE_MH = "CARE + multi-headed SAC"
+CARE_K2 = "CARE with 2 encoders"
+CARE_K10 = "CARE with 10 encoders"
+CARE_MANUAL = "Manually mapping tasks to encoders"
+
+
+def care_top(active: int) -> str:
+    return f"CARE with 10 encoders, {active} active"
 
 
 @dataclass(frozen=True)
@@ -119,8 +129,36 @@ TABLES: tuple[PaperTable, ...] = (
         (CARE, 0.3, 0.077, False),
     )),
 )  # fmt: skip
-"""Every table of the paper that compares methods at a budget (the ablation tables are left out: no
-preset builds their rows)."""
+"""Every table of the paper that compares methods at a budget: the report sets each method beside its row."""
+
+ABLATIONS: tuple[PaperTable, ...] = (
+    PaperTable("table::mt10::ablation_with_metadata_and_ensemble", "bcmdp/MT10-v0", "all", 2_000_000, _rows(
+        (SAC_ME, 0.74, 0.043, False),
+        (SAC_METADATA, 0.79, 0.041, False),
+        (CARE, 0.84, 0.051, False),
+    )),
+    PaperTable("table::mt50::ablation_with_metadata_and_ensemble", "bcmdp/MT50-v0", "all", 2_000_000, _rows(
+        (SAC_ME, 0.44, 0.012, True),
+        (SAC_METADATA, 0.48, 0.025, False),
+        (CARE, 0.54, 0.031, False),
+    )),
+    PaperTable("table::mt10_ablations_with_encoders", "bcmdp/MT10-v0", "all", 2_000_000, _rows(
+        (CARE_K2, 0.76, 0.043, False),
+        (CARE_K10, 0.71, 0.029, True),
+        (care_top(2), 0.55, 0.051, True),
+        (care_top(4), 0.69, 0.040, True),
+        (care_top(6), 0.71, 0.051, True),
+        (care_top(8), 0.67, 0.043, True),
+        (CARE_MANUAL, 0.80, 0.037, False),
+        (CARE, 0.84, 0.051, False),
+    )),
+    # no table: a figure in the text of section 5.3, "CARE can be combined with multi-headed SAC"
+    PaperTable("section 5.3, text", "bcmdp/MT50-v0", "all", 2_000_000, _rows(
+        (CARE_MH, 0.61, 0.0287, False),
+    )),
+)  # fmt: skip
+"""The ablations at 2M steps per task (the paper's ablation tables and one figure of its text): rows of
+the results page's table of systems, not of the report's comparisons."""
 
 MT_SAC_ONE_HOT = "Multi-task SAC + one-hot id (not in the paper)"
 NOT_IN_PAPER = (MT_SAC_ONE_HOT,)
@@ -141,6 +179,13 @@ SYSTEMS = {
     "care-mtrl": CARE,
     "care-mlp-critic": CARE,
     "sac-single": PER_TASK,
+    "sac-me": SAC_ME,
+    "sac-metadata": SAC_METADATA,
+    "care-mh": CARE_MH,
+    "care-k2": CARE_K2,
+    "care-k10": CARE_K10,
+    **{f"care-k10-top{k}": care_top(k) for k in (2, 4, 6, 8)},
+    "care-manual": CARE_MANUAL,
 }
 """Preset family (a preset's name without ``-toy`` / ``-mt10`` / ``-mt50``) -> the system it runs: a row
 of the paper's tables, or one of :data:`NOT_IN_PAPER`."""

@@ -18,7 +18,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from agents.sweep.paper import NOT_IN_PAPER, TABLES, PaperTable, system
+import bcmdp
+from agents.sweep.paper import ABLATIONS, NOT_IN_PAPER, TABLES, PaperRow, system
 from agents.sweep.report import Table, tables
 from agents.sweep.results import Run
 from bcmdp.evaluation.stats import FEW_SEEDS, FEW_SEEDS_NOTE, PAPER_CADENCE, best_figure, few_seeds
@@ -64,13 +65,17 @@ def _setting(table: Table, record: Mapping[str, Any]) -> str:
 
 def systems_markdown(runs: Sequence[Run]) -> str:
     """The table (with its key and notes) for the finished Meta-World runs among ``runs``."""
-    found = [t for t in tables(runs) if not t.env_id.startswith("bcmdp/Toy")]
-    columns = {Column(t.env_id, t.split, t.steps_per_task): t for t in TABLES}
-    papers: dict[Column, PaperTable | None] = dict(columns)
+    found = tables([r for r in runs if not bcmdp.resolve_id(r.env_id).startswith("bcmdp/Toy")])
+    paper_rows: dict[Column, dict[str, PaperRow]] = {}
+    for paper in TABLES + ABLATIONS:
+        rows = paper_rows.setdefault(Column(paper.env_id, paper.split, paper.steps_per_task), {})
+        for prow in paper.rows:
+            rows.setdefault(prow.system, prow)
+    papers: dict[Column, dict[str, PaperRow] | None] = dict(paper_rows)
     for t in found:
         papers.setdefault(Column(t.env_id, t.split, t.budget), None)
     order = sorted(papers, key=_order)
-    systems = list(dict.fromkeys(row.system for t in TABLES for row in t.rows))
+    systems = list(dict.fromkeys(row.system for t in TABLES + ABLATIONS for row in t.rows))
     ran: list[tuple[str, Column, str, str, dict[str, Any]]] = []
     for t in found:
         col = Column(t.env_id, t.split, t.budget)
@@ -97,7 +102,7 @@ def systems_markdown(runs: Sequence[Run]) -> str:
         out = [name]
         for col in order:
             paper = papers[col]
-            prow = paper.row(name) if paper is not None else None
+            prow = paper.get(name) if paper is not None else None
             if paper is not None and prow is None and (name, col) not in cells:
                 out.append("-")
                 continue
@@ -107,7 +112,7 @@ def systems_markdown(runs: Sequence[Run]) -> str:
             elif prow is None:
                 theirs = "paper: no such table"
             else:
-                theirs = f"paper {prow.mean:.2f} ± {prow.stderr:.3f}"
+                theirs = f"paper {prow.mean:.2f} ± {prow.stderr:g}"
             out.append(f"{theirs}<br>bcmdp {ours}")
         lines.append("| " + " | ".join(out) + " |")
     lines += ["", "Settings of bcmdp's figures:", ""]
