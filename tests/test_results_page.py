@@ -13,6 +13,8 @@ import pytest
 
 from agents.sweep.results import find_runs
 from agents.sweep.systems import BEGIN, END
+from bcmdp.evaluation import compare
+from bcmdp.evaluation.report import markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "docs" / "results.md"
@@ -74,6 +76,17 @@ def test_run_counts_and_times_in_the_prose_are_the_records():
 
 def _runs_and_times(walls: list[float]) -> str:
     return f"{len(walls)} runs of {min(walls):.0f} to {max(walls):.0f} s each, {sum(walls) / 3600:.1f}"
+
+
+def test_zero_shot_reference_scores_are_the_committed_records():
+    """docs/evaluation.md's reference scores on bcmdp/MT10-ZS-v0 are `bcmdp report` of their records."""
+    paths = sorted((RECORDS / "mt10-zs-reference").glob("*.json"))
+    assert len(paths) == 12  # oracle and random, both splits, seeds 0-2
+    md = markdown(compare([json.loads(p.read_text()) for p in paths], names=[str(p) for p in paths]))
+    rows = [line for line in md.splitlines() if line.startswith("| ")]
+    page = (ROOT / "docs" / "evaluation.md").read_text()
+    assert len(rows) == 2 * 3 and not [r for r in rows if r not in page]
+    assert "| oracle | 3 | 1.000 ± 0.000 | ref |" in page and "| oracle | 3 | 0.875 ± 0.000 | ref |" in page
 
 
 def test_no_doc_names_a_development_machines_folders():
