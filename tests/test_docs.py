@@ -142,7 +142,8 @@ def _resolved(command: str) -> str:
 
     def absolute(match: re.Match) -> str:
         path = ROOT / match.group(1)
-        return str(path) if path.exists() else match.group(1)
+        slash = "/" if match.group(1).endswith("/") else ""  # a folder's glob: docs/results/*.json
+        return f"{path}{slash}" if path.exists() else match.group(1)
 
     return REPO_PATH.sub(absolute, command)
 
