@@ -22,12 +22,14 @@ import signal
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated
 
 import tyro
 
 from agents.checkpoint import CheckpointError, load_checkpoint
 from agents.registry import PRESETS
+from agents.seeds import MANIFEST, SeedTrainer, parse_seeds, read_manifest, seed_run_dirs, write_manifest
 from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
 
 PROG = "python -m agents.train"
@@ -46,6 +48,10 @@ class TrainArgs:
     """Start a new run in a ``--run-dir`` that already holds one, deleting the old run's files."""
     list_presets: bool = False
     """Print the agent presets and exit."""
+    seeds: str | None = None
+    """Train these seeds of the run as one batch in one process (``0-9``, ``0,3,5``): each seed exactly
+    as alone, in its own run folder ``RUN_DIR/s<seed>``, its networks and envs batched with the others'
+    (docs/agents.md, "Seeds as one batch"). ``--resume RUN_DIR`` continues all of them."""
 
 
 def parse(argv: Sequence[str]) -> TrainArgs:
@@ -114,6 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, config in PRESETS.items():
             print(f"{name:16s} {type(config).__name__}")
         return 0
+    if args.seeds is not None or (args.resume is not None and (Path(args.resume) / MANIFEST).is_file()):
+        return train_seeds(args, argv)
     cfg = args.config
     try:
         if args.resume is not None:
@@ -137,6 +145,63 @@ def main(argv: Sequence[str] | None = None) -> int:
         trainer.close()
     if summary["stopped_early"]:
         signum = trainer.stop.signum
+        return 128 + int(signum) if signum is not None else 128 + int(signal.SIGINT)
+    return 0
+
+
+def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
+    """``--seeds`` (or ``--resume`` of a K-seed run): the seeds as one :class:`SeedTrainer`; the exit
+    status is :func:`main`'s."""
+    given = given_fields(argv)
+    try:
+        if args.resume is not None:
+            root = Path(args.resume)
+            seeds, run_dirs = read_manifest(root)
+            if args.seeds is not None and parse_seeds(args.seeds) != tuple(seeds):
+                raise ValueError(f"{root} trains seeds {seeds}: resume it without --seeds")
+            cfgs, finished = [], []
+            for run_dir in run_dirs:
+                try:
+                    cfg, notes = resumed_config(str(run_dir), args.config, given)
+                except RunFinished as done:
+                    finished.append(str(done))
+                    continue
+                cfgs.append(cfg)
+            if finished and not cfgs:
+                print(finished[0].replace(str(run_dirs[0]), str(root)), file=sys.stderr)
+                return 0
+            if finished:
+                raise ValueError(
+                    f"some seeds of {root} are finished and others not: resume the others one by one"
+                )
+            for note in notes:
+                print(f"resume: {note}", file=sys.stderr)
+        else:
+            if "seed" in given:
+                raise ValueError("give either --seed (one run) or --seeds (several in one process), not both")
+            seeds = list(parse_seeds(args.seeds or ""))
+            root, run_dirs = seed_run_dirs(args.config, seeds)
+            cfgs = [dataclasses.replace(args.config, seed=s, run_dir=str(d)) for s, d in zip(seeds, run_dirs)]
+        trainer = SeedTrainer(cfgs, resume=args.resume is not None, overwrite=args.overwrite)
+        write_manifest(root, seeds, run_dirs)
+    except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+    try:
+        summaries = trainer.run()
+    except NonFiniteTransition as err:
+        print(f"error: {err}", file=sys.stderr)
+        print(
+            f"the other seeds stopped with it, each at its last checkpoint ({PROG} --resume {root} "
+            "continues them all)",
+            file=sys.stderr,
+        )
+        return 1
+    finally:
+        trainer.close()
+    if any(s["stopped_early"] for s in summaries):
+        signum = trainer.trainers[0].stop.signum
         return 128 + int(signum) if signum is not None else 128 + int(signal.SIGINT)
     return 0
 

@@ -112,9 +112,12 @@ class SumOfTaskMeans(GradientRule):
 
     def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, Any]]:
         losses, out = loss.fn(loss.inputs)
-        weight = 1.0 / torch.bincount(loss.task, minlength=self.n_tasks)[loss.task]
-        (losses * weight).sum().backward()
+        self.objective(losses, loss.task).backward()
         return losses, out
+
+    def objective(self, losses: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        weight = 1.0 / torch.bincount(task, minlength=self.n_tasks)[task]
+        return (losses * weight).sum()
 
 
 def build(spec: ObsSpec, cfg: SingleTaskSACConfig) -> Parts:

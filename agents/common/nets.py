@@ -67,7 +67,7 @@ class EnsembleLinear(nn.Module):
         need no gradient but some do (the actor's loss reads the critics with ``z`` fixed and the action
         free), each part meets its own rows of the weight, so that the backward computes the input
         gradient of the parts that need one only."""
-        frozen = sum(p.shape[-1] for p in parts if not p.requires_grad)
+        frozen = sum(p.shape[-1] for p in parts if not needs_grad(p))
         if self.out_features == 1 or frozen == self.in_features or 2 * frozen < self.in_features:
             return self(torch.cat(parts, dim=-1))
         y, start = self.bias, 0
@@ -79,6 +79,14 @@ class EnsembleLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"n={self.n}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+def needs_grad(t: torch.Tensor) -> bool:
+    """``t.requires_grad``, also inside ``torch.func.vmap`` (where a batched tensor reports False): seeds
+    trained as one batch (:mod:`agents.batched`) take the same code path as a seed trained alone."""
+    while torch._C._functorch.is_batchedtensor(t):
+        t = torch._C._functorch.get_unwrapped(t)
+    return t.requires_grad
 
 
 _avx512: bool | None = None

@@ -54,6 +54,28 @@ def metric_floats(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
     return dict(zip(names, torch.stack([metrics[k] for k in names]).tolist())) if names else {}
 
 
+def finish_update(
+    enc_opt: torch.optim.Optimizer | None,
+    z: torch.Tensor | None,
+    grad_z: torch.Tensor | None,
+    polyak: tuple[float, float] | None,
+    critic_pairs: tuple[list[torch.Tensor], list[torch.Tensor]],
+    encoder_pairs: tuple[list[torch.Tensor], list[torch.Tensor]],
+) -> None:
+    """The end of an update: the shared encoder's one backward of the routed gradients ``grad_z`` and its
+    step, then, when ``polyak`` gives ``(tau, encoder_tau)``, the Polyak step of the ``(targets, online)``
+    parameter pairs (an agent's own, or a seed batch's stacked ones)."""
+    if enc_opt is not None and grad_z is not None and z is not None:
+        enc_opt.zero_grad(set_to_none=True)
+        z.backward(grad_z.to(z.dtype))
+        enc_opt.step()
+    if polyak is not None:
+        with torch.no_grad():
+            torch._foreach_lerp_(*critic_pairs, polyak[0])
+            if encoder_pairs[0]:
+                torch._foreach_lerp_(*encoder_pairs, polyak[1])
+
+
 class SACAgent:
     """Multi-task SAC on a method's parts.
 
@@ -300,17 +322,10 @@ class SACAgent:
                 alpha_mean=alpha.mean(),
             )
 
-        # the shared encoder: one backward of the routed gradients, one step
-        if joint and grad_z is not None:
-            enc_opt.zero_grad(set_to_none=True)
-            z.backward(grad_z.to(z.dtype))
-            enc_opt.step()
-
-        if self.num_updates % cfg.critic_target_update_freq == 0:
-            with torch.no_grad():
-                torch._foreach_lerp_(*self._critic_pairs, cfg.tau)
-                if self._encoder_pairs[0]:
-                    torch._foreach_lerp_(*self._encoder_pairs, self.encoder_tau)
+        # the shared encoder: one backward of the routed gradients, one step; then the targets
+        target_step = self.num_updates % cfg.critic_target_update_freq == 0
+        polyak = (cfg.tau, self.encoder_tau) if target_step else None
+        finish_update(enc_opt, z, grad_z, polyak, self._critic_pairs, self._encoder_pairs)
         self.num_updates += 1
         return {k: v.detach().float() for k, v in metrics.items()}
 

@@ -122,6 +122,12 @@ class GradientRule:
         """Accumulate the gradients into ``.grad``; return what ``loss.fn`` returned."""
         raise NotImplementedError
 
+    def objective(self, losses: torch.Tensor, task: torch.Tensor) -> torch.Tensor | None:
+        """The scalar whose gradient this rule takes of the ``(B,)`` per-sample ``losses``, for a rule
+        that is the gradient of one objective (then seeds trained as a batch, :mod:`agents.batched`,
+        sum their objectives and share one backward); ``None`` for a rule that is not (a projection)."""
+        return None
+
     def seed(self, seed: int) -> None:
         """Seed the rule's own random generator (called once by the agent, from its seed)."""
 
@@ -137,8 +143,11 @@ class MeanGradient(GradientRule):
 
     def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         losses, by_products = loss.fn(loss.inputs)
-        losses.mean().backward()
+        self.objective(losses, loss.task).backward()
         return losses, by_products
+
+    def objective(self, losses: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        return losses.mean()
 
 
 @dataclass

@@ -1,0 +1,389 @@
+"""K seeds of one method as one batched agent: every network, target, temperature and Adam state of the
+K :class:`~agents.sac.agent.SACAgent` objects is a slice of one tensor with a leading seed axis, and one
+update runs every seed's SAC step with one forward and one backward per loss
+(``torch.func.vmap`` of ``torch.func.functional_call`` over the stacked parameters).
+
+Each seed's agent stays a complete :class:`SACAgent` whose parameters, targets, temperatures and Adam
+moments are views of its row of the stacked tensors: it acts, evaluates and checkpoints exactly as an
+agent trained alone, and a checkpoint written from it is a one-seed checkpoint. The batched update is
+the per-seed update of :meth:`SACAgent.update` with the seed axis in front:
+
+- each seed draws its policy noise from its own generator, in the same order as alone;
+- each seed's gradient is the gradient of its own objective (the method's gradient rule applied to its
+  own per-sample losses, :meth:`~agents.sac.parts.GradientRule.objective`); the seeds' objectives are
+  summed, and the gradient of a sum with respect to disjoint parameters is each term's own;
+- Adam is element-wise, so one fused Adam step on the stacked tensors is each seed's own Adam step, and
+  so is the Polyak step of the targets.
+
+Methods whose gradient rule is not the gradient of a per-seed objective (PCGrad's projection) and
+``compile_mode`` are refused with a message (:class:`SeedBatchError`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.common.buffer import Batch
+from agents.sac.agent import SACAgent, finish_update
+from agents.sac.losses import soft_q_target, squashed_gaussian, temperature_loss
+from agents.sac.parts import LOSSES, GradientRule
+
+CONTEXT_KEYS = ("task_id", "embedding", "embedding_table")
+"""Observation keys that every seed's batch holds alike when the seeds share a batch layout (the same
+tasks in the same order): passed once to the vmapped networks instead of once per seed."""
+
+
+class SeedBatchError(ValueError):
+    """A method or setting that cannot be trained as a batch of seeds; the message names the fix."""
+
+
+class _Bound(nn.Module):
+    """A seed's networks as one module, for ``functional_call``: ``forward(fn, *args)`` runs ``fn`` while
+    the networks hold the parameters given to ``functional_call``."""
+
+    def __init__(self, agent: SACAgent) -> None:
+        super().__init__()
+        self.nets = agent.nets
+        self.critic_target = agent.critic_target
+        self.encoder_target = agent.encoder_target
+
+    def forward(self, fn: Callable[..., Any], *args: Any) -> Any:
+        return fn(*args)
+
+
+def check_batchable(agent: SACAgent) -> None:
+    """Refuse a method or setting the batched update cannot run exactly (:class:`SeedBatchError`)."""
+    cfg = agent.config
+    if cfg.compile_mode is not None:
+        raise SeedBatchError(
+            f"--seeds runs the networks under torch.func.vmap, which compile_mode={cfg.compile_mode!r} does "
+            "not support here: drop --set compile_mode, or train the seeds as separate runs"
+        )
+    if type(agent.gradient).objective is GradientRule.objective:
+        raise SeedBatchError(
+            f"{cfg.name}'s gradient rule ({type(agent.gradient).__name__}) is not the gradient of one "
+            "objective per seed, so its seeds cannot share one backward: train them as separate runs "
+            "(without --seeds)"
+        )
+    if cfg.name == "sac-single" and cfg.batch_sampling != "per_task":
+        raise SeedBatchError(
+            "sac-single with --seeds needs batch_sampling=per_task (its per-task networks sort each "
+            "seed's batch by task, which the seeds can share only when every batch has the same tasks): "
+            "drop --set batch_sampling"
+        )
+
+
+class SeedBatch:
+    """The agents of K seeds (built as for K separate runs, same method and config) trained as one.
+
+    Construction stacks the agents' current state (fresh or restored from checkpoints) and turns every
+    agent's tensors into views of the stacks; from then on :meth:`update` and :meth:`act` serve all
+    seeds, and each agent keeps serving its own seed (evaluation, ``state_dict``)."""
+
+    def __init__(self, agents: Sequence[SACAgent]) -> None:
+        if not agents:
+            raise ValueError("SeedBatch needs at least one agent")
+        self.agents = list(agents)
+        self.k = len(agents)
+        self.template = template = agents[0]
+        for agent in agents:
+            check_batchable(agent)
+            if agent.config != template.config or agent.device != template.device:
+                raise ValueError("the seeds of a batch must share their method, config and device")
+        # the row-partitioned minimum is an autograd.Function without a vmap rule; its values are the
+        # plain minimum's and its gradient the same exact zeros and rows (agents.common.nets)
+        template.argmin_backward = False
+        self.device = template.device
+        self.config = template.config
+        self.bound = [_Bound(agent) for agent in agents]
+        names = dict(self.bound[0].named_parameters())
+        self.params: dict[str, torch.Tensor] = {}
+        """Parameter name (of :class:`_Bound`) -> ``(K, ...)`` leaf tensor."""
+        for name, p in names.items():
+            self.params[name] = self._stack(name, [dict(b.named_parameters())[name] for b in self.bound], p)
+        self.buffers = {
+            name: self._stack(name, [dict(b.named_buffers())[name] for b in self.bound], None)
+            for name, _ in self.bound[0].named_buffers()
+        }
+        self.log_alpha = self._stack("log_alpha", [a.log_alpha for a in agents], template.log_alpha)
+        name_of = {id(p): n for n, p in names.items()}
+        name_of[id(template.log_alpha)] = "log_alpha"
+        self.optimizers = {
+            key: self._stack_optimizer(key, opt, name_of) for key, opt in template.optimizers.items()
+        }
+        self.trains = {
+            key: {name_of[id(p)] for g in opt.param_groups for p in g["params"]}
+            for key, opt in template.optimizers.items()
+        }
+        """Which stacked parameters each optimizer steps (what each loss trains)."""
+        enc, crit = "nets.encoder.", "nets.critic."
+        self._critic_pairs = self._pairs("critic_target.", crit)
+        self._encoder_pairs = self._pairs("encoder_target.", enc)
+        self.num_updates = template.num_updates
+
+    # -- stacking -----------------------------------------------------------------------------------
+    def _stack(self, name: str, tensors: Sequence[torch.Tensor], like: torch.Tensor | None) -> torch.Tensor:
+        """One ``(K, ...)`` tensor of the seeds' ``tensors``, each of which becomes a view of its row."""
+        stacked = torch.stack([t.detach() for t in tensors])
+        if like is not None and like.requires_grad:
+            stacked.requires_grad_(True)
+        for k, t in enumerate(tensors):
+            t.data = stacked.data[k]
+        return stacked
+
+    def _stack_optimizer(
+        self, key: str, opt: torch.optim.Optimizer, name_of: dict[int, str]
+    ) -> torch.optim.Optimizer:
+        """One Adam over the stacked parameters of ``opt``'s groups, with the same settings, its moments
+        stacked from the seeds' own (zeros for fresh ones) and linked back into each seed's optimizer."""
+        group = opt.param_groups[0]
+        if len(opt.param_groups) != 1 or not isinstance(opt, torch.optim.Adam):
+            raise SeedBatchError(f"the {key} optimizer is not a single-group Adam")
+        settings = {
+            k: group[k] for k in ("lr", "betas", "eps", "weight_decay", "amsgrad", "fused", "foreach")
+        }
+        names = [name_of[id(p)] for p in group["params"]]
+        stacked = [self.log_alpha if n == "log_alpha" else self.params[n] for n in names]
+        new = torch.optim.Adam(stacked, **settings)
+        seeds_opt = [a.optimizers[key] for a in self.agents]
+        for i, s in enumerate(stacked):
+            states = [o.state.get(o.param_groups[0]["params"][i], {}) for o in seeds_opt]
+            if any(bool(st) != bool(states[0]) for st in states):
+                raise ValueError(f"the seeds' {key} optimizers are at different steps")
+            if states[0]:
+                step = states[0]["step"].clone()
+                moments = {m: torch.stack([st[m] for st in states]) for m in ("exp_avg", "exp_avg_sq")}
+            else:  # what Adam's first step would create
+                fused = bool(group["fused"])
+                step = torch.zeros((), dtype=torch.float32, device=s.device if fused else "cpu")
+                moments = {
+                    m: torch.zeros_like(s, memory_format=torch.preserve_format)
+                    for m in ("exp_avg", "exp_avg_sq")
+                }
+            new.state[s] = {"step": step, **moments}
+            for k, o in enumerate(seeds_opt):
+                o.state[o.param_groups[0]["params"][i]] = {
+                    "step": step,
+                    **{m: v[k] for m, v in moments.items()},
+                }
+        return new
+
+    def _pairs(self, target: str, online: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        keys = [n for n in self.params if n.startswith(target)]
+        return [self.params[n] for n in keys], [self.params[online + n[len(target) :]] for n in keys]
+
+    # -- running the networks -------------------------------------------------------------------------
+    def _vmap(
+        self,
+        fn: Callable[..., Any],
+        trained: set[str],
+        args: Sequence[Any],
+        dims: Sequence[Any],
+    ) -> Any:
+        """``fn(*args)`` for every seed at once, each on its own parameters (those in ``trained`` keep
+        their gradient, the others are detached). ``dims``: each argument's seed axis (0, ``None``
+        for shared, or a dict of them)."""
+        params = {n: (p if n in trained else p.detach()) for n, p in self.params.items()}
+        bound = self.bound[0]
+
+        def one(p: dict[str, torch.Tensor], b: dict[str, torch.Tensor], *a: Any) -> Any:
+            return torch.func.functional_call(bound, (p, b), (fn, *a), strict=True)
+
+        return torch.func.vmap(one, in_dims=(0, 0, *dims))(params, self.buffers, *args)
+
+    def stack_obs(self, obs: Sequence[dict[str, Any]], shared: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The seeds' observation dicts as one dict of ``(K, ...)`` tensors and its vmap axes; with
+        ``shared``, the context keys (:data:`CONTEXT_KEYS`) are seed 0's, passed once."""
+        out, dims = {}, {}
+        for key in obs[0]:
+            if shared and key in CONTEXT_KEYS:
+                out[key], dims[key] = obs[0][key], None
+            else:
+                out[key], dims[key] = torch.stack([o[key] for o in obs]), 0
+        return out, dims
+
+    def _noise(self, shape: tuple[int, ...]) -> torch.Tensor:
+        """Each seed's policy noise from its own generator, as its agent alone would draw it."""
+        return torch.stack(
+            [torch.randn(shape, generator=a.generator, device=self.device) for a in self.agents]
+        )
+
+    # -- acting ---------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
+        """Each seed's exploration actions (``SACAgent.act(obs[k], deterministic=False)``): on a GPU one
+        vmapped forward for all seeds; on the CPU each seed's own ``act``, a few rows each, whose
+        element-wise kernels then split their work as alone (a batched call would put other seeds' rows
+        on the CPU kernels' scalar tail path, changing the last bit of some tanh and exp values)."""
+        if self.device.type == "cpu":
+            return [agent.act(o, deterministic=False) for agent, o in zip(self.agents, obs)]
+        a = self.template
+        tensors = [a.obs_to_tensors(o) for o in obs]
+        shared = all(
+            all(
+                np.array_equal(np.asarray(o[key]), np.asarray(obs[0][key]))
+                for key in CONTEXT_KEYS
+                if key in o
+            )
+            for o in obs
+        )
+        x, dims = self.stack_obs(tensors, shared)
+
+        def policy(o: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+            return a.actor(a.actor_encoder(o), o["task_id"])
+
+        mean, log_std = self._vmap(policy, set(), (x,), (dims,))
+        action, _ = squashed_gaussian(mean, log_std, self._noise(tuple(mean.shape[1:])))
+        out = (action * a._action_scale + a._action_bias).cpu().numpy().astype(np.float32)
+        return list(out)
+
+    # -- learning -------------------------------------------------------------------------------------
+    def _objective(self, losses: torch.Tensor, task: torch.Tensor, shared: bool) -> torch.Tensor:
+        """The sum over seeds of each seed's gradient-rule objective of its ``(B,)`` losses."""
+        terms = [
+            a.gradient.objective(losses[k], task if shared else task[k]) for k, a in enumerate(self.agents)
+        ]
+        return torch.stack(terms).sum()
+
+    def update(self, batches: Sequence[Batch]) -> list[dict[str, torch.Tensor]]:
+        """One SAC step of every seed on its own batch (``SACAgent.update(batches[k])`` for each k);
+        returns each seed's metrics."""
+        a, cfg = self.template, self.config
+        shared = cfg.batch_sampling == "per_task"  # stratified batches: every seed's tasks in one order
+        obs, dims = self.stack_obs([b.obs for b in batches], shared)
+        next_obs, _ = self.stack_obs([b.next_obs for b in batches], shared)
+        task, t_dim = obs["task_id"], dims["task_id"]
+        reward, done = torch.stack([b.reward for b in batches]), torch.stack([b.done for b in batches])
+        action = torch.stack([b.action for b in batches])
+        n = batches[0].action.shape[0]
+        opt = self.optimizers
+        enc_opt = opt.get("encoder")
+        joint = enc_opt is not None
+
+        # the temperatures are a few numbers per seed: a loop keeps each seed's exp() the kernel call
+        # it is alone (a CPU kernel computes its tail elements by a scalar path)
+        alpha = torch.stack(
+            [la.exp()[task if shared else task[k]] for k, la in enumerate(self.log_alpha.detach())]
+        )
+        next_noise = self._noise((n, a.spec.action_dim))
+
+        def target_fn(o: dict[str, torch.Tensor], noise: torch.Tensor, r, d, al, t) -> torch.Tensor:
+            mean, log_std = a.actor(a.actor_encoder(o), t)
+            next_action, next_log_prob = squashed_gaussian(mean, log_std, noise)
+            next_q = a.critic_target(a.encoder_target(o), next_action, t)
+            return soft_q_target(r, d, next_q, next_log_prob, al, cfg.discount, cfg.reward_scale)
+
+        def encode(o: dict[str, torch.Tensor]) -> torch.Tensor:
+            return a.encoder(o)
+
+        with a._autocast():
+            with torch.no_grad():
+                target = self._vmap(
+                    target_fn,
+                    set(),
+                    (next_obs, next_noise, reward, done, alpha, task),
+                    (dims, 0, 0, 0, 0, t_dim),
+                )
+            z = (
+                self._vmap(encode, self.trains.get("encoder", set()), (obs,), (dims,))
+                if a.shared_encoder
+                else None
+            )
+        z_grad = {loss: joint and a.encoder.trained_by(loss) for loss in LOSSES}
+        x: dict[str, Any] = {"action": a._normalise_action(action), "target": target, "task": task}
+        x_dims: dict[str, Any] = {"action": 0, "target": 0, "task": t_dim}
+        if z is None:
+            x["obs"], x_dims["obs"] = obs, dims
+        elif z_grad["critic"]:
+            x["z"] = z.detach().requires_grad_()
+        else:
+            x["z"] = z.detach() if joint else z
+        x_dims.setdefault("z", 0)
+        x_dims = {k: x_dims[k] for k in x}
+
+        def critic_fn(inputs: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            return a._critic_loss(inputs)
+
+        opt["critic"].zero_grad(set_to_none=True)
+        loss_q, out = self._vmap(critic_fn, self.trains["critic"], (x,), (x_dims,))
+        self._objective(loss_q, task, shared).backward()
+        opt["critic"].step()
+        grad_z = a.encoder.route(x["z"].grad, "critic") if z_grad["critic"] else None
+        metrics: list[dict[str, torch.Tensor]] = [
+            {
+                "critic_loss": loss_q[k].detach().mean(),
+                "q_mean": out["q"][k].detach().mean(),
+                "target_q": target[k].mean(),
+            }
+            for k in range(self.k)
+        ]
+
+        if self.num_updates % cfg.actor_update_freq == 0:
+            noise = self._noise((n, a.spec.action_dim))
+            x = {"z_critic": out["z"].detach(), "noise": noise, "alpha": alpha, "task": task}
+            x_dims = {"z_critic": 0, "noise": 0, "alpha": 0, "task": t_dim}
+            if z is None:
+                x["obs"], x_dims["obs"] = obs, dims
+            else:
+                x["z"] = z.detach().requires_grad_() if z_grad["actor"] else z.detach()
+                x_dims["z"] = 0
+
+            def actor_fn(inputs: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                return a._actor_loss(inputs)
+
+            opt["actor"].zero_grad(set_to_none=True)
+            loss_pi, out = self._vmap(actor_fn, self.trains["actor"], (x,), (x_dims,))
+            self._objective(loss_pi, task, shared).backward()
+            opt["actor"].step()
+            if z_grad["actor"]:
+                g = a.encoder.route(x["z"].grad, "actor")
+                if g is not None:
+                    grad_z = g if grad_z is None else grad_z + g
+            log_prob = out["log_prob"]
+
+            opt["alpha"].zero_grad(set_to_none=True)
+            loss_alpha = torch.stack(
+                [
+                    temperature_loss(
+                        self.log_alpha[k][task if shared else task[k]], log_prob[k], a.target_entropy
+                    )
+                    for k in range(self.k)
+                ]
+            )
+            loss_alpha.sum().backward()
+            opt["alpha"].step()
+            for k, m in enumerate(metrics):
+                m.update(
+                    actor_loss=loss_pi[k].detach().mean(),
+                    alpha_loss=loss_alpha[k].detach(),
+                    entropy=-log_prob[k].detach().mean(),
+                    alpha_mean=alpha[k].mean(),
+                )
+
+        polyak = (cfg.tau, a.encoder_tau) if self.num_updates % cfg.critic_target_update_freq == 0 else None
+        finish_update(enc_opt, z, grad_z, polyak, self._critic_pairs, self._encoder_pairs)
+        self.num_updates += 1
+        for agent in self.agents:
+            agent.num_updates = self.num_updates
+        return [{k: v.detach().float() for k, v in m.items()} for m in metrics]
+
+
+def detached_state(agent: SACAgent) -> dict[str, Any]:
+    """``agent.state_dict()`` with every tensor copied out of the stacks (a saved view would carry its
+    whole ``(K, ...)`` storage into the checkpoint)."""
+    return _clone(agent.state_dict())
+
+
+def _clone(value: Any) -> Any:
+    if isinstance(value, torch.Tensor):
+        return value.detach().clone()
+    if isinstance(value, dict):
+        return {k: _clone(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_clone(v) for v in value)
+    return value

@@ -1,0 +1,211 @@
+"""Seeds as one batch (agents.seeds, agents.batched): K seeds trained together equal K runs alone, one run
+folder each; a K-seed run resumes exactly; what cannot be batched is refused in one line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from agents.batched import SeedBatchError
+from agents.checkpoint import load_checkpoint
+from agents.policy import load_agent
+from agents.seeds import SeedTrainer, parse_seeds
+from agents.train import main
+from agents.trainer import Trainer
+from tests._runs import tiny_config
+
+TINY = (
+    "hidden_dim=32",
+    "hidden_layers=1",
+    "batch_per_task=8",
+    "init_steps=40",
+    "buffer_capacity=12000",
+    "num_threads=1",
+)
+
+RTOL, ATOL = 1e-4, 1e-6
+"""How far a seed trained in the batch may be from the same seed trained alone, relative and absolute,
+after the ~110 updates of these runs. The batch runs the same float32 operations in the same order per
+seed, with the same random numbers (checked exactly: the buffers and the evaluations' success counts are
+equal); what differs is the kernel a few matrix products run on under ``torch.func.vmap`` (a batched
+``baddbmm`` whose input is the sum of two products rounds differently from the unbatched one), which
+moves a result by about one float32 ulp. Measured here: at most 4e-6 relative in any per-update metric
+and 4e-7 absolute in any parameter; the bounds leave 25x room for other CPUs' kernels. A real mismatch
+(another batch, noise or temperature of the wrong seed) moves them by 1e-2 or more."""
+
+
+def _config(run_dir, **kw):
+    base: dict = dict(
+        agent="care-toy",
+        steps_per_task=150,
+        eval_every=100,
+        eval_episodes=2,
+        checkpoint_every=100,
+        goals="resample",
+    )
+    base.update(kw)
+    overrides = TINY + (("n_experts=2",) if base["agent"].startswith("care") else ())
+    return tiny_config(run_dir, **{**base, "agent_overrides": overrides})
+
+
+def _alone(cfg):
+    log: list[tuple[int, dict[str, float]]] = []
+    trainer = Trainer(
+        cfg, quiet=True, on_update=lambda step, m: log.append((step, {k: float(v) for k, v in m.items()}))
+    )
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    return log, trainer
+
+
+def _together(cfgs, resume=False, stop_after_steps=None):
+    logs: list[list[tuple[int, dict[str, float]]]] = [[] for _ in cfgs]
+
+    def hook(k, step, metrics):
+        logs[k].append((step, {name: float(v) for name, v in metrics.items()}))
+
+    batch = SeedTrainer(cfgs, resume=resume, stop_after_steps=stop_after_steps, on_update=hook, quiet=True)
+    try:
+        summaries = batch.run()
+    finally:
+        batch.close()
+    return logs, batch, summaries
+
+
+def _evaluations(trainer):
+    return {
+        split: [
+            (step, [t["successes"] for t in rec["tasks"]], rec["overall"]["mean_return"])
+            for step, rec in evals
+        ]
+        for split, evals in trainer.evaluations.items()
+    }
+
+
+def test_parse_seeds_reads_ranges_and_lists_and_refuses_the_rest():
+    assert parse_seeds("0-9") == tuple(range(10))
+    assert parse_seeds("0,3,5") == (0, 3, 5)
+    assert parse_seeds("0-2,7") == (0, 1, 2, 7)
+    for bad in ("", "3-1", "a", "0,0", "-1", "1-"):
+        with pytest.raises(ValueError, match="--seeds"):
+            parse_seeds(bad)
+
+
+@pytest.mark.parametrize("agent", ["care-toy", "sac-single-toy"])
+def test_three_seeds_together_train_as_three_alone(tmp_path, agent):
+    seeds = (0, 1, 2)
+    alone = [_alone(_config(tmp_path / f"alone{s}", seed=s, agent=agent)) for s in seeds]
+    logs, batch, _ = _together([_config(tmp_path / "batch" / f"s{s}", seed=s, agent=agent) for s in seeds])
+    for k, (log, trainer) in enumerate(alone):
+        mine = batch.trainers[k]
+        assert [s for s, _ in logs[k]] == [s for s, _ in log] and len(log) > 100
+        for (step, a), (_, b) in zip(log, logs[k]):
+            assert a.keys() == b.keys()
+            np.testing.assert_allclose(
+                [b[n] for n in a], [a[n] for n in a], rtol=RTOL, atol=ATOL, err_msg=f"step {step}"
+            )
+        ours, theirs = mine.agent.state_dict(), trainer.agent.state_dict()
+        for name, value in theirs["nets"].items():
+            torch.testing.assert_close(ours["nets"][name], value, rtol=RTOL, atol=ATOL)
+        torch.testing.assert_close(ours["log_alpha"], theirs["log_alpha"], rtol=RTOL, atol=ATOL)
+        # the same env streams, exploration and sampling: the same transitions in the same slots
+        np.testing.assert_array_equal(mine.buffer.size, trainer.buffer.size)
+        np.testing.assert_allclose(mine.buffer.state, trainer.buffer.state, rtol=RTOL, atol=ATOL)
+        a, b = _evaluations(trainer), _evaluations(mine)
+        assert [(s, c) for s, c, _ in b["all"]] == [(s, c) for s, c, _ in a["all"]]
+        np.testing.assert_allclose([r for *_, r in b["all"]], [r for *_, r in a["all"]], rtol=RTOL)
+        # a seed's run folder is a run: the same files, and its checkpoint loads as that seed's agent
+        names = lambda d: sorted(p.name for p in d.iterdir())  # noqa: E731
+        assert names(mine.run_dir) == names(trainer.run_dir)
+        loaded, _ = load_agent(mine.run_dir)
+        for name, value in loaded.nets.state_dict().items():
+            torch.testing.assert_close(value, ours["nets"][name], rtol=0, atol=0)
+
+
+def test_a_three_seed_run_resumes_exactly(tmp_path):
+    cfgs = lambda root: [_config(root / f"s{s}", seed=s) for s in (4, 5, 6)]  # noqa: E731
+    full_logs, full, _ = _together(cfgs(tmp_path / "full"))
+    part_logs, part, summaries = _together(cfgs(tmp_path / "split"), stop_after_steps=100)
+    assert all(s["stopped_early"] for s in summaries) and part.trainers[0].step == 100
+    rest_logs, resumed, _ = _together(cfgs(tmp_path / "split"), resume=True)
+    for k in range(3):
+        assert part_logs[k] + rest_logs[k] == full_logs[k]
+        a, b = full.trainers[k].agent.state_dict(), resumed.trainers[k].agent.state_dict()
+        for name, value in a["nets"].items():
+            torch.testing.assert_close(b["nets"][name], value, rtol=0, atol=0)
+        for name, opt in a["optimizers"].items():
+            for pid, st in opt["state"].items():
+                torch.testing.assert_close(
+                    b["optimizers"][name]["state"][pid]["exp_avg_sq"], st["exp_avg_sq"], rtol=0, atol=0
+                )
+        assert _evaluations(full.trainers[k]) == _evaluations(resumed.trainers[k])
+
+
+def test_the_cli_trains_seeds_into_one_folder_each_and_resumes_them(tmp_path, capsys):
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "sac-toy", "--steps-per-task", "50", "--eval-every", "0"]
+    argv += ["--eval-episodes", "1", "--no-progress", "--no-tensorboard", "--no-interpret"]
+    argv += [x for f in TINY for x in ("--set", f)] + ["--run-dir", str(tmp_path / "r")]
+    assert main([*argv, "--seeds", "0,3"]) == 0
+    assert json.loads((tmp_path / "r" / "seeds.json").read_text()) == {
+        "seeds": [0, 3],
+        "run_dirs": ["s0", "s3"],
+    }
+    for seed in (0, 3):
+        saved = json.loads((tmp_path / "r" / f"s{seed}" / "config.json").read_text())["train"]
+        assert saved["seed"] == seed and saved["run_dir"] == str(tmp_path / "r" / f"s{seed}")
+    capsys.readouterr()
+    assert main(["--resume", str(tmp_path / "r"), "--steps-per-task", "100", "--no-progress"]) == 0
+    for seed in (0, 3):
+        assert load_checkpoint(tmp_path / "r" / f"s{seed}")["counters"]["step"] == 100
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--seeds", "0,0"], "names a seed twice"),
+        (["--seeds", "0-1", "--seed", "4"], "either --seed"),
+        (["--seeds", "0-1", "--agent", "pcgrad-toy"], "train them as separate runs"),
+    ],
+)
+def test_the_cli_refuses_what_it_cannot_batch_in_one_line(tmp_path, capsys, extra, says):
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "sac-toy", "--steps-per-task", "50", "--no-progress"]
+    assert main([*argv, "--run-dir", str(tmp_path / "r"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and len(err.splitlines()) == 1 and err.startswith("error: ")
+
+
+def test_a_method_that_cannot_batch_is_refused_before_training(tmp_path):
+    with pytest.raises(SeedBatchError, match="PCGrad"):
+        SeedTrainer([_config(tmp_path / f"s{s}", seed=s, agent="pcgrad-toy") for s in (0, 1)], quiet=True)
+
+
+@pytest.mark.slow
+def test_two_seeds_together_train_as_two_alone_on_mt10(tmp_path):
+    kw = dict(
+        env_id="bcmdp/MT10-v0",
+        agent="sac-notask-mt10",
+        steps_per_task=40,
+        max_episode_steps=20,
+        eval_every=0,
+        eval_episodes=1,
+        checkpoint_every=1000,
+        agent_overrides=("hidden_dim=64", "batch_per_task=16", "init_steps=20", "num_threads=1"),
+    )
+    alone = [_alone(tiny_config(tmp_path / f"alone{s}", seed=s, **kw)) for s in (0, 1)]
+    logs, batch, _ = _together([tiny_config(tmp_path / "b" / f"s{s}", seed=s, **kw) for s in (0, 1)])
+    for k, (log, trainer) in enumerate(alone):
+        assert len(log) == len(logs[k]) > 10
+        for (step, a), (_, b) in zip(log, logs[k]):
+            np.testing.assert_allclose(
+                [b[n] for n in a], [a[n] for n in a], rtol=RTOL, atol=ATOL, err_msg=f"step {step}"
+            )
+        for name, value in trainer.agent.state_dict()["nets"].items():
+            torch.testing.assert_close(
+                batch.trainers[k].agent.state_dict()["nets"][name], value, rtol=RTOL, atol=ATOL
+            )
+        assert _evaluations(trainer) == _evaluations(batch.trainers[k])
