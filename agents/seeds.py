@@ -30,11 +30,14 @@ from typing import Any
 import numpy as np
 
 from agents.batched import SeedBatch, detached_state
-from agents.envs import train_suite
+from agents.env_process import EnvProcess
+from agents.envs import make_train_envs, train_suite
 from agents.registry import preset_for
 from agents.trainer import TrainConfig, Trainer
 from bcmdp.io import atomic_write
 
+SEED_ENVS = ("sync", "async")
+"""Where the seeds' envs run: in this process, or each seed's in a process of its own."""
 MANIFEST = "seeds.json"
 """The file in a K-seed run's folder that lists its seeds and their run folders (``--resume`` reads it)."""
 
@@ -140,7 +143,8 @@ class Lockstep:
 class SeedEnvs:
     """The K seeds' training envs as one vector env: ``reset`` and ``step`` take and return one entry
     per seed. Each seed's envs are the per-task vector env its run builds alone (its own seed streams
-    and fixed goals)."""
+    and fixed goals), in this process or (:class:`~agents.env_process.EnvProcess`) in one of its own,
+    in which case every seed's step runs at once."""
 
     def __init__(self, envs: Sequence[Any]) -> None:
         self.envs = list(envs)
@@ -149,6 +153,10 @@ class SeedEnvs:
         return [env.reset(seed=s) for env, s in zip(self.envs, seeds)]
 
     def step(self, actions: Sequence[np.ndarray]) -> list[Any]:
+        if all(isinstance(env, EnvProcess) for env in self.envs):  # every process steps at once
+            for env, action in zip(self.envs, actions):
+                env.step_send(action)
+            return [env.step_recv() for env in self.envs]
         return [env.step(a) for env, a in zip(self.envs, actions)]
 
     def close(self) -> None:
@@ -204,9 +212,11 @@ class _SeedAgent:
 class SeedTrainer:
     """K trainers of one config that differ only in ``seed`` and ``run_dir``, trained as one batch.
 
-    ``cfgs``: each seed's :class:`TrainConfig`; ``resume`` continues each seed's run folder; the other
-    arguments are :class:`Trainer`'s, per seed (``on_update(k, step, metrics)`` sees seed ``k``'s
-    updates). Raises :class:`agents.batched.SeedBatchError` for a method that cannot be batched."""
+    ``cfgs``: each seed's :class:`TrainConfig`; ``resume`` continues each seed's run folder;
+    ``seed_envs``: ``sync`` (every seed's envs in this process) or ``async`` (a process per seed, all
+    stepping at once); the other arguments are :class:`Trainer`'s, per seed (``on_update(k, step,
+    metrics)`` sees seed ``k``'s updates). Raises :class:`agents.batched.SeedBatchError` for a method
+    that cannot be batched."""
 
     def __init__(
         self,
@@ -216,7 +226,10 @@ class SeedTrainer:
         on_update: Callable[[int, int, dict[str, Any]], None] | None = None,
         quiet: bool = False,
         overwrite: bool = False,
+        seed_envs: str = "sync",
     ) -> None:
+        if seed_envs not in SEED_ENVS:
+            raise ValueError(f"--seed-envs must be one of {', '.join(SEED_ENVS)}, got {seed_envs!r}")
         if not cfgs:
             raise ValueError("no seeds to train")
         first = cfgs[0]
@@ -238,6 +251,7 @@ class SeedTrainer:
                         on_update=hook,
                         quiet=True,
                         overwrite=overwrite,
+                        make_envs=EnvProcess if seed_envs == "async" else make_train_envs,
                     )
                 )
             steps = {t.step for t in self.trainers}

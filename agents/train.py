@@ -23,7 +23,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -52,6 +52,9 @@ class TrainArgs:
     """Train these seeds of the run as one batch in one process (``0-9``, ``0,3,5``): each seed exactly
     as alone, in its own run folder ``RUN_DIR/s<seed>``, its networks and envs batched with the others'
     (docs/agents.md, "Seeds as one batch"). ``--resume RUN_DIR`` continues all of them."""
+    seed_envs: Literal["sync", "async"] = "sync"
+    """With ``--seeds``: ``sync`` steps every seed's envs in this process, ``async`` each seed's in a
+    process of its own, all at once (for Meta-World on several cores)."""
 
 
 def parse(argv: Sequence[str]) -> TrainArgs:
@@ -182,7 +185,9 @@ def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
             seeds = list(parse_seeds(args.seeds or ""))
             root, run_dirs = seed_run_dirs(args.config, seeds)
             cfgs = [dataclasses.replace(args.config, seed=s, run_dir=str(d)) for s, d in zip(seeds, run_dirs)]
-        trainer = SeedTrainer(cfgs, resume=args.resume is not None, overwrite=args.overwrite)
+        trainer = SeedTrainer(
+            cfgs, resume=args.resume is not None, overwrite=args.overwrite, seed_envs=args.seed_envs
+        )
         write_manifest(root, seeds, run_dirs)
     except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err

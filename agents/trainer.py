@@ -307,7 +307,8 @@ class Trainer:
     first episode boundary at or after that many steps per task as if Ctrl-C had been pressed.
     ``on_update`` (tests) sees every update's metrics (0-d tensors, as :meth:`SACAgent.update` returns
     them). A new run refuses a folder that holds a run unless ``overwrite`` is set (then the old run's
-    files are deleted first).
+    files are deleted first). ``make_envs`` builds the training envs (``make_train_envs``'s arguments;
+    :mod:`agents.seeds` passes one that builds them in a subprocess).
     """
 
     def __init__(
@@ -318,6 +319,7 @@ class Trainer:
         on_update: Callable[[int, dict[str, torch.Tensor]], None] | None = None,
         quiet: bool = False,
         overwrite: bool = False,
+        make_envs: Callable[..., Any] = make_train_envs,
     ) -> None:
         self.quiet = quiet
         self.stop_after_steps = stop_after_steps
@@ -361,7 +363,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         self.horizon = int(cfg.max_episode_steps)
         self.total_steps = -(-cfg.steps_per_task // self.horizon) * self.horizon
-        self.envs = make_train_envs(
+        self.envs = make_envs(
             cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy, cfg.env_kwargs()
         )
         self.tasks = tuple(self.envs.tasks)

@@ -63,13 +63,20 @@ def _alone(cfg):
     return log, trainer
 
 
-def _together(cfgs, resume=False, stop_after_steps=None):
+def _together(cfgs, resume=False, stop_after_steps=None, seed_envs="sync"):
     logs: list[list[tuple[int, dict[str, float]]]] = [[] for _ in cfgs]
 
     def hook(k, step, metrics):
         logs[k].append((step, {name: float(v) for name, v in metrics.items()}))
 
-    batch = SeedTrainer(cfgs, resume=resume, stop_after_steps=stop_after_steps, on_update=hook, quiet=True)
+    batch = SeedTrainer(
+        cfgs,
+        resume=resume,
+        stop_after_steps=stop_after_steps,
+        on_update=hook,
+        quiet=True,
+        seed_envs=seed_envs,
+    )
     try:
         summaries = batch.run()
     finally:
@@ -144,6 +151,17 @@ def test_a_three_seed_run_resumes_exactly(tmp_path):
                     b["optimizers"][name]["state"][pid]["exp_avg_sq"], st["exp_avg_sq"], rtol=0, atol=0
                 )
         assert _evaluations(full.trainers[k]) == _evaluations(resumed.trainers[k])
+
+
+def test_seed_envs_in_processes_step_as_in_this_process(tmp_path):
+    cfgs = lambda root: [_config(root / f"s{s}", seed=s, agent="sac-toy", steps_per_task=100) for s in (0, 1)]  # noqa: E731
+    here_logs, here, _ = _together(cfgs(tmp_path / "sync"))
+    there_logs, there, _ = _together(cfgs(tmp_path / "async"), seed_envs="async")
+    assert all(type(t.envs._env).__name__ == "EnvProcess" for t in there.trainers)
+    assert there_logs == here_logs and len(here_logs[0]) > 50
+    for a, b in zip(here.trainers, there.trainers):
+        assert _evaluations(a) == _evaluations(b)
+        np.testing.assert_array_equal(a.buffer.state, b.buffer.state)
 
 
 def test_the_cli_trains_seeds_into_one_folder_each_and_resumes_them(tmp_path, capsys):
