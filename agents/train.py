@@ -159,9 +159,11 @@ def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
     try:
         if args.resume is not None:
             root = Path(args.resume)
-            seeds, run_dirs = read_manifest(root)
-            if args.seeds is not None and parse_seeds(args.seeds) != tuple(seeds):
-                raise ValueError(f"{root} trains seeds {seeds}: resume it without --seeds")
+            if args.seeds is not None:  # these seeds' folders (a sweep resumes the group it runs)
+                seeds = list(parse_seeds(args.seeds))
+                run_dirs = [root / f"s{s}" for s in seeds]
+            else:
+                seeds, run_dirs = read_manifest(root)
             cfgs, finished = [], []
             for run_dir in run_dirs:
                 try:

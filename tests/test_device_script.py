@@ -32,22 +32,29 @@ def test_device_script_dry_run_on_the_cpu(tmp_path):
         "OUT": str(out),
         "RUN_ROOT": str(runs),
         "DEVICE": "cpu",
+        "SEEDS": "0-1",
         "STEPS_PER_TASK": "1650",  # 150 updates after the paper's 1,500 random steps
         "UPDATES": "2",
+        "ENV_STEPS": "5",
         "NO_INSTALL": "1",
-        "DEADLINE_S": "900",
+        "DEADLINE_S": "1500",
         "PYTHON": sys.executable,
         "OMP_NUM_THREADS": "1",
     }
     done = subprocess.run(
-        ["bash", "scripts/device_mt10.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200
+        ["bash", "scripts/device_mt10.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800
     )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    assert "run finished with exit status 0" in done.stdout
-    assert "care (fp32)" in (out / "bench_updates.txt").read_text()
-    with tarfile.open(out / "records.tar.gz") as records:
-        names = set(records.getnames())
-    assert {"config.json", "train.csv", "eval.csv", "eval-all.json", "evaluations.json"} <= names
-    log = (out / "run.log").read_text()
-    assert "care-mt10 on bcmdp/MT10-v0 split=all (10 tasks), 1,650 steps per task, device cpu" in log
-    assert "| train | `experiment` | 'paper' |" in log and "| train | `vector_strategy` | 'async' |" in log
+    assert "runs finished with exit statuses 0 0 " in done.stdout
+    estimate = (out / "estimate.txt").read_text()
+    for agent in ("care-mt10", "sac-notask-mt10"):
+        assert f"FIT {agent} 1650" in estimate
+        with tarfile.open(out / f"records-{agent}.tar.gz") as records:
+            names = set(records.getnames())
+        for seed in (0, 1):
+            files = ("config.json", "train.csv", "eval.csv", "eval-all.json")
+            assert {f"s{seed}/{n}" for n in files} <= names
+        assert "seeds.json" in names
+        log = (out / f"{agent}.log").read_text()
+        assert f"training 2 seeds [0, 1] of {agent} on bcmdp/MT10-v0 as one batch (10 tasks each)" in log
+        assert "1,650 steps per task" in log

@@ -80,6 +80,11 @@ def run_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--gpus-per-cell", type=float, default=0, help="GPUs per cell (default 0; 0.5 shares one)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (one line per finished cell)")
+    p.add_argument(
+        "--batch-seeds",
+        action="store_true",
+        help="train the cells that differ only in their seed in one process per group (agents.train --seeds)",
+    )
     return p
 
 
@@ -160,6 +165,7 @@ def cmd_run(argv: Sequence[str]) -> int:
             cpus_per_cell=args.cpus_per_cell,
             gpus_per_cell=args.gpus_per_cell,
             progress=not args.no_progress,
+            batch_seeds=args.batch_seeds,
         )
     except engine.SweepError as err:
         print(f"error: {err}", file=sys.stderr)

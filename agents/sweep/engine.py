@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 import bcmdp
 from agents.checkpoint import CHECKPOINT_NAME
+from agents.sweep.batch import GROUP_LOG, group_spec, seed_groups
 from agents.sweep.grid import Cell
 from agents.sweep.state import (
     FAILED,
@@ -88,6 +89,37 @@ def _wait(proc: subprocess.Popen, signalled: bool = False) -> tuple[int, bool]:
                 signalled = True
 
 
+def _running_state(
+    cell: Mapping[str, Any], prior: Mapping[str, Any], action: str, command: list[str]
+) -> dict[str, Any]:
+    """A cell's ``cell.json`` as its trainer starts (``cell``: its name, method and identity)."""
+    return {
+        "cell": cell["name"],
+        "method": cell["method"],
+        "identity": cell["identity"],
+        "status": RUNNING,
+        "action": action,
+        "attempt": int(prior.get("attempt", 0)) + 1,
+        "command": command,
+        "host": os.uname().nodename,
+        "started": time.time(),
+    }
+
+
+def _start_trainer(command: list[str], log: Any, env: dict[str, str], cwd: Path) -> subprocess.Popen:
+    """The trainer's process: output to ``log``, its own session, SIGTERM when its worker dies."""
+    return subprocess.Popen(
+        command,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        cwd=cwd,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,
+    )
+
+
 def final_success(run_dir: Path) -> dict[str, float]:
     """``{split: final success}`` from the run's evaluation records."""
     out = {}
@@ -115,17 +147,7 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
     log = run_dir / LOG_FILE
     offset = log.stat().st_size if log.exists() else 0
-    state: dict[str, Any] = {
-        "cell": spec["name"],
-        "method": spec["method"],
-        "identity": spec["identity"],
-        "status": RUNNING,
-        "action": action,
-        "attempt": int(prior.get("attempt", 0)) + 1,
-        "command": command,
-        "host": os.uname().nodename,
-        "started": time.time(),
-    }
+    state = _running_state(spec, prior, action, command)
     t0 = time.monotonic()
     with open(log, "ab") as fh:
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -133,16 +155,7 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
             f"\n=== {stamp} attempt {state['attempt']} on {state['host']}: {' '.join(command)}\n".encode()
         )
         fh.flush()
-        proc = subprocess.Popen(
-            command,
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            cwd=run_dir,
-            start_new_session=True,
-            preexec_fn=_die_with_parent,
-        )
+        proc = _start_trainer(command, fh, env, run_dir)
         state["pid"] = proc.pid
         signalled = False
         try:
@@ -167,6 +180,68 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     )
     write_state(run_dir, state)
     return state
+
+
+def run_seed_group(spec: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Run a group's seeds in one trainer to their end (or until cancelled); returns each cell's
+    ``cell.json`` state. Runs in a Ray worker."""
+    root = Path(spec["root"])
+    cells = spec["cells"]
+    dirs = [Path(c["run_dir"]) for c in cells]
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    if all((d / CHECKPOINT_NAME).is_file() for d in dirs):
+        action, argv = "resume", list(spec["resume_argv"])
+    else:
+        overwrite = ["--overwrite"] if any(map(holds_run, dirs)) else []
+        action, argv = "start", list(spec["start_argv"]) + overwrite
+    command = [sys.executable, "-m", "agents.train", *argv]
+    threads = str(spec["threads"])
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
+    log = root / GROUP_LOG
+    offset = log.stat().st_size if log.exists() else 0
+    states = []
+    for cell, d in zip(cells, dirs):
+        prior = read_state(d) or {}
+        state = _running_state(cell, prior, action, command)
+        state.update(
+            batched_with=[c["name"] for c in cells], _prior_wall_s=float(prior.get("total_wall_s", 0.0))
+        )
+        states.append(state)
+    t0 = time.monotonic()
+    with open(log, "ab") as fh:
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        fh.write(f"\n=== {stamp} on {os.uname().nodename}: {' '.join(command)}\n".encode())
+        fh.flush()
+        proc = _start_trainer(command, fh, env, root)
+        for state, d in zip(states, dirs):
+            write_state(d, {**{k: v for k, v in state.items() if not k.startswith("_")}, "pid": proc.pid})
+        rc, signalled = _wait(proc)
+    wall = time.monotonic() - t0
+    with open(log, "rb") as fh:
+        fh.seek(offset)
+        output = fh.read()
+    stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)
+    out = []
+    for state, d in zip(states, dirs):
+        cell_log = d / LOG_FILE
+        with open(cell_log, "ab") as fh:
+            fh.write(output)
+        since = cell_log.stat().st_size - len(output)
+        state.update(
+            status=FINISHED if rc == 0 else STOPPED if stopped else FAILED,
+            exit_code=rc,
+            ended=time.time(),
+            wall_s=wall,
+            total_wall_s=state.pop("_prior_wall_s") + wall,
+            steps_per_task=latest_step(d),
+            success=final_success(d),
+            log_tail=log_tail(d, since=since),
+            pid=proc.pid,
+        )
+        write_state(d, state)
+        out.append(state)
+    return out
 
 
 # -- the driver ---------------------------------------------------------------------------------------
@@ -254,9 +329,11 @@ def run_plans(
     out: TextIO | None = None,
     progress: bool = True,
     on_start: Callable[[], None] | None = None,
+    batch_seeds: bool = False,
 ) -> Outcome:
     """Run the cells whose plan says so, on Ray (a local instance unless ``address`` names a cluster, or
-    the instance this process already joined), and report each as it ends."""
+    the instance this process already joined), and report each as it ends. ``batch_seeds``: the cells
+    that differ only in their seed train in one process each group (:mod:`agents.sweep.batch`)."""
     out = out or sys.stdout
     outcome = Outcome(list(plans))
     todo = [p for p in plans if p.runs]
@@ -282,15 +359,21 @@ def run_plans(
                 f"a cell asks for {cpus_per_cell} CPUs and {gpus_per_cell} GPUs; the Ray cluster has "
                 f"{cpus:g} CPUs and {gpus:g} GPUs in all, so no cell could ever start"
             )
-        remote = ray.remote(run_cell)
+        remote, group_remote = ray.remote(run_cell), ray.remote(run_seed_group)
         resources = {
             "num_cpus": cpus_per_cell,
             "num_gpus": gpus_per_cell,
             "max_retries": MAX_RETRIES,
             "retry_exceptions": False,
         }
-        refs = {}
-        for p in todo:
+        refs: dict[Any, list[Plan]] = {}
+        for unit in seed_groups(todo) if batch_seeds else [[p] for p in todo]:
+            if len(unit) > 1:
+                name = f"{unit[0].cell.name} +{len(unit) - 1} seeds"
+                group = group_spec(unit, cpus_per_cell)
+                refs[group_remote.options(name=name, **resources).remote(group)] = unit
+                continue
+            p = unit[0]
             spec = {
                 "name": p.cell.name,
                 "method": p.cell.method,
@@ -300,7 +383,7 @@ def run_plans(
                 "resume_argv": p.cell.resume_argv(p.run_dir),
                 "threads": cpus_per_cell,
             }
-            refs[remote.options(name=p.cell.name, **resources).remote(spec)] = p
+            refs[remote.options(name=p.cell.name, **resources).remote(spec)] = unit
         if on_start is not None:
             on_start()
         _drive(ray, refs, outcome, out, progress)
@@ -311,12 +394,14 @@ def run_plans(
 
 
 def _drive(
-    ray: types.ModuleType, refs: dict[Any, Plan], outcome: Outcome, out: TextIO, progress: bool
+    ray: types.ModuleType, refs: dict[Any, list[Plan]], outcome: Outcome, out: TextIO, progress: bool
 ) -> None:
-    """Wait for the tasks, printing a line per finished cell and a bar of env steps; handle signals."""
-    tasks = {p.cell.name: n_tasks(p.cell) for p in refs.values()}
-    budget = sum(p.cell.steps_per_task * tasks[p.cell.name] for p in refs.values())
-    done_steps = {p.cell.name: p.step for p in refs.values()}
+    """Wait for the tasks (each runs one cell or a group of seeds), printing a line per finished cell and
+    a bar of env steps; handle signals."""
+    plans = [p for unit in refs.values() for p in unit]
+    tasks = {p.cell.name: n_tasks(p.cell) for p in plans}
+    budget = sum(p.cell.steps_per_task * tasks[p.cell.name] for p in plans)
+    done_steps = {p.cell.name: p.step for p in plans}
     bar = tqdm(
         total=budget,
         initial=sum(done_steps[n] * tasks[n] for n in done_steps),
@@ -340,22 +425,21 @@ def _drive(
                     ray.cancel(ref)
             ready, pending = ray.wait(pending, num_returns=1, timeout=POLL_S)
             for ref in ready:
-                p = refs[ref]
-                state = _result(ray, ref, p)
-                outcome.results[p.cell.name] = state
-                n_done += 1
-                if state.get("steps_per_task") is not None:
-                    done_steps[p.cell.name] = state["steps_per_task"]
-                bar.write(f"[{n_done}/{len(refs)}] {p.cell.name}: {describe_result(state)}", file=out)
+                for p, state in zip(refs[ref], _result(ray, ref, refs[ref])):
+                    outcome.results[p.cell.name] = state
+                    n_done += 1
+                    if state.get("steps_per_task") is not None:
+                        done_steps[p.cell.name] = state["steps_per_task"]
+                    bar.write(f"[{n_done}/{len(plans)}] {p.cell.name}: {describe_result(state)}", file=out)
             for ref in pending:
-                name = refs[ref].cell.name
-                step = latest_step(refs[ref].run_dir)
-                if step is not None:
-                    done_steps[name] = max(done_steps[name], step)
+                for p in refs[ref]:
+                    step = latest_step(p.run_dir)
+                    if step is not None:
+                        done_steps[p.cell.name] = max(done_steps[p.cell.name], step)
             delta = min(budget, sum(done_steps[n] * tasks[n] for n in done_steps)) - bar.n
             if delta > 0:
                 bar.update(delta)  # through update(), so the rate and the ETA follow
-            bar.set_postfix_str(f"{n_done}/{len(refs)} cells", refresh=True)
+            bar.set_postfix_str(f"{n_done}/{len(plans)} cells", refresh=True)
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref, force=True)
@@ -365,23 +449,28 @@ def _drive(
         bar.close()
 
 
-def _result(ray: types.ModuleType, ref: Any, p: Plan) -> dict[str, Any]:
+def _result(ray: types.ModuleType, ref: Any, unit: list[Plan]) -> list[dict[str, Any]]:
+    """The states of a task's cells (one, or a group of seeds)."""
     try:
-        return ray.get(ref)
+        result = ray.get(ref)
+        return result if isinstance(result, list) else [result]
     except ray.exceptions.TaskCancelledError:
-        return {"cell": p.cell.name, "status": NOT_STARTED}
+        return [{"cell": p.cell.name, "status": NOT_STARTED} for p in unit]
     except ray.exceptions.RayError as err:  # the task raised, or its worker died more than MAX_RETRIES times
-        state = read_state(p.run_dir) or {}
-        state.update(
-            cell=p.cell.name,
-            status=FAILED,
-            exit_code=None,
-            error=f"{type(err).__name__}: {str(err).strip()[-2000:]}",
-            log_tail=log_tail(p.run_dir),
-        )
-        if p.run_dir.is_dir():
-            write_state(p.run_dir, state)
-        return state
+        states = []
+        for p in unit:
+            state = read_state(p.run_dir) or {}
+            state.update(
+                cell=p.cell.name,
+                status=FAILED,
+                exit_code=None,
+                error=f"{type(err).__name__}: {str(err).strip()[-2000:]}",
+                log_tail=log_tail(p.run_dir),
+            )
+            if p.run_dir.is_dir():
+                write_state(p.run_dir, state)
+            states.append(state)
+        return states
 
 
 def summary(outcome: Outcome) -> str:

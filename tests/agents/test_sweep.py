@@ -433,3 +433,32 @@ def test_a_run_that_left_its_experiment_is_adopted_only_into_its_labelled_cell(t
     assert [r.method for r in find_runs(tmp_path / "by-hand")] == [
         f"{plain_name}+embedding_transform=center"  # its context; its evaluation cadence is not named
     ]
+
+
+def test_batch_seeds_trains_a_cells_seeds_in_one_process_with_the_same_records(local_ray, tmp_path):
+    grid = tiny_grid(presets=("sac-toy",), seeds=(0, 1))
+    plans = engine.plan_cells(expand([grid]), tmp_path / "batched")
+    outcome = engine.run_plans(plans, progress=False, batch_seeds=True)
+    assert outcome.exit_code == 0, engine.summary(outcome)
+    states = [read_state(p.run_dir) for p in plans]
+    assert [s["status"] for s in states] == [FINISHED, FINISHED]
+    assert states[0]["pid"] == states[1]["pid"] and len(states[0]["batched_with"]) == 2
+    assert (
+        "--seeds" in states[0]["command"]
+        and "training 2 seeds [0, 1]" in (plans[0].run_dir / "cell.log").read_text()
+    )
+    runs = find_runs(tmp_path / "batched")
+    assert sorted(r.seed for r in runs) == [0, 1] and all(r.finished and r.last_step == STEPS for r in runs)
+    # the same cells one process each: the same evaluation records (success counts are exact, see test_seeds)
+    alone = sweep(tmp_path / "alone", grid)
+    assert alone.exit_code == 0
+    for p in plans:
+        twin = tmp_path / "alone" / p.run_dir.relative_to(tmp_path / "batched")
+        assert _successes(p.run_dir) == _successes(twin)
+    # a rerun with --batch-seeds finds both finished and starts nothing
+    again = engine.plan_cells(expand([grid]), tmp_path / "batched")
+    assert [p.action for p in again] == ["finished", "finished"]
+
+
+def _successes(run_dir: Path) -> list[tuple[str, int]]:
+    return [(t["task"], t["successes"]) for t in json.loads((run_dir / "eval-all.json").read_text())["tasks"]]

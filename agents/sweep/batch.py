@@ -1,0 +1,63 @@
+"""``--batch-seeds``: a sweep's cells that differ only in their seed train in one process
+(``python -m agents.train --seeds ...``, :mod:`agents.seeds`), each still in its own cell folder.
+
+Cells group when they are the same cell but for the seed, sit in one folder (``.../s<seed>``, the
+layout of :attr:`Cell.path`), and are at the same point: all to be started, or all to be resumed from
+the same step. Any other cell, and a group of one, runs alone as before. A group's trainer writes its
+output to ``seeds.log`` in the group's folder; when it ends, each cell's ``cell.log`` gets that output and
+its ``cell.json`` the group's outcome (the trainer stops or fails its seeds together).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from typing import Any
+
+from agents.sweep.state import Plan
+
+GROUP_LOG = "seeds.log"
+"""The output of a group's trainer, in the group's folder (each cell's ``cell.log`` gets it at the end)."""
+
+
+def seed_groups(plans: Sequence[Plan]) -> list[list[Plan]]:
+    """The plans that run, in groups that can train as one batch (in the plans' order)."""
+    groups: dict[str, list[Plan]] = {}
+    for p in plans:
+        if not p.runs:
+            continue
+        identity = {k: v for k, v in p.cell.identity().items() if k != "seed"}
+        resume = p.action == "resume"
+        key = json.dumps([identity, str(p.run_dir.parent), resume, p.step if resume else 0], sort_keys=True)
+        if p.run_dir.name != f"s{p.cell.seed}":  # not the per-seed layout: alone
+            key += f"#{p.run_dir}"
+        groups.setdefault(key, []).append(p)
+    return list(groups.values())
+
+
+def group_spec(group: Sequence[Plan], threads: int) -> dict[str, Any]:
+    """What :func:`agents.sweep.engine.run_seed_group` needs: the cells, their folders and the two
+    command lines."""
+    first = group[0]
+    root = first.run_dir.parent
+    seeds = ",".join(str(p.cell.seed) for p in group)
+    start = first.cell.train_argv(root, threads)
+    i = start.index("--seed")
+    start = start[:i] + start[i + 2 :] + ["--seeds", seeds]
+    resume = first.cell.resume_argv(root)
+    resume[resume.index("--resume") + 1 : resume.index("--resume") + 2] = [str(root), "--seeds", seeds]
+    return {
+        "root": str(root),
+        "cells": [
+            {
+                "name": p.cell.name,
+                "method": p.cell.method,
+                "identity": p.cell.identity(),
+                "run_dir": str(p.run_dir),
+            }
+            for p in group
+        ],
+        "start_argv": start,
+        "resume_argv": resume,
+        "threads": threads,
+    }
