@@ -125,6 +125,8 @@ class SeedBatch:
         self._critic_pairs = self._pairs("critic_target.", crit)
         self._encoder_pairs = self._pairs("encoder_target.", enc)
         self.num_updates = template.num_updates
+        self.vmapped_act = self.device.type != "cpu"
+        """Whether :meth:`act` runs all seeds in one vmapped forward (on a GPU) or each seed's own ``act``."""
 
     # -- stacking -----------------------------------------------------------------------------------
     def _stack(self, name: str, tensors: Sequence[torch.Tensor], like: torch.Tensor | None) -> torch.Tensor:
@@ -220,7 +222,7 @@ class SeedBatch:
         vmapped forward for all seeds; on the CPU each seed's own ``act``, a few rows each, whose
         element-wise kernels then split their work as alone (a batched call would put other seeds' rows
         on the CPU kernels' scalar tail path, changing the last bit of some tanh and exp values)."""
-        if self.device.type == "cpu":
+        if not self.vmapped_act:
             return [agent.act(o, deterministic=False) for agent, o in zip(self.agents, obs)]
         a = self.template
         tensors = [a.obs_to_tensors(o) for o in obs]

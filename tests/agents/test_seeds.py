@@ -5,13 +5,17 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from agents.batched import SeedBatchError
+import bcmdp  # noqa: F401
+from agents.batched import SeedBatch, SeedBatchError
 from agents.checkpoint import load_checkpoint
+from agents.common.buffer import ReplayBuffer
 from agents.policy import load_agent
+from agents.registry import PRESETS, make_agent
 from agents.seeds import SeedTrainer, parse_seeds
 from agents.train import main
 from agents.trainer import Trainer
@@ -227,3 +231,51 @@ def test_two_seeds_together_train_as_two_alone_on_mt10(tmp_path):
                 batch.trainers[k].agent.state_dict()["nets"][name], value, rtol=RTOL, atol=ATOL
             )
         assert _evaluations(trainer) == _evaluations(batch.trainers[k])
+
+
+TOY_PRESETS = sorted(name for name in PRESETS if name.endswith("-toy") and not name.startswith("pcgrad"))
+
+
+@pytest.mark.parametrize("preset", TOY_PRESETS)
+def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
+    """Each method of the registry (but PCGrad, refused above): two seeds' batched updates and their
+    vmapped exploration (the GPU path, run here on the CPU) against each seed's own."""
+    env = gym.make_vec("bcmdp/Toy-v0")
+    spaces_ = (env.single_observation_space, env.single_action_space)
+    alone = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in (0, 1)]
+    together = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in (0, 1)]
+    batch = SeedBatch(together)
+    cfg = alone[0].config
+    buffers, obs = [], []
+    for s in (0, 1):
+        buf = ReplayBuffer(*spaces_, capacity=2400)
+        o, _ = env.reset(seed=s)
+        obs.append(o)
+        for t in range(10):
+            a = (
+                np.random.default_rng([s, t])
+                .uniform(-1, 1, (env.num_envs, *spaces_[1].shape))
+                .astype(np.float32)
+            )
+            o2, r, term, _, _ = env.step(a)
+            buf.add(o, a, r, o2, term)
+            o = o2
+        buffers.append(buf)
+    stratified = cfg.batch_sampling == "per_task"
+    for u in range(3):
+        batches = [b.sample(np.random.default_rng([s, u]), 8, stratified) for s, b in enumerate(buffers)]
+        theirs = [agent.update(b) for agent, b in zip(alone, batches)]
+        ours = batch.update(batches)
+        for a, b in zip(theirs, ours):
+            assert a.keys() == b.keys()
+            torch.testing.assert_close(
+                torch.stack(list(b.values())), torch.stack(list(a.values())), rtol=RTOL, atol=ATOL
+            )
+    for k in (0, 1):
+        for name, value in alone[k].state_dict()["nets"].items():
+            torch.testing.assert_close(together[k].state_dict()["nets"][name], value, rtol=RTOL, atol=ATOL)
+    batch.vmapped_act = True
+    acts = batch.act(obs)
+    for k in (0, 1):
+        np.testing.assert_allclose(acts[k], alone[k].act(obs[k]), rtol=RTOL, atol=ATOL)
+    env.close()
