@@ -12,8 +12,12 @@ the per-seed update of :meth:`SACAgent.update` with the seed axis in front:
 - each seed's gradient is the gradient of its own objective (the method's gradient rule applied to its
   own per-sample losses, :meth:`~agents.sac.parts.GradientRule.objective`); the seeds' objectives are
   summed, and the gradient of a sum with respect to disjoint parameters is each term's own;
-- Adam is element-wise, so one fused Adam step on the stacked tensors is each seed's own Adam step, and
-  so is the Polyak step of the targets.
+- Adam is element-wise, so one fused Adam call is each seed's own Adam step, and one foreach call each
+  seed's Polyak step of the targets.
+
+On the CPU every product, Adam and Polyak step runs on each seed's own tensors (see the kernels below),
+so that a seed's numbers are those of its run alone to the last bit nearly always; on a GPU they run
+once over the stacked tensors (docs/agents.md, "Seeds as one batch").
 
 Methods whose gradient rule is not the gradient of a per-seed objective (PCGrad's projection) and
 ``compile_mode`` are refused with a message (:class:`SeedBatchError`).
@@ -36,6 +40,99 @@ from agents.sac.parts import LOSSES, GradientRule
 CONTEXT_KEYS = ("task_id", "embedding", "embedding_table")
 """Observation keys that every seed's batch holds alike when the seeds share a batch layout (the same
 tasks in the same order): passed once to the vmapped networks instead of once per seed."""
+
+
+# -- kernels that round as each seed's own call ------------------------------------------------------
+# Inside the vmapped networks, the products run through these ops. On the CPU their vmap rules run each
+# seed's own product (the kernel and reduction order its run alone uses: a batched product of the seeds
+# runs on another kernel, and vmap's own rule for baddbmm adds the bias after a bmm, which rounds
+# differently from the fused product); autograd records each call as any product, so the backward
+# rounds as the seed's own too. Elsewhere (CUDA, where a batched product is what makes the seeds cheap)
+# baddbmm runs once over seeds x members and the others take vmap's own batched rules.
+ALIGNMENT = 64
+"""Bytes to which torch's CPU allocator aligns a new tensor."""
+
+
+@torch.library.custom_op("bcmdp::seeds_baddbmm", mutates_args=())
+def _seeds_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return torch.baddbmm(bias, x, weight)
+
+
+@torch.library.custom_op("bcmdp::seeds_linear", mutates_args=())
+def _seeds_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    return torch.nn.functional.linear(x, weight, bias)
+
+
+@torch.library.custom_op("bcmdp::seeds_matmul", mutates_args=())
+def _seeds_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.matmul(a, b)
+
+
+def _each_seed(info: Any, in_dims: Sequence[int | None], fn: Callable[..., torch.Tensor], *args: Any):  # type: ignore[no-untyped-def]
+    """``fn`` on each seed's slice of ``args`` (``None`` and unbatched arguments shared), stacked."""
+
+    def take(t: Any, d: int | None, k: int) -> Any:
+        if d is None:
+            return t
+        # a seed's slice laid out as its tensor alone: CPU matmul kernels round by the operands' strides
+        # and memory alignment. With the seed axis first, the slice has the strides of the seed's own
+        # tensor (a view of a parameter stays that view) and only its offset may break the alignment
+        # of a new tensor; with the seed axis elsewhere (an op on an unbatched input put it there), the
+        # seed's own tensor is the op's fresh, contiguous output.
+        if d != 0:
+            return t.select(d, k).contiguous()
+        t = t.select(0, k)
+        return t.clone() if t.is_contiguous() and t.data_ptr() % ALIGNMENT else t
+
+    out = [fn(*(take(t, d, k) for t, d in zip(args, in_dims))) for k in range(info.batch_size)]
+    return torch.stack(out), 0
+
+
+@torch.library.register_vmap("bcmdp::seeds_baddbmm")
+def _seeds_baddbmm_vmap(info: Any, in_dims: Sequence[int | None], bias, x, weight):  # type: ignore[no-untyped-def]
+    if weight.device.type == "cpu":
+        return _each_seed(info, in_dims, torch.baddbmm, bias, x, weight)
+    k = info.batch_size
+    a, b, c = (
+        t.movedim(d, 0) if d is not None else t.expand(k, *t.shape)
+        for t, d in zip((bias, x, weight), in_dims)
+    )
+    n = c.shape[1]
+    flat = [t.reshape(k * n, *t.shape[2:]) for t in (a.expand(k, n, *a.shape[2:]), b, c)]
+    out = torch.baddbmm(*flat)
+    return out.view(k, n, *out.shape[1:]), 0
+
+
+@torch.library.register_vmap("bcmdp::seeds_linear")
+def _seeds_linear_vmap(info: Any, in_dims: Sequence[int | None], x, weight, bias):  # type: ignore[no-untyped-def]
+    return _each_seed(info, in_dims, torch.nn.functional.linear, x, weight, bias)
+
+
+@torch.library.register_vmap("bcmdp::seeds_matmul")
+def _seeds_matmul_vmap(info: Any, in_dims: Sequence[int | None], a, b):  # type: ignore[no-untyped-def]
+    return _each_seed(info, in_dims, torch.matmul, a, b)
+
+
+class _SeedKernels(torch.overrides.TorchFunctionMode):
+    """Routes the vmapped networks' products through the ops above: ``baddbmm`` everywhere, ``linear``
+    and ``matmul`` on the CPU (``each_seed``)."""
+
+    def __init__(self, each_seed: bool) -> None:
+        super().__init__()
+        self.each_seed = each_seed
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+        kwargs = kwargs or {}
+        batched = any(isinstance(t, torch.Tensor) and torch._C._functorch.is_batchedtensor(t) for t in args)
+        if not batched or kwargs:
+            return func(*args, **kwargs)
+        if func is torch.baddbmm and len(args) == 3:
+            return _seeds_baddbmm(*args)
+        if self.each_seed and func is torch.nn.functional.linear:
+            return _seeds_linear(*args, *([None] if len(args) == 2 else []))
+        if self.each_seed and func in (torch.matmul, torch.Tensor.__matmul__):
+            return _seeds_matmul(*args)
+        return func(*args, **kwargs)
 
 
 class SeedBatchError(ValueError):
@@ -78,6 +175,33 @@ def check_batchable(agent: SACAgent) -> None:
         )
 
 
+class _SeedAdam:
+    """One optimizer step for every seed: ``zero_grad`` and ``step`` as a ``torch.optim.Optimizer``'s.
+    Gradients arrive on the stacked tensors; with ``own`` (each seed's parameter views, the CPU path)
+    they are handed to the views before the inner Adam, which steps those, runs."""
+
+    def __init__(
+        self, inner: torch.optim.Adam, stacked: list[torch.Tensor], own: list[list[torch.Tensor]] | None
+    ) -> None:
+        self.inner, self.stacked, self.own = inner, stacked, own
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for s in self.stacked:
+            s.grad = None
+
+    def step(self) -> None:
+        if self.own is None:
+            self.inner.step()
+            return
+        for k, params in enumerate(self.own):
+            for p, s in zip(params, self.stacked):
+                p.grad = None if s.grad is None else s.grad[k]
+        self.inner.step()
+        for params in self.own:
+            for p in params:
+                p.grad = None
+
+
 class SeedBatch:
     """The agents of K seeds (built as for K separate runs, same method and config) trained as one.
 
@@ -111,6 +235,9 @@ class SeedBatch:
             for name, _ in self.bound[0].named_buffers()
         }
         self.log_alpha = self._stack("log_alpha", [a.log_alpha for a in agents], template.log_alpha)
+        self.each_seed = self.device.type == "cpu"
+        """Run each seed's products, Adam and Polyak steps on its own tensors (the CPU: bit for bit the
+        seed's run alone), or all seeds' at once (a GPU, where batching is what makes seeds cheap)."""
         name_of = {id(p): n for n, p in names.items()}
         name_of[id(template.log_alpha)] = "log_alpha"
         self.optimizers = {
@@ -122,10 +249,14 @@ class SeedBatch:
         }
         """Which stacked parameters each optimizer steps (what each loss trains)."""
         enc, crit = "nets.encoder.", "nets.critic."
-        self._critic_pairs = self._pairs("critic_target.", crit)
-        self._encoder_pairs = self._pairs("encoder_target.", enc)
+        if self.each_seed:  # one foreach call over every seed's own tensors
+            self._critic_pairs = tuple(sum((list(a._critic_pairs[i]) for a in agents), []) for i in (0, 1))
+            self._encoder_pairs = tuple(sum((list(a._encoder_pairs[i]) for a in agents), []) for i in (0, 1))
+        else:
+            self._critic_pairs = self._pairs("critic_target.", crit)
+            self._encoder_pairs = self._pairs("encoder_target.", enc)
         self.num_updates = template.num_updates
-        self.vmapped_act = self.device.type != "cpu"
+        self.vmapped_act = not self.each_seed
         """Whether :meth:`act` runs all seeds in one vmapped forward (on a GPU) or each seed's own ``act``."""
 
     # -- stacking -----------------------------------------------------------------------------------
@@ -138,11 +269,13 @@ class SeedBatch:
             t.data = stacked.data[k]
         return stacked
 
-    def _stack_optimizer(
-        self, key: str, opt: torch.optim.Optimizer, name_of: dict[int, str]
-    ) -> torch.optim.Optimizer:
-        """One Adam over the stacked parameters of ``opt``'s groups, with the same settings, its moments
-        stacked from the seeds' own (zeros for fresh ones) and linked back into each seed's optimizer."""
+    def _stack_optimizer(self, key: str, opt: torch.optim.Optimizer, name_of: dict[int, str]) -> _SeedAdam:
+        """The seeds' ``key`` Adam as one: its moments stacked from the seeds' own (zeros for fresh
+        ones) and linked back into each seed's optimizer as views (so that a seed's ``state_dict`` is its
+        own). On the CPU one Adam over every seed's own parameter views, each seed with its own step
+        counts: the fused kernel then runs on each seed's tensors as alone (on stacked tensors its vector
+        and scalar paths would split the elements otherwise). Elsewhere one Adam over the stacked
+        tensors."""
         group = opt.param_groups[0]
         if len(opt.param_groups) != 1 or not isinstance(opt, torch.optim.Adam):
             raise SeedBatchError(f"the {key} optimizer is not a single-group Adam")
@@ -151,29 +284,35 @@ class SeedBatch:
         }
         names = [name_of[id(p)] for p in group["params"]]
         stacked = [self.log_alpha if n == "log_alpha" else self.params[n] for n in names]
-        new = torch.optim.Adam(stacked, **settings)
         seeds_opt = [a.optimizers[key] for a in self.agents]
+        own = [o.param_groups[0]["params"] for o in seeds_opt]
+        states: dict[torch.Tensor, dict[str, Any]] = {}
         for i, s in enumerate(stacked):
-            states = [o.state.get(o.param_groups[0]["params"][i], {}) for o in seeds_opt]
-            if any(bool(st) != bool(states[0]) for st in states):
+            saved = [o.state.get(params[i], {}) for o, params in zip(seeds_opt, own)]
+            if any(bool(st) != bool(saved[0]) for st in saved):
                 raise ValueError(f"the seeds' {key} optimizers are at different steps")
-            if states[0]:
-                step = states[0]["step"].clone()
-                moments = {m: torch.stack([st[m] for st in states]) for m in ("exp_avg", "exp_avg_sq")}
+            if saved[0]:
+                step = saved[0]["step"].clone()
+                moments = {m: torch.stack([st[m] for st in saved]) for m in ("exp_avg", "exp_avg_sq")}
             else:  # what Adam's first step would create
-                fused = bool(group["fused"])
-                step = torch.zeros((), dtype=torch.float32, device=s.device if fused else "cpu")
-                moments = {
-                    m: torch.zeros_like(s, memory_format=torch.preserve_format)
-                    for m in ("exp_avg", "exp_avg_sq")
-                }
-            new.state[s] = {"step": step, **moments}
-            for k, o in enumerate(seeds_opt):
-                o.state[o.param_groups[0]["params"][i]] = {
-                    "step": step,
-                    **{m: v[k] for m, v in moments.items()},
-                }
-        return new
+                on = s.device if group["fused"] else torch.device("cpu")
+                step = torch.zeros((), dtype=torch.float32, device=on)
+                moments = {m: torch.zeros_like(s) for m in ("exp_avg", "exp_avg_sq")}
+            states[s] = {"step": step, **moments}
+            for k, (o, params) in enumerate(zip(seeds_opt, own)):
+                seed_step = step.clone() if self.each_seed else step
+                o.state[params[i]] = {"step": seed_step, **{m: v[k] for m, v in moments.items()}}
+        if self.each_seed:
+            views = [p for params in own for p in params]
+            inner = torch.optim.Adam(views, **settings)
+            for o, params in zip(seeds_opt, own):
+                for p in params:
+                    inner.state[p] = o.state[p]
+        else:
+            inner = torch.optim.Adam(stacked, **settings)
+            for s in stacked:
+                inner.state[s] = states[s]
+        return _SeedAdam(inner, stacked, own if self.each_seed else None)
 
     def _pairs(self, target: str, online: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         keys = [n for n in self.params if n.startswith(target)]
@@ -196,7 +335,8 @@ class SeedBatch:
         def one(p: dict[str, torch.Tensor], b: dict[str, torch.Tensor], *a: Any) -> Any:
             return torch.func.functional_call(bound, (p, b), (fn, *a), strict=True)
 
-        return torch.func.vmap(one, in_dims=(0, 0, *dims))(params, self.buffers, *args)
+        with _SeedKernels(each_seed=self.each_seed):
+            return torch.func.vmap(one, in_dims=(0, 0, *dims))(params, self.buffers, *args)
 
     def stack_obs(self, obs: Sequence[dict[str, Any]], shared: bool) -> tuple[dict[str, Any], dict[str, Any]]:
         """The seeds' observation dicts as one dict of ``(K, ...)`` tensors and its vmap axes; with

@@ -31,14 +31,16 @@ TINY = (
 )
 
 RTOL, ATOL = 1e-4, 1e-6
-"""How far a seed trained in the batch may be from the same seed trained alone, relative and absolute,
-after the ~110 updates of these runs. The batch runs the same float32 operations in the same order per
-seed, with the same random numbers (checked exactly: the buffers and the evaluations' success counts are
-equal); what differs is the kernel a few matrix products run on under ``torch.func.vmap`` (a batched
-``baddbmm`` whose input is the sum of two products rounds differently from the unbatched one), which
-moves a result by about one float32 ulp. Measured here: at most 4e-6 relative in any per-update metric
-and 4e-7 absolute in any parameter; the bounds leave 25x room for other CPUs' kernels. A real mismatch
-(another batch, noise or temperature of the wrong seed) moves them by 1e-2 or more."""
+"""How far a seed trained in the batch may be from the same seed trained alone, relative and absolute.
+On the CPU the batch runs each seed's matrix products, Adam and Polyak steps on the seed's own tensors
+(agents.batched), so most runs are equal bit for bit: on this EPYC, care-toy's seeds 0 and 1 over all
+~110 updates of the run below, seed 2 up to update 41, and 11 of the 12 toy methods over 5 updates.
+What remains is the CPU matmul library rounding one product of a seed differently now and then (its
+result depends on the operands' memory layout, which a slice of the stacked tensors cannot always
+reproduce; sac-te's task-encoder products, for one): about one float32 ulp, which training then
+carries on. Measured here: at most 4e-6 relative in any per-update metric and 2e-7 absolute in any
+parameter; the bounds leave 25x room for other CPUs' kernels. A real mismatch (another seed's batch,
+noise or temperature) moves them by 1e-2 or more: sharing seed 0's noise generator fails this test."""
 
 
 def _config(run_dir, **kw):
