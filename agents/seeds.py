@@ -172,6 +172,8 @@ class _SeedEnv:
         self._batch, self._k, self._env = batch, k, env
 
     def reset(self, seed: int | None = None, options: Any = None) -> Any:
+        if options is not None:
+            raise ValueError("a batched seed's envs reset with a seed only (the trainer's reset)")
         return self._batch.lockstep.call("reset", self._k, seed, self._batch.envs.reset)
 
     def step(self, action: np.ndarray) -> Any:
