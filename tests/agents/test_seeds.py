@@ -4,6 +4,8 @@ folder each; a K-seed run resumes exactly; what cannot be batched is refused in 
 from __future__ import annotations
 
 import json
+import os
+import signal
 
 import gymnasium as gym
 import numpy as np
@@ -281,3 +283,20 @@ def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
     for k in (0, 1):
         np.testing.assert_allclose(acts[k], alone[k].act(obs[k]), rtol=RTOL, atol=ATOL)
     env.close()
+
+
+def test_ctrl_c_stops_every_seed_at_one_episode_boundary_with_its_checkpoint(tmp_path):
+    cfgs = [_config(tmp_path / f"s{s}", seed=s, agent="sac-toy", steps_per_task=300) for s in (0, 1)]
+
+    def interrupt(k, step, metrics):
+        if k == 1 and step == 70:
+            os.kill(os.getpid(), signal.SIGINT)  # a real Ctrl-C, handled by the batch
+
+    batch = SeedTrainer(cfgs, on_update=interrupt, quiet=True)
+    try:
+        summaries = batch.run()
+    finally:
+        batch.close()
+    assert [s["stopped_early"] for s in summaries] == [True, True]
+    assert [s["signal"] for s in summaries] == ["SIGINT", "SIGINT"]
+    assert [load_checkpoint(c.run_dir)["counters"]["step"] for c in cfgs] == [100, 100]
