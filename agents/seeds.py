@@ -32,7 +32,7 @@ import numpy as np
 from agents.batched import SeedBatch, detached_state
 from agents.env_process import EnvProcess
 from agents.envs import make_train_envs, train_suite
-from agents.registry import preset_for
+from agents.registry import make_agent, preset_for
 from agents.trainer import TrainConfig, Trainer
 from bcmdp.io import atomic_write
 
@@ -187,8 +187,14 @@ class _SeedAgent:
     """Seed ``k``'s view of the batched agent: exploration and updates go through the lockstep; acting
     deterministically (evaluation), temperatures and everything else are the seed's own agent."""
 
-    def __init__(self, batch: SeedTrainer, k: int, agent: Any) -> None:
-        self._batch, self._k, self._agent = batch, k, agent
+    def __init__(self, batch: SeedTrainer, k: int, agent: Any, spaces: tuple[Any, Any]) -> None:
+        self._batch, self._k, self._agent, self._spaces = batch, k, agent, spaces
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickled (for evaluation workers) as a standalone copy of the seed's agent: its own tensors,
+        not views of the batch's stacks (which would carry every seed's storage along)."""
+        agent = self._agent
+        return (_standalone_agent, (agent.config, self._spaces, detached_state(agent), str(agent.device)))
 
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
         if deterministic:
@@ -271,7 +277,8 @@ class SeedTrainer:
         self.envs = SeedEnvs([t.envs for t in self.trainers])
         self._stop_signal: int | None = None
         for k, t in enumerate(self.trainers):
-            t.agent = _SeedAgent(self, k, t.agent)  # type: ignore[assignment]
+            spaces = (t.envs.single_observation_space, t.envs.single_action_space)
+            t.agent = _SeedAgent(self, k, t.agent, spaces)  # type: ignore[assignment]
             t.envs = _SeedEnv(self, k, t.envs)  # type: ignore[assignment]
         self.bar: Any = None
 
@@ -362,6 +369,12 @@ class SeedTrainer:
     def close(self) -> None:
         for t in self.trainers:
             t.close()
+
+
+def _standalone_agent(config: Any, spaces: tuple[Any, Any], state: dict[str, Any], device: str) -> Any:
+    agent = make_agent(config, *spaces, device=device)
+    agent.load_state_dict(state)
+    return agent
 
 
 def _seed_hook(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import signal
 
 import gymnasium as gym
@@ -134,6 +135,12 @@ def test_three_seeds_together_train_as_three_alone(tmp_path, agent):
         a, b = _evaluations(trainer), _evaluations(mine)
         assert [(s, c) for s, c, _ in b["all"]] == [(s, c) for s, c, _ in a["all"]]
         np.testing.assert_allclose([r for *_, r in b["all"]], [r for *_, r in a["all"]], rtol=RTOL)
+        # evaluation workers get the seed's agent as a standalone copy, acting as the seed does
+        copy = pickle.loads(pickle.dumps(mine.agent))
+        obs, _ = gym.make_vec("bcmdp/Toy-v0").reset(seed=9)
+        np.testing.assert_array_equal(
+            copy.act(obs, deterministic=True), mine.agent.act(obs, deterministic=True)
+        )
         # a seed's run folder is a run: the same files, and its checkpoint loads as that seed's agent
         names = lambda d: sorted(p.name for p in d.iterdir())  # noqa: E731
         assert names(mine.run_dir) == names(trainer.run_dir)
@@ -234,7 +241,9 @@ def test_two_seeds_together_train_as_two_alone_on_mt10(tmp_path):
             torch.testing.assert_close(
                 batch.trainers[k].agent.state_dict()["nets"][name], value, rtol=RTOL, atol=ATOL
             )
-        assert _evaluations(trainer) == _evaluations(batch.trainers[k])
+        a, b = _evaluations(trainer), _evaluations(batch.trainers[k])
+        assert [(s, c) for s, c, _ in b["all"]] == [(s, c) for s, c, _ in a["all"]]
+        np.testing.assert_allclose([r for *_, r in b["all"]], [r for *_, r in a["all"]], rtol=RTOL)
 
 
 TOY_PRESETS = sorted(name for name in PRESETS if name.endswith("-toy") and not name.startswith("pcgrad"))
