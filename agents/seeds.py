@@ -33,7 +33,8 @@ from agents.batched import SeedBatch, detached_state
 from agents.env_process import EnvProcess
 from agents.envs import make_train_envs, train_suite
 from agents.registry import make_agent, preset_for
-from agents.trainer import TrainConfig, Trainer
+from agents.train_config import TrainConfig
+from agents.trainer import StopRequest, Trainer
 from bcmdp.io import atomic_write
 
 SEED_ENVS = ("sync", "async")
@@ -298,6 +299,8 @@ class SeedTrainer:
         return out
 
     def _handle(self, signum: int, frame: types.FrameType | None) -> None:
+        if self._stop_signal is not None and signum == signal.SIGHUP:  # as for one run: never aborts
+            return
         if self._stop_signal is not None:
             self.lockstep.abort(f"aborted by {signal.Signals(signum).name}")
             raise KeyboardInterrupt
@@ -341,7 +344,7 @@ class SeedTrainer:
         ]
         previous = {}
         if threading.current_thread() is threading.main_thread():
-            previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+            previous = {s: signal.signal(s, self._handle) for s in StopRequest.SIGNALS}
         try:
             for t in threads:
                 t.start()

@@ -9,8 +9,10 @@ per task, 150-step episodes, one fixed goal per task, evaluation every 10,000 st
 
 The flags are generated from :class:`agents.trainer.TrainConfig` (names, defaults and help text are its
 fields); ``--set FIELD=VALUE`` changes a field of the agent preset. Exit status: 0 when the run reached
-its budget, 2 for a usage or input error, 1 when training diverged (a NaN or inf, never stored; the last
-checkpoint is kept), 128 + the signal number when Ctrl-C (130) or SIGTERM (143) stopped it early with a
+its budget, 2 for a usage or input error (a damaged checkpoint included), 1 when training diverged (a NaN
+or inf, never stored; the last checkpoint is kept), 74 when a file of the run could not be written (disk
+full; the last good checkpoint is kept), 128 + the signal number when Ctrl-C (130), SIGTERM (143) or
+SIGHUP (129: its terminal closed, or the sweep worker that started it died) stopped it early with a
 checkpoint.
 """
 
@@ -27,10 +29,9 @@ from typing import Annotated, Literal
 
 import tyro
 
-from agents.checkpoint import CheckpointError, load_checkpoint
-from agents.registry import PRESETS
-from agents.seeds import MANIFEST, SeedTrainer, parse_seeds, read_manifest, seed_run_dirs, write_manifest
-from agents.trainer import RESUMABLE_CHANGES, NonFiniteTransition, TrainConfig, Trainer
+from agents.train_config import TrainConfig
+from bcmdp.console import plain_warnings
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError
 
 PROG = "python -m agents.train"
 
@@ -45,7 +46,8 @@ class TrainArgs:
     """Continue the run in this folder exactly (its config is the saved one; ``--steps-per-task`` extends
     the budget)."""
     overwrite: bool = False
-    """Start a new run in a ``--run-dir`` that already holds one, deleting the old run's files."""
+    """Start a new run in a ``--run-dir`` that already holds one, deleting the files the old run wrote
+    (nothing else; a folder that holds no run of this trainer is refused)."""
     list_presets: bool = False
     """Print the agent presets and exit."""
     seeds: str | None = None
@@ -80,6 +82,9 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     """The config to resume ``run_dir`` with: the saved one, with the fields a resume may change applied
     from the command line. A given field that would change anything else is an error naming it (nothing
     is silently ignored). Returns the config and notes on what was applied."""
+    from agents.checkpoint import load_checkpoint
+    from agents.run_folder import RESUMABLE_CHANGES, is_finished, total_steps
+
     state = load_checkpoint(run_dir)
     saved = TrainConfig.from_dict(json.loads(state["config"]["train"]))
     conflicts, notes = [], []
@@ -101,10 +106,10 @@ def resumed_config(run_dir: str, cfg: TrainConfig, given: set[str]) -> tuple[Tra
     if "steps_per_task" not in given:
         changes["steps_per_task"] = -1  # the trainer keeps the saved budget
     step, total = int(state["counters"]["step"]), int(state["counters"]["total_steps"])
-    budget = cfg.steps_per_task if "steps_per_task" in given else total
+    if "steps_per_task" in given:
+        total = total_steps(cfg.steps_per_task, saved.max_episode_steps or 1)
     evaluations = json.loads(state.get("evaluations") or "{}").get(state.get("split"), [])
-    evaluated = bool(evaluations) and int(evaluations[-1][0]) == step  # else its final evaluation failed
-    if step >= budget and evaluated:
+    if is_finished(step, total, [int(s) for s, _ in evaluations]):
         raise RunFinished(
             f"{run_dir} is finished: it trained {step:,} steps per task (its budget). To train it further, "
             f"give a larger budget: {PROG} --resume {run_dir} --steps-per-task {2 * step}"
@@ -117,8 +122,16 @@ class RunFinished(Exception):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = parse(argv)
+    with plain_warnings(PROG):
+        return _main(list(sys.argv[1:] if argv is None else argv))
+
+
+def _main(argv: list[str]) -> int:
+    args = parse(argv)  # --help and usage errors end here, before torch is imported
+    from agents.registry import PRESETS
+    from agents.seeds import MANIFEST
+    from agents.trainer import NonFiniteTransition, Trainer
+
     if args.list_presets:
         for name, config in PRESETS.items():
             print(f"{name:16s} {type(config).__name__}")
@@ -135,15 +148,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFinished as done:
         print(done, file=sys.stderr)
         return 0
-    except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"error: {message}", file=sys.stderr)
-        return 2
+    except Exception as err:
+        return _refused(err)
     try:
         summary = trainer.run()
     except NonFiniteTransition as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except WriteError as err:
+        kept = trainer.kept_checkpoint()
+        print(f"error: {err}. {kept[0].upper()}{kept[1:]}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     finally:
         trainer.close()
     if summary["stopped_early"]:
@@ -152,9 +167,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _refused(err: Exception) -> int:
+    """A run that could not start: one line and its exit status (74 for a file that could not be
+    written, 2 for an input error); anything else is a bug and raised."""
+    from agents.checkpoint import CheckpointError
+    from agents.run_folder import RunFolderInUse
+
+    if isinstance(err, WriteError):
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
+    input_errors = (
+        CheckpointError,
+        FileNotFoundError,
+        FileExistsError,
+        RunFolderInUse,
+        KeyError,
+        ValueError,
+        TypeError,
+    )
+    if isinstance(err, input_errors):
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+    raise err
+
+
 def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
     """``--seeds`` (or ``--resume`` of a K-seed run): the seeds as one :class:`SeedTrainer`; the exit
     status is :func:`main`'s."""
+    from agents.seeds import SeedTrainer, parse_seeds, read_manifest, seed_run_dirs, write_manifest
+    from agents.trainer import NonFiniteTransition
+
     given = given_fields(argv)
     try:
         if args.resume is not None:
@@ -190,12 +233,10 @@ def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
         trainer = SeedTrainer(
             cfgs, resume=args.resume is not None, overwrite=args.overwrite, seed_envs=args.seed_envs
         )
-        write_manifest(root, seeds, run_dirs)
-    except (CheckpointError, FileNotFoundError, FileExistsError, KeyError, ValueError, TypeError) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"error: {message}", file=sys.stderr)
-        return 2
+    except Exception as err:
+        return _refused(err)
     try:
+        write_manifest(root, seeds, run_dirs)
         summaries = trainer.run()
     except NonFiniteTransition as err:
         print(f"error: {err}", file=sys.stderr)
@@ -205,6 +246,10 @@ def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
             file=sys.stderr,
         )
         return 1
+    except WriteError as err:
+        kept = "; ".join(f"seed {t.cfg.seed}: {t.kept_checkpoint()}" for t in trainer.trainers)
+        print(f"error: {err}. The seeds stopped together ({kept})", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     finally:
         trainer.close()
     if any(s["stopped_early"] for s in summaries):

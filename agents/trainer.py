@@ -6,16 +6,18 @@ per task), the transitions into the per-task replay buffer, one update on 128 tr
 
 A run folder holds ``config.json``, ``hparams.md``, ``train.csv``, ``eval.csv``, ``evaluations.json``
 (a ``bcmdp.evaluation`` record per split with the learning curve), ``eval-<split>.json``, ``tb/``
-(TensorBoard), ``checkpoint.pt`` and, at the end, the interpretability figures (``attention.png``,
-``similarity.png``). Ctrl-C or SIGTERM finishes the current episode, writes the checkpoint and stops; a
-second one aborts at once, leaving the last good checkpoint.
+(TensorBoard), ``checkpoint.pt``, ``progress.json`` (where the run is now) and, at the end, the
+interpretability figures (``attention.png``, ``similarity.png``); :mod:`agents.run_folder` lists them,
+and holds the lock (``run.lock``) that keeps a second trainer out of a folder while one runs there.
+Ctrl-C, SIGTERM or SIGHUP finishes the current episode, writes the checkpoint and stops; a second Ctrl-C
+or SIGTERM aborts at once, leaving the last good checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-import shutil
 import signal
 import sys
 import threading
@@ -23,166 +25,52 @@ import time
 import types
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-import tyro
 
 from agents.checkpoint import (
     CHECKPOINT_NAME,
     CheckpointError,
     load_checkpoint,
     numpy_rng_state,
+    restoring,
     save_checkpoint,
     set_numpy_rng_state,
     to_numpy,
 )
 from agents.common.buffer import ReplayBuffer
-from agents.common.config import Config, apply_overrides
+from agents.common.config import apply_overrides
 from agents.common.device import resolve_device, runtime_info
 from agents.common.seeding import training_rng
-from agents.envs import (
-    episode_steps,
-    evaluation_settings,
-    experiment_env_kwargs,
-    make_train_envs,
-    train_suite,
-)
+from agents.envs import evaluation_settings, make_train_envs, train_suite
 from agents.interpret import attention_map, buffer_states, suite_embeddings, write_figures
 from agents.policy import AgentPolicy, context_payload, spaces_payload
 from agents.registry import config_from_dict, get_config, make_agent, preset_for
+from agents.run_folder import (
+    PROGRESS_FILE,
+    RESUMABLE_CHANGES,
+    RunLock,
+    check_run_files,
+    claim_for_new_run,
+    total_steps,
+)
 from agents.run_log import RunLogger, hparam_table
 from agents.sac.agent import metric_floats
-from bcmdp.evaluation import check_settings, check_video_dependencies, evaluate, save_result, training_record
-from bcmdp.experiments import DEFAULT_EXPERIMENT, env_kwargs_for, get_experiment
-from bcmdp.experiments import ENV_KEYWORDS as EXPERIMENT_ENV_KEYWORDS
+from agents.train_config import TrainConfig
+from bcmdp.evaluation import (
+    check_episodes_fit,
+    check_settings,
+    check_video_dependencies,
+    evaluate,
+    save_result,
+    training_record,
+)
+from bcmdp.experiments import get_experiment
 from bcmdp.io import atomic_write, remove_temp_files
-from bcmdp.suites import Suite
-
-
-@dataclass(frozen=True)
-class TrainConfig(Config):
-    """What to train on, for how long, and what to record. The agent's own hyperparameters live in its
-    config (``--agent`` picks a preset, ``--set FIELD=VALUE`` changes fields of it)."""
-
-    env_id: str = "bcmdp/MT10-v0"
-    """A bcmdp id; training uses one sub-env per task of ``split``."""
-    split: str | None = None
-    """The training split; None: the id's default (``train`` for zero-shot ids, whose ``test`` tasks are
-    then evaluated as held out)."""
-    task: str | None = None
-    """The task of ``bcmdp/MT1-v0`` (required there, refused elsewhere)."""
-    agent: str = "care"
-    """An agent preset (see ``agents.registry.PRESETS``), or ``care`` / ``sac`` for the paper's preset
-    that fits the suite (``care-mt10`` up to 10 tasks, ``care-mt50`` beyond, ``care-toy`` on the toy)."""
-    steps_per_task: int = 2_000_000
-    """Env steps per task (paper: 2M). Rounded up to whole episodes."""
-    seed: int = 0
-    """Seeds the networks, the policy noise, buffer sampling, exploration, the envs and the fixed goals."""
-    experiment: str = DEFAULT_EXPERIMENT
-    """The named experiment (``bcmdp.experiments``) that fills every env and evaluation setting below left
-    at None: ``bcmdp`` (this project's defaults: v2 rewards, bcmdp's text and MiniLM) or ``paper`` (the CARE
-    paper's as far as Meta-World v3 allows: v1 rewards normalised as the released code does, the authors'
-    text and RoBERTa vectors). Fields set explicitly win and are listed as deviations in the run."""
-    reward_version: str | None = None
-    """Meta-World's reward functions, ``v2`` or ``v1``; None: the experiment's (not used on toy ids)."""
-    normalize_reward: bool | None = None
-    """Scale each task's rewards by their running standard deviation as the released CARE code does (in
-    training and evaluation envs; success and recorded returns use raw rewards); None: the experiment's."""
-    descriptions: str | None = None
-    """The task text: ``bcmdp`` (this project's) or ``mtrl`` (the CARE authors'); None: the experiment's."""
-    embedding_model: str | None = None
-    """The language model of the context: ``all-MiniLM-L6-v2`` (shipped), ``mtrl-roberta`` (the authors'
-    vectors, with ``mtrl`` text), a model folder or a Hugging Face id; None: the experiment's."""
-    embedding_transform: str | None = None
-    """``none`` or ``center`` (subtract the training tasks' mean embedding); None: the experiment's."""
-    max_episode_steps: int | None = None
-    """Episode length; None: the experiment's (150, the paper's horizon) on Meta-World ids and the
-    registered 50 on toy ids."""
-    goals: str | None = None
-    """``fixed``: one goal variation per task per seed, the same one the ``care`` evaluation protocol
-    uses with that seed (the paper's setting); ``resample``: a fresh variation every episode; None: the
-    experiment's (fixed)."""
-    eval_every: int | None = None
-    """Evaluate every this many env steps per task, at the first episode boundary at or after each
-    multiple (step 0 included), and always at the end; 0: only at the end; None: the experiment's
-    (both: 10,000; paper: 10,000)."""
-    eval_episodes: int | None = None
-    """Evaluation episodes per task; None: the experiment's (both: 5; paper: 5)."""
-    eval_protocol: str | None = None
-    """The ``bcmdp.evaluation`` protocol preset of the periodic evaluations; None: the experiment's
-    (``care``)."""
-    checkpoint_every: int = 50_000
-    """Write ``checkpoint.pt`` every this many env steps per task (at an episode boundary) and at exit."""
-    run_dir: str | None = None
-    """The run folder; None: ``runs/<env>-<agent>-s<seed>-<time>`` under the current folder."""
-    device: str = "auto"
-    """``auto`` (CUDA when present, else CPU), ``cpu``, ``cuda:0``, ..."""
-    vector_strategy: str = "sync"
-    """Training vector env for Meta-World ids: ``sync`` (this process) or ``async`` (a process per task)."""
-    eval_vector_strategy: str | None = None
-    """Evaluation vector env; None: ``bcmdp.evaluation``'s choice (async for Meta-World on several
-    cores)."""
-    interpret: bool = True
-    """Write the attention and similarity figures at the end (CARE agents)."""
-    tensorboard: bool = True
-    """Also log to TensorBoard (``run_dir/tb``) when tensorboard is installed."""
-    wandb: Literal["off", "offline", "online"] = "off"
-    """Also log to Weights & Biases (``run_dir/wandb``, the ``wandb`` extra): ``offline`` writes a local
-    run (no network or account; ``wandb sync`` uploads it later), ``online`` streams it (needs ``wandb
-    login``)."""
-    wandb_project: str = "bcmdp"
-    """The W&B project of the run (with ``--wandb``)."""
-    video_every: int = 0
-    """Record videos at the first evaluation at or after each multiple of this many env steps per task
-    (step 0 included) into ``run_dir/videos/step-<step>/<split>/`` (the ``video`` extra); 0: never."""
-    video_episodes: int = 1
-    """Episodes recorded per task when videos are recorded (one MP4 each)."""
-    progress: bool = True
-    """Show a tqdm progress bar (env steps/s, updates/s, latest success)."""
-    agent_overrides: Annotated[
-        tuple[str, ...], tyro.conf.arg(name="set", metavar="FIELD=VALUE"), tyro.conf.UseAppendAction
-    ] = ()
-    """``FIELD=VALUE`` changes to the agent preset, typed by the field (repeatable: ``--set
-    batch_per_task=64 --set n_experts=4``)."""
-
-    def resolved(self, suite: Suite) -> TrainConfig:
-        """This config with every setting left at None filled from its experiment (for ``suite``'s env
-        family), so that a run records concrete values."""
-        exp = get_experiment(self.experiment)
-        fill: dict[str, Any] = {}
-        for key, value in env_kwargs_for(exp, suite.family).items():
-            if getattr(self, key) is None:
-                fill[key] = value
-        for key in ("goals", "eval_every", "eval_episodes", "eval_protocol"):
-            if getattr(self, key) is None:
-                fill[key] = getattr(exp, key)
-        if self.max_episode_steps is None:
-            fill["max_episode_steps"] = episode_steps(suite, self.env_id, None, exp.max_episode_steps)
-        return dataclasses.replace(self, **fill)
-
-    def env_kwargs(self) -> dict[str, Any]:
-        """The experiment's env keywords of a resolved config (what every env of the run is built with)."""
-        return experiment_env_kwargs(self.to_dict())
-
-    def deviations(self) -> dict[str, tuple[Any, Any]]:
-        """``{field: (experiment's value, this run's)}`` for the settings of a resolved config that differ
-        from its experiment's (an env setting left None after resolving is one its env family does not
-        take, e.g. ``reward_version`` on the toy: not a deviation)."""
-        exp = get_experiment(self.experiment)
-        out = {}
-        for key in EXPERIMENT_ENV_KEYWORDS:
-            value = getattr(self, key)
-            if key in exp.env_kwargs and value is not None and value != exp.env_kwargs[key]:
-                out[key] = (exp.env_kwargs[key], value)
-        for key in ("goals", "eval_every", "eval_episodes", "eval_protocol"):
-            if getattr(self, key) != getattr(exp, key):
-                out[key] = (getattr(exp, key), getattr(self, key))
-        return out
 
 
 def check_config(cfg: TrainConfig) -> None:
@@ -216,6 +104,7 @@ def check_config(cfg: TrainConfig) -> None:
         goals=cfg.goals,
         vector_strategy=cfg.vector_strategy,
     )
+    check_episodes_fit(suite.n_tasks, cfg.eval_episodes, "--eval-episodes")
     if cfg.eval_vector_strategy is not None:
         check_settings(vector_strategy=cfg.eval_vector_strategy)
     if cfg.video_every:
@@ -233,40 +122,18 @@ class NonFiniteTransition(FloatingPointError):
     where, and that the last checkpoint is intact."""
 
 
-RESUMABLE_CHANGES = (
-    "run_dir",
-    "steps_per_task",
-    "progress",
-    "interpret",
-    "tensorboard",
-    "wandb",
-    "wandb_project",
-    "video_every",
-    "video_episodes",
-)
-"""TrainConfig fields a resumed run may change (the run folder, the budget and display switches)."""
-
-RUN_FILES = (
-    "config.json",
-    "hparams.md",
-    "train.csv",
-    "eval.csv",
-    "evaluations.json",
-    "interpret.json",
-    "attention.png",
-    "similarity.png",
-    "checkpoint.pt",
-)
-"""What a run writes into its folder (besides ``eval-<split>.json`` and :data:`RUN_FOLDERS`)."""
-RUN_FOLDERS = ("tb", "wandb", "videos")
-"""The run folder's TensorBoard, W&B and video folders."""
+POSTFIX_FIELDS = ("env/s", "upd/s", "train_succ", "eval_succ", "evaluating")
+"""The progress bar's fields, in the order shown: the last episode's rates and success, the last
+evaluation's success, and the evaluation under way."""
 
 
 class StopRequest:
     """First Ctrl-C or SIGTERM: ask the loop to stop at the next episode boundary; second: abort at once.
-    ``says`` is what the first one prints after the signal's name."""
+    SIGHUP (the terminal closed, or in a sweep the trainer's parent died: its parent-death signal) asks for
+    the same stop but never aborts, since it can follow a SIGTERM sent for the same event. ``says`` is
+    what the first one prints after the signal's name."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self, says: str = "finishing this episode, then writing the checkpoint") -> None:
         self.signum: int | None = None
@@ -288,6 +155,8 @@ class StopRequest:
         self._previous.clear()
 
     def _handle(self, signum: int, frame: types.FrameType | None) -> None:
+        if self.requested and signum == signal.SIGHUP:
+            return
         if self.requested:
             self.uninstall()
             raise KeyboardInterrupt
@@ -307,8 +176,10 @@ class Trainer:
     first episode boundary at or after that many steps per task as if Ctrl-C had been pressed.
     ``on_update`` (tests) sees every update's metrics (0-d tensors, as :meth:`SACAgent.update` returns
     them). A new run refuses a folder that holds a run unless ``overwrite`` is set (then the old run's
-    files are deleted first). ``make_envs`` builds the training envs (``make_train_envs``'s arguments;
-    :mod:`agents.seeds` passes one that builds them in a subprocess).
+    files are deleted first), and any folder with files of a run's names that holds no run of this
+    trainer. The run folder's lock is held from construction to :meth:`close`. ``make_envs`` builds the
+    training envs (``make_train_envs``'s arguments; :mod:`agents.seeds` passes one that builds them in a
+    subprocess).
     """
 
     def __init__(
@@ -325,6 +196,9 @@ class Trainer:
         self.stop_after_steps = stop_after_steps
         self.on_update = on_update
         self.stop = StopRequest()
+        self.bar: Any = None
+        """The tqdm progress bar while :meth:`run` shows one."""
+        self._postfix: dict[str, str] = {}
         run_dir = Path(cfg.run_dir) if cfg.run_dir else None
         state = None
         if resume:
@@ -344,8 +218,9 @@ class Trainer:
         self.suite.split(self.split)  # an unknown split names the closest
         self.held_out = "test" if self.suite.is_zero_shot and self.split == "train" else None
         if state is not None:
-            self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
-            self.preset = json.loads(state["config"]["preset"])
+            with restoring(run_dir / CHECKPOINT_NAME, "agent config"):
+                self.agent_config = config_from_dict(json.loads(state["config"]["agent"]))
+                self.preset = json.loads(state["config"]["preset"])
         else:
             self.preset = preset_for(cfg.agent, self.suite)
             self.agent_config = apply_overrides(get_config(self.preset), cfg.agent_overrides)
@@ -355,21 +230,38 @@ class Trainer:
             run_dir = Path("runs") / f"{env}-{self.preset}-s{cfg.seed}-{stamp}"
             self.cfg = cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         self.run_dir = run_dir
+        self.lock = RunLock.acquire(run_dir)  # one writer per run folder, for the trainer's whole life
+        try:
+            self._open(state, overwrite, quiet, make_envs)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _open(
+        self, state: dict[str, Any] | None, overwrite: bool, quiet: bool, make_envs: Callable[..., Any]
+    ) -> None:
+        """The rest of the construction, holding the run folder's lock: the folder checked and claimed
+        (or the checkpoint's run restored), envs, agent, buffer, counters and logs."""
+        cfg = self.cfg
+        check_run_files(self.run_dir, [self.split] + ([self.held_out] if self.held_out else []))
         if state is None:
-            _claim_run_dir(run_dir, overwrite)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+            claim_for_new_run(self.run_dir, overwrite)
         remove_temp_files(self.run_dir)  # left by atomic writes of an earlier process that was killed
 
         self.device = resolve_device(cfg.device)
         self.horizon = int(cfg.max_episode_steps)
-        self.total_steps = -(-cfg.steps_per_task // self.horizon) * self.horizon
+        self.total_steps = total_steps(cfg.steps_per_task, self.horizon)
         self.envs = make_envs(
             cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy, cfg.env_kwargs()
         )
         self.tasks = tuple(self.envs.tasks)
         self.n_envs = self.envs.num_envs
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        self.agent = make_agent(self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed)
+        from_checkpoint = restoring(self.run_dir / CHECKPOINT_NAME, "agent config") if state else None
+        with from_checkpoint or contextlib.nullcontext():  # a resumed run's config is its checkpoint's
+            self.agent = make_agent(
+                self.agent_config, obs_space, act_space, device=self.device, seed=cfg.seed
+            )
         self.runtimes: list[dict[str, Any]] = []
         """Where each stretch of the run trained: ``from_step`` and :func:`runtime_info`, one per process."""
         self.buffer = ReplayBuffer(
@@ -474,8 +366,10 @@ class Trainer:
                 f"the checkpoint was trained on tasks {state.get('tasks')}, "
                 f"this env serves {list(self.tasks)}"
             )
-        self.agent.load_state_dict(state["agent"])
-        self.buffer.load_state_dict(to_numpy(state["buffer"]))
+        with restoring(self.run_dir / CHECKPOINT_NAME, "agent"):
+            self.agent.load_state_dict(state["agent"])
+        with restoring(self.run_dir / CHECKPOINT_NAME, "replay buffer"):
+            self.buffer.load_state_dict(to_numpy(state["buffer"]))
         set_numpy_rng_state(self.rng, state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
         env_states = json.loads(state["env_rng"])
@@ -513,6 +407,8 @@ class Trainer:
         videos = self._video_dir()
         for split in splits:
             t0 = time.perf_counter()
+            progress = self._evaluation_progress(split)
+            progress(0, None)  # under way before its first episodes end
             record = evaluate(
                 policy,
                 self.cfg.env_id,
@@ -522,6 +418,7 @@ class Trainer:
                 **evaluation_settings(self.cfg.to_dict()),
                 video_dir=None if videos is None else videos / split,
                 video_episodes=self.cfg.video_episodes,
+                progress=progress,
             )
             self.evaluations.setdefault(split, []).append((self.step, dict(record)))
             prefix = "eval" if split == self.split else f"eval_{split}"
@@ -539,6 +436,34 @@ class Trainer:
         if attention is not None:
             self.logger.attention(self.step, self.suite.tasks, attention)
         self._write_records()
+        self._write_progress(None)
+        self._show_progress(eval_succ=f"{self.latest_success:.2f}", evaluating=None)
+
+    def _evaluation_progress(self, split: str) -> Callable[[int, int | None], None]:
+        """What the evaluation of ``split`` calls as its episodes finish (``done`` of ``total``; None
+        before it knows): the progress bar's ``evaluating`` field and :data:`PROGRESS_FILE` follow it."""
+
+        def report(done: int, total: int | None) -> None:
+            self._write_progress({"split": split, "episodes_done": done, "episodes": total})
+            self._show_progress(evaluating=f"{split} {done}/{total} episodes" if total else split)
+
+        return report
+
+    def _write_progress(self, evaluating: dict[str, Any] | None) -> None:
+        payload = {"step": self.step, "total_steps": self.total_steps, "evaluating": evaluating}
+        with atomic_write(self.run_dir / PROGRESS_FILE, "w") as fh:
+            fh.write(json.dumps(payload) + "\n")
+
+    def _show_progress(self, **fields: str | None) -> None:
+        """Set (or, given None, drop) fields of the progress bar's postfix and redraw it at once."""
+        for key, value in fields.items():
+            if value is None:
+                self._postfix.pop(key, None)
+            else:
+                self._postfix[key] = value
+        if self.bar is not None:
+            shown = {k: self._postfix[k] for k in POSTFIX_FIELDS if k in self._postfix}
+            self.bar.set_postfix(shown, refresh=True)
 
     def _write_records(self) -> None:
         out = {}
@@ -621,15 +546,19 @@ class Trainer:
             if what == "action"
             else "the environment produced it"
         )
-        kept = (
-            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
-            f"--resume {self.run_dir} after changing what diverged (e.g. a lower learning rate)"
-            if self.saved_step is not None
-            else "no checkpoint was written yet"
-        )
+        kept = self.kept_checkpoint("after changing what diverged (e.g. a lower learning rate)")
         raise NonFiniteTransition(
             f"non-finite {what} {rows[i].tolist()[:6]} for task {self.tasks[i]!r} at step {self.step:,} per "
             f"task: {source}. Nothing of this step was stored; {kept}"
+        )
+
+    def kept_checkpoint(self, after: str = "after freeing space") -> str:
+        """What a failed run leaves: its last good checkpoint and how to continue from it."""
+        if self.saved_step is None:
+            return "no checkpoint was written yet"
+        return (
+            f"the last checkpoint (step {self.saved_step:,}) is intact; resume from it with "
+            f"--resume {self.run_dir} {after}"
         )
 
     def run(self) -> dict[str, Any]:
@@ -660,6 +589,7 @@ class Trainer:
             self.logger.text("hparams", table)
             self.say(table)
         self.say(self.buffer.summary())
+        self._write_progress(None)  # not evaluating (whatever a killed process left)
 
         bar = None
         if cfg.progress and not self.quiet:
@@ -668,6 +598,9 @@ class Trainer:
             bar = tqdm(
                 total=self.total_steps, initial=self.step, unit="step", desc="steps/task", dynamic_ncols=True
             )
+        self.bar = bar
+        if self.latest_success is not None:  # a resumed run shows its last evaluation
+            self._show_progress(eval_succ=f"{self.latest_success:.2f}")
         self.stop.install()
         stopped = False
         t_start, step_start = time.perf_counter(), self.step
@@ -695,20 +628,19 @@ class Trainer:
                     self.save()
                 row = self._episode(bar)
                 self.logger.log("train", self.step, row)
-                if bar is not None:
-                    post = {
+                self._show_progress(
+                    **{
                         "env/s": f"{row['env_steps_per_s']:.0f}",
                         "upd/s": f"{row['updates_per_s']:.1f}",
                         "train_succ": f"{row['train_success']:.2f}",
                     }
-                    if self.latest_success is not None:
-                        post["eval_succ"] = f"{self.latest_success:.2f}"
-                    bar.set_postfix(post, refresh=False)
+                )
             path = self.save()
         finally:
             self.stop.uninstall()
             if bar is not None:
                 bar.close()
+                self.bar = None
             self.logger.flush()
         wall = time.perf_counter() - t_start
         steps = self.step - step_start
@@ -778,24 +710,4 @@ class Trainer:
     def close(self) -> None:
         self.envs.close()
         self.logger.close()
-
-
-def _claim_run_dir(run_dir: Path, overwrite: bool) -> None:
-    """Refuse to start a new run in a folder holding one (or, with ``overwrite``, delete its files)."""
-    if not run_dir.is_dir():
-        return
-    old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
-    old += sorted(run_dir.glob("eval-*.json")) + [run_dir / d for d in RUN_FOLDERS if (run_dir / d).is_dir()]
-    if not old:
-        return
-    if not overwrite:
-        raise FileExistsError(
-            f"{run_dir} already holds a run ({', '.join(p.name for p in old[:4])}"
-            f"{', ...' if len(old) > 4 else ''}): continue it with --resume {run_dir}, choose another "
-            "--run-dir, or pass --overwrite to delete it and start again"
-        )
-    for path in old:
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink()
+        self.lock.release()

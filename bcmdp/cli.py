@@ -17,7 +17,9 @@ import gymnasium as gym
 import numpy as np
 
 from bcmdp._errors import RenderingUnavailable
+from bcmdp.console import plain_warnings
 from bcmdp.embeddings import DEFAULT_MODEL, EmbeddingError, embed_tasks, embedding_dim
+from bcmdp.envs.common import N_VARIATIONS
 from bcmdp.evaluation import (
     DEFAULT_PROTOCOL,
     PolicyFailure,
@@ -27,7 +29,7 @@ from bcmdp.evaluation import (
     video_name,
 )
 from bcmdp.evaluation.report import write_report
-from bcmdp.io import check_writable, remove_temp_files
+from bcmdp.io import WRITE_FAILED_EXIT, WriteError, check_writable, remove_temp_files, write_target
 from bcmdp.registration import all_ids, resolve_id, suite_of
 from bcmdp.suites import get_suite
 from bcmdp.tasks import all_tasks
@@ -94,7 +96,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     extra = {"task": args.task} if args.task else {}
     envs = gym.make_vec(env_id, max_episode_steps=args.steps, **extra)
-    obs, _ = envs.reset(seed=args.seed)
+    obs, info = envs.reset(seed=args.seed)
+    variations = np.asarray(info["variation"])
     succeeded = np.zeros(envs.num_envs, dtype=bool)
     returns = np.zeros(envs.num_envs)
     start = time.perf_counter()
@@ -105,10 +108,37 @@ def cmd_demo(args: argparse.Namespace) -> None:
         succeeded |= info["success"] > 0
     elapsed = time.perf_counter() - start
     envs.close()
-    print(f"{env_id}: one episode per task with Meta-World's scripted policies, seed {args.seed}")
-    for task, ok, ret in zip(envs.tasks, succeeded, returns):
-        print(f"  {task:24s} success={int(ok)}  return={ret:8.1f}")
+    print(
+        f"{env_id}: one episode per task with Meta-World's scripted policies, seed {args.seed}, "
+        f"{args.steps} steps"
+    )
+    for task, ok, ret, variation in zip(envs.tasks, succeeded, returns, variations):
+        print(f"  {task:24s} success={int(ok)}  return={ret:8.1f}  goal variation {variation}")
     print(f"success rate {succeeded.mean():.2f}; {args.steps * len(envs.tasks) / elapsed:.0f} env steps/s")
+    for task, variation in zip(np.asarray(envs.tasks)[~succeeded], variations[~succeeded]):
+        print(_scripted_failure(task, int(variation), args.steps, args.seed))
+
+
+def _scripted_failure(task: str, variation: int, steps: int, seed: int) -> str:
+    """Why a task shows success 0 in the demo: the scripted policy's own rate over the task's 50 goal
+    variations at this horizon, measured now (Meta-World's scripted policies do not solve every goal;
+    they are deterministic, so the demo's variation is among those it fails)."""
+    record = evaluate(
+        "oracle",
+        "bcmdp/MT1-v0",
+        env_kwargs={"task": task},
+        episodes_per_task=N_VARIATIONS,
+        max_episode_steps=steps,
+        goals="resample",
+        seed=seed,
+    )
+    (row,) = record["tasks"]
+    failed = sorted(v for v, ok in zip(row["variations"], row["successes"]) if not ok)
+    return (
+        f"{task}: success 0 is Meta-World's scripted policy failing on goal variation {variation}: it solves "
+        f"{N_VARIATIONS - len(failed)} of {task}'s {N_VARIATIONS} variations in {steps} steps, all but "
+        f"{', '.join(map(str, failed)) or 'none'} (measured just now). --seed {seed + 1} draws other goals."
+    )
 
 
 def _run_settings(args: argparse.Namespace) -> tuple[dict[str, Any], str | None]:
@@ -176,7 +206,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             raise ValueError(f"--policy-option expects KEY=VALUE, got {item!r}")
         policy_options[key] = value
     out = check_writable(args.out)  # before the evaluation, not after it
-    remove_temp_files(out.parent, out.name)  # left by an earlier run that was killed while writing
+    target = write_target(out)  # a symlink is written through: its target's folder has the temp files
+    remove_temp_files(target.parent, target.name)  # left by an earlier run that was killed while writing
     settings, note = _run_settings(args)
     if note:
         print(f"bcmdp evaluate: {note}", file=sys.stderr)
@@ -201,6 +232,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             policy_options=policy_options,
             video_dir=args.video,
             video_episodes=args.video_episodes,
+            step_timeout=args.step_timeout,
         )
     except KeyboardInterrupt:
         print(f"bcmdp evaluate: interrupted; {args.out} was not written", file=sys.stderr)
@@ -341,6 +373,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="stop the evaluation, naming the step, when one call of the policy takes longer (default: no "
+        "limit)",
+    )
+    p.add_argument(
         "--video",
         metavar="DIR",
         default=None,
@@ -382,10 +422,16 @@ def _stdout_gone() -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        with plain_warnings(f"bcmdp {args.command}"):
+            args.func(args)
         sys.stdout.flush()
     except BrokenPipeError:
         return _stdout_gone()
+    except WriteError as err:
+        if args.debug:
+            raise
+        print(f"bcmdp {args.command}: error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     except PolicyFailure as err:
         if args.debug:
             raise
@@ -393,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if err.__cause__ is not None:
             print("in the policy (most recent call last):", file=sys.stderr)
             print(_policy_frames(err.__cause__), file=sys.stderr)
-        print("(--debug shows the full traceback)", file=sys.stderr)
+            print("(--debug shows the full traceback)", file=sys.stderr)
         return 2
     except (ValueError, TypeError, OSError, ImportError, EmbeddingError, RenderingUnavailable) as err:
         if args.debug:

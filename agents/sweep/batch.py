@@ -11,7 +11,7 @@ its ``cell.json`` the group's outcome (the trainer stops or fails its seeds toge
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from agents.sweep.state import Plan
@@ -35,29 +35,19 @@ def seed_groups(plans: Sequence[Plan]) -> list[list[Plan]]:
     return list(groups.values())
 
 
-def group_spec(group: Sequence[Plan], threads: int) -> dict[str, Any]:
-    """What :func:`agents.sweep.engine.run_seed_group` needs: the cells, their folders and the two
-    command lines."""
+def group_spec(group: Sequence[Plan], threads: int, cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """What :func:`agents.sweep.engine.run_seed_group` needs: the group's folder, its cells (``cells``:
+    each one's :func:`~agents.sweep.engine.cell_spec`, given its seed here) and the two command lines,
+    to which the worker adds ``--seeds`` with the seeds it runs."""
     first = group[0]
     root = first.run_dir.parent
-    seeds = ",".join(str(p.cell.seed) for p in group)
     start = first.cell.train_argv(root, threads)
     i = start.index("--seed")
-    start = start[:i] + start[i + 2 :] + ["--seeds", seeds]
     resume = first.cell.resume_argv(root)
-    resume[resume.index("--resume") + 1 : resume.index("--resume") + 2] = [str(root), "--seeds", seeds]
     return {
         "root": str(root),
-        "cells": [
-            {
-                "name": p.cell.name,
-                "method": p.cell.method,
-                "identity": p.cell.identity(),
-                "run_dir": str(p.run_dir),
-            }
-            for p in group
-        ],
-        "start_argv": start,
+        "cells": [{**cell, "seed": p.cell.seed} for p, cell in zip(group, cells)],
+        "start_argv": start[:i] + start[i + 2 :],
         "resume_argv": resume,
         "threads": threads,
     }

@@ -11,7 +11,8 @@
     python -m agents.sweep adopt RUN_DIR --root runs/mt10 --config sweeps/mt10-100k.toml  # of a labelled grid
 
 Exit status of a run: 0 when every cell is finished, 1 when a cell failed, 2 for a bad grid, 3 when cells
-are left (running in another process), 128 + the signal when Ctrl-C or SIGTERM stopped it.
+are left (running in another process), 128 + the signal when Ctrl-C or SIGTERM stopped it. ``report`` and
+``export``: 0, 2 for folders they cannot read, 74 when a file cannot be written (disk full).
 """
 
 from __future__ import annotations
@@ -21,20 +22,33 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from agents.policy_file import POLICY_FILE
 from agents.sweep import engine
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
 from agents.sweep.results import ResultsError, adopt, export
+from bcmdp.console import plain_warnings
+from bcmdp.io import WRITE_FAILED_EXIT, NotARegularFile, WriteError
 
 PROG = "python -m agents.sweep"
-COMMANDS = ("run", "report", "export", "adopt")
+COMMANDS = {
+    "run": "run a grid of trainer runs on Ray (the default when no command is named; options above)",
+    "report": "the paper's tables, learning curves and heatmaps from run folders",
+    "export": "copy the finished runs' small records and final policies, for committing",
+    "adopt": "make run folders started by hand cells of a sweep (a link, the run untouched)",
+}
+"""Each command of the sweep's command line, with the line ``--help`` gives it."""
 
 
 def run_parser() -> argparse.ArgumentParser:
+    listing = "\n".join(f"  {name:8s}{line}" for name, line in COMMANDS.items())
     p = argparse.ArgumentParser(
         prog=f"{PROG} [run]",
-        description="Run a grid of trainer runs (presets x seeds x env ids x splits x budgets x experiments) "
-        "on Ray, one cell per CPU core. Rerunning skips finished cells and resumes the others.",
+        usage=f"{PROG} [run] [options]\n       {PROG} {{report,export,adopt}} ... (see commands below)",
+        description="Run a grid of trainer runs (presets x seeds x env ids x splits x budgets x\n"
+        "experiments) on Ray, one cell per CPU core. Rerunning skips finished cells and resumes the others.",
+        epilog=f"commands:\n{listing}\n\n`{PROG} COMMAND --help` shows a command's own options.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", help="a sweep file (TOML, see docs/sweep.md); command-line lists add a grid")
     p.add_argument("--root", help="the sweep's folder (each cell's run folder is under it)")
@@ -199,9 +213,12 @@ def cmd_report(argv: Sequence[str]) -> int:
             include_unfinished=args.include_unfinished,
             plots=not args.no_plots,
         )
-    except ResultsError as err:
+    except (ResultsError, GridError, NotARegularFile) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     print(f"wrote {md}")
     return 0
 
@@ -210,7 +227,9 @@ def cmd_export(argv: Sequence[str]) -> int:
     p = argparse.ArgumentParser(
         prog=f"{PROG} export",
         description="Copy the small records of every finished run under ROOT (config.json, eval-*.json, "
-        "eval.csv, cell.json; no checkpoints, logs or TensorBoard files) to DEST, keeping the folder layout.",
+        "eval.csv, train.csv, cell.json; no checkpoints, logs or TensorBoard files) to DEST, keeping the "
+        "folder layout, with each run's final policy as policy.safetensors (the actor and what it reads, "
+        "from its checkpoint; `bcmdp evaluate --policy DEST/.../policy.safetensors` scores it).",
     )
     p.add_argument("root")
     p.add_argument("dest")
@@ -220,12 +239,16 @@ def cmd_export(argv: Sequence[str]) -> int:
     args = p.parse_args(argv)
     try:
         copied = export(args.root, args.dest, include_unfinished=args.include_unfinished)
-    except ResultsError as err:
+    except (ResultsError, GridError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except WriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
     for path in copied:
         print(path)
-    print(f"{len(copied)} runs exported to {args.dest}")
+    with_policy = sum((path / POLICY_FILE).is_file() for path in copied)
+    print(f"{len(copied)} runs exported to {args.dest} ({with_policy} with their final policy)")
     return 0
 
 
@@ -259,7 +282,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and argv[0] in COMMANDS else "run"
     rest = argv[1:] if argv and argv[0] in COMMANDS else argv
-    return {"run": cmd_run, "report": cmd_report, "export": cmd_export, "adopt": cmd_adopt}[command](rest)
+    with plain_warnings(f"{PROG} {command}"):
+        return {"run": cmd_run, "report": cmd_report, "export": cmd_export, "adopt": cmd_adopt}[command](rest)
 
 
 if __name__ == "__main__":

@@ -3,13 +3,21 @@
 Each cell is a Ray task that runs ``python -m agents.train`` in a subprocess (its own session, so a
 terminal's Ctrl-C reaches only the sweep) with ``cpus_per_cell`` torch, OpenMP and MKL threads, its output
 appended to the cell's ``cell.log``, and ``cell.json`` written when it starts and ends. The task decides
-at the moment it runs whether to start or resume (a checkpoint in the folder means resume), so a task
-that Ray re-runs after a lost worker continues from the last checkpoint.
+at the moment it runs, holding the cell folder's lock (which the trainer takes over), whether to start or
+resume (a checkpoint in the folder means resume), so a task that Ray re-runs after a lost worker or node
+continues from the last checkpoint, and a folder that another process writes is left alone. With
+``batch_seeds`` a task runs a group of cells that differ only in their seed (:mod:`agents.sweep.batch`)
+in one ``--seeds`` trainer, deciding each cell in the same way, holding every cell folder's lock.
+
+The trainer gets SIGHUP when the worker that started it dies (a parent-death signal) and stops at the end
+of its episode with a checkpoint, so a killed driver or a lost node costs at most that episode. A local
+Ray is started so that it does not SIGKILL the trainer first (:data:`LOCAL_RAY_CONFIG`), and with a
+reaper (:mod:`agents.sweep.reaper`) that stops what Ray would leave running after a killed driver.
 
 Stopping: the first Ctrl-C or SIGTERM cancels every task; a running task then sends SIGTERM to its
 trainer, which finishes its episode, writes its checkpoint and exits (status ``stopped``); the sweep
-waits for all of them. A second signal aborts at once (the trainers then get SIGTERM when their worker
-dies, and abort in turn). A cell that fails does not stop the others.
+waits for all of them. A second signal aborts the sweep at once (the trainers still finish their episode
+and checkpoint as their workers die). A cell that fails does not stop the others.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import subprocess
 import sys
 import time
 import types
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +40,17 @@ from typing import Any, TextIO
 from tqdm.auto import tqdm
 
 import bcmdp
-from agents.checkpoint import CHECKPOINT_NAME
+from agents.checkpoint import CHECKPOINT_NAME, CheckpointError
+from agents.run_folder import (
+    CheckpointSummary,
+    RunFolderInUse,
+    RunLock,
+    hand_over,
+    lock_holder,
+    read_summary,
+    run_files,
+)
+from agents.sweep import reaper
 from agents.sweep.batch import GROUP_LOG, group_spec, seed_groups
 from agents.sweep.grid import Cell
 from agents.sweep.state import (
@@ -39,18 +58,27 @@ from agents.sweep.state import (
     FINISHED,
     LOG_FILE,
     RUNNING,
+    STATE_FILE,
     STOP_EXIT_CODES,
     STOPPED,
     Plan,
-    holds_run,
+    evaluation_under_way,
     latest_step,
     log_tail,
+    made_by_sweep,
+    not_ours,
     plan,
     read_state,
     write_state,
 )
 from agents.trainer import StopRequest
+from bcmdp.io import write_target
 
+LOCAL_RAY_CONFIG = {"kill_child_processes_on_worker_exit": False}
+"""Ray kills a worker's child processes with SIGKILL when the worker exits (its driver died, its node was
+lost): a cell's trainer would lose the steps since its last checkpoint. Without that, the trainer gets
+SIGHUP from its parent-death signal instead, finishes its episode and checkpoints. (A cluster's nodes
+take it from their own configuration: docs/sweep.md.)"""
 MAX_RETRIES = 2
 """Times Ray re-runs a cell whose worker died (each rerun resumes from the checkpoint)."""
 POLL_S = 1.0
@@ -69,10 +97,12 @@ PR_SET_PDEATHSIG = 1
 
 
 def _die_with_parent() -> None:
-    """In the trainer's process, before exec: SIGTERM it when the worker that started it dies (Linux;
-    the function is looked up before the fork, so the child only calls it)."""
+    """In the trainer's process, before exec: SIGHUP it when the worker that started it dies (Linux; the
+    function is looked up before the fork, so the child only calls it). The trainer stops at the end of
+    its episode with a checkpoint; SIGHUP, unlike a second SIGTERM, never makes it abort, so the worker's
+    own SIGTERM (sent when Ray stops the task) and its death count as one stop."""
     if _PRCTL is not None:
-        _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
+        _PRCTL(PR_SET_PDEATHSIG, signal.SIGHUP)
 
 
 def _wait(proc: subprocess.Popen, signalled: bool = False) -> tuple[int, bool]:
@@ -89,37 +119,6 @@ def _wait(proc: subprocess.Popen, signalled: bool = False) -> tuple[int, bool]:
                 signalled = True
 
 
-def _running_state(
-    cell: Mapping[str, Any], prior: Mapping[str, Any], action: str, command: list[str]
-) -> dict[str, Any]:
-    """A cell's ``cell.json`` as its trainer starts (``cell``: its name, method and identity)."""
-    return {
-        "cell": cell["name"],
-        "method": cell["method"],
-        "identity": cell["identity"],
-        "status": RUNNING,
-        "action": action,
-        "attempt": int(prior.get("attempt", 0)) + 1,
-        "command": command,
-        "host": os.uname().nodename,
-        "started": time.time(),
-    }
-
-
-def _start_trainer(command: list[str], log: Any, env: dict[str, str], cwd: Path) -> subprocess.Popen:
-    """The trainer's process: output to ``log``, its own session, SIGTERM when its worker dies."""
-    return subprocess.Popen(
-        command,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        env=env,
-        cwd=cwd,
-        start_new_session=True,
-        preexec_fn=_die_with_parent,
-    )
-
-
 def final_success(run_dir: Path) -> dict[str, float]:
     """``{split: final success}`` from the run's evaluation records."""
     out = {}
@@ -133,21 +132,179 @@ def final_success(run_dir: Path) -> dict[str, float]:
     return out
 
 
+PREVIOUS_ATTEMPT_WAIT_S = 900.0
+"""How long a rerun of a cell waits for the trainer of the same sweep's previous attempt to release the
+folder (its worker died; it got SIGHUP and is finishing its episode and checkpoint)."""
+
+
+def _node_id() -> str | None:
+    """The Ray node this task runs on (None outside Ray)."""
+    ray = sys.modules.get("ray")
+    return ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else None
+
+
+def _lock_cell(run_dir: Path, spec: Mapping[str, Any]) -> RunLock:
+    """The cell folder's lock (a :class:`RunFolderInUse` when another writer has it). When the holder is
+    the trainer this sweep started for the cell in an attempt whose worker died, wait for it: it got its
+    parent-death signal and is writing its checkpoint, which this attempt then resumes from."""
+    try:
+        return RunLock.acquire(run_dir)
+    except RunFolderInUse:
+        prior = read_state(run_dir) or {}
+        holder = lock_holder(run_dir) or {}
+        if not (
+            prior.get("sweep") == spec["sweep"]
+            and prior.get("status") == RUNNING
+            and (holder.get("pid"), holder.get("host")) == (prior.get("pid"), prior.get("host"))
+        ):
+            raise
+        return RunLock.acquire(run_dir, wait_s=PREVIOUS_ATTEMPT_WAIT_S)
+
+
 def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
-    """Run one cell to its end (or until cancelled) and return its ``cell.json`` state. Runs in a worker."""
+    """Run one cell to its end (or until cancelled) and return its ``cell.json`` state. Runs in a worker.
+
+    Everything is decided when the task starts, holding the cell folder's lock, which the trainer then
+    takes over: a folder another process writes is left alone (status ``running``, nothing touched); a
+    finished run is not run again; a checkpoint is resumed; a folder with a run that no sweep started for
+    this cell and no checkpoint is refused (nothing deleted)."""
     run_dir = Path(spec["run_dir"])
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = _lock_cell(run_dir, spec)
+    except RunFolderInUse as busy:
+        return {"cell": spec["name"], "status": RUNNING, "note": str(busy)}
+    with lock:
+        decision = _decide(spec, run_dir)
+        if decision.state is not None:
+            return decision.state
+        return _run_locked(spec, run_dir, lock, decision)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What a cell's task does, decided holding the cell folder's lock: ``start``, ``restart`` (start with
+    ``--overwrite``: a run this sweep started, killed before its first checkpoint) or ``resume`` from the
+    checkpoint at ``step``; or nothing, the cell's ``state`` (finished, or refused) being final."""
+
+    action: str | None
+    step: int = 0
+    state: dict[str, Any] | None = None
+
+    def argv(self, cell: Mapping[str, Any]) -> list[str]:
+        """The trainer's arguments for this decision (``cell``: a :func:`cell_spec`)."""
+        if self.action == "resume":
+            return list(cell["resume_argv"])
+        return [*cell["start_argv"], *(["--overwrite"] if self.action == "restart" else [])]
+
+
+def _decide(cell: Mapping[str, Any], run_dir: Path) -> Decision:
+    """The cell's :class:`Decision` (call it holding the folder's lock)."""
+    write_target(run_dir / LOG_FILE)  # appended to: a FIFO or a folder there is refused up front
+    write_target(run_dir / STATE_FILE)
     prior = read_state(run_dir) or {}
+    try:
+        summary: CheckpointSummary | None = read_summary(run_dir)
+    except FileNotFoundError:
+        summary = None
+    except CheckpointError:  # resumed anyway: the trainer says what is wrong with it
+        summary = None
+    if summary is not None and summary.finished:
+        return Decision(
+            None,
+            state={
+                "cell": cell["name"],
+                "status": FINISHED,
+                "steps_per_task": summary.step,
+                "success": final_success(run_dir),
+                "note": "finished before this task started",
+            },
+        )
     if (run_dir / CHECKPOINT_NAME).is_file():
-        action, argv = "resume", list(spec["resume_argv"])
-    else:
-        action, argv = "start", list(spec["start_argv"]) + (["--overwrite"] if holds_run(run_dir) else [])
-    command = [sys.executable, "-m", "agents.train", *argv]
-    threads = str(spec["threads"])
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
+        return Decision("resume", step=summary.step if summary is not None else -1)
+    if not run_files(run_dir):
+        return Decision("start")
+    if made_by_sweep(prior, cell["identity"]):
+        return Decision("restart")
+    error = not_ours(run_dir, cell["name"])
+    return Decision(None, state={"cell": cell["name"], "status": FAILED, "exit_code": None, "error": error})
+
+
+def _running_state(
+    cell: Mapping[str, Any], prior: Mapping[str, Any], action: str, command: list[str]
+) -> dict[str, Any]:
+    """A cell's ``cell.json`` as its trainer starts (``cell``: its :func:`cell_spec`)."""
+    return {
+        "cell": cell["name"],
+        "method": cell["method"],
+        "identity": cell["identity"],
+        "status": RUNNING,
+        "action": "resume" if action == "resume" else "start",
+        "attempt": int(prior.get("attempt", 0)) + 1,
+        "command": command,
+        "host": os.uname().nodename,
+        "node": _node_id(),
+        "sweep": cell["sweep"],
+        "started": time.time(),
+    }
+
+
+def _start_trainer(
+    command: list[str], log: Any, threads: int, cwd: Path, locks: Sequence[RunLock]
+) -> subprocess.Popen:
+    """The trainer's process: output to ``log``, ``threads`` threads, its own session, SIGHUP when its
+    worker dies; it takes over the run folders' ``locks``."""
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "PYTHONUNBUFFERED": "1",
+        **hand_over(locks),
+    }
+    return subprocess.Popen(
+        command,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        cwd=cwd,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,
+        pass_fds=tuple(lock.fd for lock in locks),  # the trainer takes the folders' locks over
+    )
+
+
+def _ended_state(
+    state: dict[str, Any],
+    prior: Mapping[str, Any],
+    run_dir: Path,
+    rc: int,
+    signalled: bool,
+    wall: float,
+    since: int,
+) -> dict[str, Any]:
+    """``state`` updated with how the trainer ended, written to the cell folder's ``cell.json``."""
+    # a trainer stopped before it installed its handler (still starting) dies of the signal: no loss
+    stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)
+    state.update(
+        status=FINISHED if rc == 0 else STOPPED if stopped else FAILED,
+        exit_code=rc,
+        ended=time.time(),
+        wall_s=wall,
+        total_wall_s=float(prior.get("total_wall_s", 0.0)) + wall,
+        steps_per_task=latest_step(run_dir),
+        success=final_success(run_dir),
+        log_tail=log_tail(run_dir, since=since),
+    )
+    write_state(run_dir, state)
+    return state
+
+
+def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock, decision: Decision) -> dict[str, Any]:
     log = run_dir / LOG_FILE
+    prior = read_state(run_dir) or {}
+    command = [sys.executable, "-m", "agents.train", *decision.argv(spec)]
     offset = log.stat().st_size if log.exists() else 0
-    state = _running_state(spec, prior, action, command)
+    state = _running_state(spec, prior, decision.action or "start", command)
     t0 = time.monotonic()
     with open(log, "ab") as fh:
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -155,7 +312,7 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
             f"\n=== {stamp} attempt {state['attempt']} on {state['host']}: {' '.join(command)}\n".encode()
         )
         fh.flush()
-        proc = _start_trainer(command, fh, env, run_dir)
+        proc = _start_trainer(command, fh, spec["threads"], run_dir, [lock])
         state["pid"] = proc.pid
         signalled = False
         try:
@@ -164,84 +321,91 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
             proc.send_signal(signal.SIGTERM)
             signalled = True
         rc, signalled = _wait(proc, signalled)
-    wall = time.monotonic() - t0
-    # a trainer stopped before it installed its handler (still starting) dies of the signal: no loss
-    stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)
-    status = FINISHED if rc == 0 else STOPPED if stopped else FAILED
-    state.update(
-        status=status,
-        exit_code=rc,
-        ended=time.time(),
-        wall_s=wall,
-        total_wall_s=float(prior.get("total_wall_s", 0.0)) + wall,
-        steps_per_task=latest_step(run_dir),
-        success=final_success(run_dir),
-        log_tail=log_tail(run_dir, since=offset),
-    )
-    write_state(run_dir, state)
-    return state
+    return _ended_state(state, prior, run_dir, rc, signalled, time.monotonic() - t0, offset)
 
 
 def run_seed_group(spec: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Run a group's seeds in one trainer to their end (or until cancelled); returns each cell's
-    ``cell.json`` state. Runs in a Ray worker."""
+    """Run a group's seeds (:func:`agents.sweep.batch.group_spec`) in one trainer to their end (or until
+    cancelled); returns each cell's ``cell.json`` state. Runs in a Ray worker.
+
+    Each cell is decided as :func:`run_cell` decides it, holding its folder's lock: a folder in use is
+    left alone, a finished one is not run again, one that holds another run is refused. The rest train
+    together, their locks handed to the trainer; should they no longer agree on where to begin (all to
+    start, or all to resume from one step), each part of them that does trains in turn."""
+    locks: dict[str, RunLock] = {}
+    out: dict[str, dict[str, Any]] = {}
+    parts: dict[tuple[bool, int], list[tuple[Mapping[str, Any], Decision]]] = {}
+    try:
+        for cell in spec["cells"]:
+            run_dir = Path(cell["run_dir"])
+            try:
+                locks[cell["name"]] = _lock_cell(run_dir, cell)
+            except RunFolderInUse as busy:
+                out[cell["name"]] = {"cell": cell["name"], "status": RUNNING, "note": str(busy)}
+                continue
+            decision = _decide(cell, run_dir)
+            if decision.state is not None:
+                out[cell["name"]] = decision.state
+            else:
+                resume = decision.action == "resume"
+                parts.setdefault((resume, decision.step if resume else 0), []).append((cell, decision))
+        for part in parts.values():
+            states = _run_seeds(spec, part, [locks[cell["name"]] for cell, _ in part])
+            out.update((cell["name"], state) for (cell, _), state in zip(part, states))
+    finally:
+        for lock in locks.values():
+            lock.release()
+    return [out[cell["name"]] for cell in spec["cells"]]
+
+
+def _run_seeds(
+    spec: Mapping[str, Any], part: Sequence[tuple[Mapping[str, Any], Decision]], locks: Sequence[RunLock]
+) -> list[dict[str, Any]]:
+    """Train the cells of ``part`` (decided alike) as one ``--seeds`` trainer; their ended states."""
     root = Path(spec["root"])
-    cells = spec["cells"]
-    dirs = [Path(c["run_dir"]) for c in cells]
-    for d in dirs:
-        d.mkdir(parents=True, exist_ok=True)
-    if all((d / CHECKPOINT_NAME).is_file() for d in dirs):
-        action, argv = "resume", list(spec["resume_argv"])
+    seeds = ",".join(str(cell["seed"]) for cell, _ in part)
+    if part[0][1].action == "resume":
+        argv = [*spec["resume_argv"], "--seeds", seeds]
     else:
-        overwrite = ["--overwrite"] if any(map(holds_run, dirs)) else []
-        action, argv = "start", list(spec["start_argv"]) + overwrite
+        restart = any(d.action == "restart" for _, d in part)
+        argv = [*spec["start_argv"], "--seeds", seeds, *(["--overwrite"] if restart else [])]
     command = [sys.executable, "-m", "agents.train", *argv]
-    threads = str(spec["threads"])
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
     log = root / GROUP_LOG
     offset = log.stat().st_size if log.exists() else 0
-    states = []
-    for cell, d in zip(cells, dirs):
-        prior = read_state(d) or {}
-        state = _running_state(cell, prior, action, command)
-        state.update(
-            batched_with=[c["name"] for c in cells], _prior_wall_s=float(prior.get("total_wall_s", 0.0))
-        )
-        states.append(state)
+    names = [cell["name"] for cell, _ in part]
+    priors, states = [], []
+    for cell, decision in part:
+        prior = read_state(Path(cell["run_dir"])) or {}
+        priors.append(prior)
+        state = _running_state(cell, prior, decision.action or "start", command)
+        states.append({**state, "batched_with": names})
     t0 = time.monotonic()
     with open(log, "ab") as fh:
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
         fh.write(f"\n=== {stamp} on {os.uname().nodename}: {' '.join(command)}\n".encode())
         fh.flush()
-        proc = _start_trainer(command, fh, env, root)
-        for state, d in zip(states, dirs):
-            write_state(d, {**{k: v for k, v in state.items() if not k.startswith("_")}, "pid": proc.pid})
-        rc, signalled = _wait(proc)
+        proc = _start_trainer(command, fh, spec["threads"], root, locks)
+        signalled = False
+        try:
+            for state, (cell, _) in zip(states, part):
+                state["pid"] = proc.pid
+                write_state(Path(cell["run_dir"]), state)
+        except KeyboardInterrupt:  # cancelled just as it started: the trainer still stops cleanly
+            proc.send_signal(signal.SIGTERM)
+            signalled = True
+        rc, signalled = _wait(proc, signalled)
     wall = time.monotonic() - t0
     with open(log, "rb") as fh:
         fh.seek(offset)
         output = fh.read()
-    stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)
-    out = []
-    for state, d in zip(states, dirs):
-        cell_log = d / LOG_FILE
-        with open(cell_log, "ab") as fh:
+    ended = []
+    for state, prior, (cell, _) in zip(states, priors, part):
+        run_dir = Path(cell["run_dir"])
+        with open(run_dir / LOG_FILE, "ab") as fh:
             fh.write(output)
-        since = cell_log.stat().st_size - len(output)
-        state.update(
-            status=FINISHED if rc == 0 else STOPPED if stopped else FAILED,
-            exit_code=rc,
-            ended=time.time(),
-            wall_s=wall,
-            total_wall_s=state.pop("_prior_wall_s") + wall,
-            steps_per_task=latest_step(d),
-            success=final_success(d),
-            log_tail=log_tail(d, since=since),
-            pid=proc.pid,
-        )
-        write_state(d, state)
-        out.append(state)
-    return out
+        since = (run_dir / LOG_FILE).stat().st_size - len(output)
+        ended.append(_ended_state(state, prior, run_dir, rc, signalled, wall, since))
+    return ended
 
 
 # -- the driver ---------------------------------------------------------------------------------------
@@ -251,6 +415,20 @@ def plan_cells(cells: Sequence[Cell], root: str | Path, retry_failed: bool = Fal
     """Every cell's next action (checked up front: a folder holding another run is an error)."""
     root = Path(root).resolve()
     return [plan(cell, root, retry_failed) for cell in cells]
+
+
+def cell_spec(p: Plan, cpus_per_cell: int, sweep_id: str) -> dict[str, Any]:
+    """What :func:`run_cell` needs to run the cell of ``p`` (plain data, sent to a worker)."""
+    return {
+        "name": p.cell.name,
+        "method": p.cell.method,
+        "identity": p.cell.identity(),
+        "run_dir": str(p.run_dir),
+        "start_argv": p.cell.train_argv(p.run_dir, cpus_per_cell),
+        "resume_argv": p.cell.resume_argv(p.run_dir),
+        "threads": cpus_per_cell,
+        "sweep": sweep_id,
+    }
 
 
 def n_tasks(cell: Cell) -> int:
@@ -341,6 +519,7 @@ def run_plans(
         return outcome
     ray = _import_ray()
     started_ray = not ray.is_initialized()
+    guard = None
     if started_ray:
         kwargs: dict[str, Any] = {
             "include_dashboard": False,
@@ -350,7 +529,18 @@ def run_plans(
         if address:
             ray.init(address=address, **kwargs)
         else:
-            ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), **kwargs)
+            guard = reaper.start()  # the agents of a local Ray do not die with a killed driver
+            try:
+                ray.init(
+                    address="local",
+                    num_cpus=num_cpus or os.cpu_count(),
+                    _system_config=LOCAL_RAY_CONFIG,
+                    **kwargs,
+                )
+            except BaseException:
+                reaper.stop(guard)
+                raise
+    sweep_id = uuid.uuid4().hex
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
         gpus = ray.cluster_resources().get("GPU", 0)
@@ -370,26 +560,18 @@ def run_plans(
         for unit in seed_groups(todo) if batch_seeds else [[p] for p in todo]:
             if len(unit) > 1:
                 name = f"{unit[0].cell.name} +{len(unit) - 1} seeds"
-                group = group_spec(unit, cpus_per_cell)
+                group = group_spec(unit, cpus_per_cell, [cell_spec(p, cpus_per_cell, sweep_id) for p in unit])
                 refs[group_remote.options(name=name, **resources).remote(group)] = unit
-                continue
-            p = unit[0]
-            spec = {
-                "name": p.cell.name,
-                "method": p.cell.method,
-                "identity": p.cell.identity(),
-                "run_dir": str(p.run_dir),
-                "start_argv": p.cell.train_argv(p.run_dir, cpus_per_cell),
-                "resume_argv": p.cell.resume_argv(p.run_dir),
-                "threads": cpus_per_cell,
-            }
-            refs[remote.options(name=p.cell.name, **resources).remote(spec)] = unit
+            else:
+                spec = cell_spec(unit[0], cpus_per_cell, sweep_id)
+                refs[remote.options(name=unit[0].cell.name, **resources).remote(spec)] = unit
         if on_start is not None:
             on_start()
         _drive(ray, refs, outcome, out, progress)
     finally:
         if started_ray:
             ray.shutdown()
+            reaper.stop(guard)
     return outcome
 
 
@@ -439,14 +621,28 @@ def _drive(
             delta = min(budget, sum(done_steps[n] * tasks[n] for n in done_steps)) - bar.n
             if delta > 0:
                 bar.update(delta)  # through update(), so the rate and the ETA follow
-            bar.set_postfix_str(f"{n_done}/{len(plans)} cells", refresh=True)
+            running = [p for ref in pending for p in refs[ref]]
+            status = "; ".join([f"{n_done}/{len(plans)} cells", *evaluating(running)])
+            bar.set_postfix_str(status, refresh=True)
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref, force=True)
-        bar.write("aborted: the cells' trainers get SIGTERM as their workers stop", file=out)
+        bar.write("aborted: the cells' trainers checkpoint and stop as their workers end", file=out)
     finally:
         stop.uninstall()
         bar.close()
+
+
+def evaluating(plans: Sequence[Plan]) -> list[str]:
+    """``<cell>: evaluating <split> <done>/<episodes>`` for each of these cells whose trainer is in an
+    evaluation (the env-step bar stands still meanwhile)."""
+    out = []
+    for p in plans:
+        under_way = evaluation_under_way(p.run_dir)
+        if under_way is not None:
+            split, done, total = under_way
+            out.append(f"{p.cell.name}: evaluating {split} {done}/{total if total else '?'}")
+    return out
 
 
 def _result(ray: types.ModuleType, ref: Any, unit: list[Plan]) -> list[dict[str, Any]]:

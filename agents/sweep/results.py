@@ -2,12 +2,15 @@
 
 A run folder is any folder with an ``agents.train`` ``config.json`` and at least one ``eval-<split>.json``
 record; its config says its preset, seed, env, experiment and budget, so runs started by hand, sweep
-cells and exported records are read alike. Nothing here needs the checkpoint.
+cells and exported records are read alike. Where the folder has a checkpoint, the config must describe
+the run the checkpoint holds (an edited label is refused); otherwise only the export reads it (for the
+policy file).
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import shutil
 from collections.abc import Sequence
@@ -16,8 +19,19 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
-from agents.sweep.grid import Cell, budget_name, method_label
-from agents.sweep.state import STATE_FILE, mismatches, read_json
+from agents.checkpoint import CHECKPOINT_NAME, CheckpointError
+from agents.common.config import apply_overrides
+from agents.policy_file import POLICY_FILE, export_policy
+from agents.registry import config_from_dict, get_config
+from agents.run_folder import check_config_matches, is_finished, is_train_config, total_steps
+from agents.sweep.grid import Cell, GridError, budget_name, method_label
+from agents.sweep.state import (
+    RUN_CONFIG_REQUIRED,
+    STATE_FILE,
+    mismatches,
+    read_run_config,
+    read_state,
+)
 from bcmdp.evaluation import ResultFileError, load_result
 from bcmdp.experiments import ENV_KEYWORDS
 from bcmdp.io import atomic_write
@@ -57,12 +71,16 @@ class Run:
         """The method's name: the sweep cell's label, else the one its cell folder names, else the
         preset with its changes and any rewards or context it has away from its experiment's
         (``bcmdp.experiments.ENV_KEYWORDS``), so that such a run is never reported as one more seed of
-        the experiment's own method."""
+        the experiment's own method; and in every case with each agent field it ran away from what its
+        preset means today (:func:`preset_deviations`), so that a run made before a preset changed is
+        never one more seed of the changed preset."""
         named = self.state.get("method") or self.folder_method
         if named:
-            return named
-        label = method_label(self.preset, self.train.get("agent_overrides", ()))
-        return "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
+            label = named
+        else:
+            label = method_label(self.preset, self.train.get("agent_overrides", ()))
+            label = "+".join([label, *(f"{k}={new}" for k, _, new in context_deviations(self.config))])
+        return "+".join([label, *(f"{k}={ran}" for k, _, ran in preset_deviations(self.config))])
 
     @property
     def env_id(self) -> str:
@@ -83,8 +101,7 @@ class Run:
     @property
     def total_steps(self) -> int:
         """The budget rounded up to whole episodes (where the trainer stops)."""
-        horizon = int(self.train["max_episode_steps"])
-        return -(-self.budget // horizon) * horizon
+        return total_steps(self.budget, int(self.train["max_episode_steps"]))
 
     @property
     def last_step(self) -> int:
@@ -92,7 +109,8 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        return self.last_step >= self.total_steps
+        """Its final evaluation is on record (the trainer's rule, read from the records alone)."""
+        return is_finished(self.last_step, self.total_steps, [self.last_step])
 
     def wall_time(self) -> tuple[float | None, bool]:
         """``(seconds, exact)``: the wall time of all its attempts from the sweep's record, else (not
@@ -124,11 +142,31 @@ def context_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
     return [(k, old, new) for k, (old, new) in deviations if k in ENV_KEYWORDS and new is not None]
 
 
+def preset_deviations(config: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(field, the preset's value today, the run's)`` for each agent field a run's ``config.json`` ran
+    away from its preset with its ``--set`` changes as defined now. A field the preset gained after the run
+    was made is missing from its config, which therefore ran the field's default (what the field was
+    added to keep): ``care-mtrl-*`` runs made before ``actor_attention`` and ``target_context`` ran
+    ``shared`` and ``copy``. None for a config that no longer reads (a preset or field since removed)."""
+    try:
+        today = apply_overrides(get_config(config["preset"]), config["train"].get("agent_overrides", ()))
+        ran = config_from_dict(config["agent"])
+    except (KeyError, TypeError, ValueError):
+        return []
+    names = [f.name for f in dataclasses.fields(today)] if type(ran) is type(today) else []
+    return [(n, getattr(today, n), getattr(ran, n)) for n in names if getattr(today, n) != getattr(ran, n)]
+
+
 def read_run(path: Path) -> Run | None:
-    """The run in ``path``, or None when the folder holds no trainer run with an evaluation."""
-    config = read_json(path / "config.json")
-    if not isinstance(config, dict) or "train" not in config or "preset" not in config:
+    """The run in ``path``, or None when the folder holds no trainer run with an evaluation. A
+    ``config.json`` that says another run than the folder's checkpoint is a :class:`ResultsError`."""
+    try:
+        config = read_run_config(path / "config.json", (*RUN_CONFIG_REQUIRED, "max_episode_steps"))
+    except GridError as err:
+        raise ResultsError(str(err)) from None
+    if not is_train_config(config):
         return None
+    _check_against_checkpoint(path, config)
     records = {}
     for rec_path in sorted(path.glob("eval-*.json")):
         try:
@@ -139,7 +177,18 @@ def read_run(path: Path) -> Run | None:
             records[record["split"]] = dict(record)
     if not records:
         return None
-    return Run(path, config, records, read_json(path / STATE_FILE) or {})
+    try:
+        state = read_state(path) or {}
+    except GridError as err:
+        raise ResultsError(str(err)) from None
+    return Run(path, config, records, state)
+
+
+def _check_against_checkpoint(path: Path, config: dict[str, Any]) -> None:
+    try:
+        check_config_matches(path, config)
+    except CheckpointError as err:
+        raise ResultsError(str(err)) from None
 
 
 def find_runs(*roots: str | os.PathLike[str]) -> list[Run]:
@@ -182,7 +231,9 @@ def export(
     root: str | os.PathLike[str], dest: str | os.PathLike[str], include_unfinished: bool = False
 ) -> list[Path]:
     """Copy each finished run's small records (``eval-<split>.json``, :data:`EXPORT_FILES`) from under
-    ``root`` to the same relative folder under ``dest``; returns the folders written."""
+    ``root`` to the same relative folder under ``dest``, with its final policy
+    (:data:`agents.policy_file.POLICY_FILE`, from its checkpoint; a run without one, e.g. an export,
+    keeps the policy file it has, if any); returns the folders written."""
     root, dest = Path(root), Path(dest)
     if dest.resolve() == root.resolve() or root.resolve() in dest.resolve().parents:
         raise ResultsError(f"export into another folder than the sweep's own ({root})")
@@ -194,9 +245,13 @@ def export(
         names = [p.name for p in sorted(run.path.glob("eval-*.json"))] + [
             n for n in EXPORT_FILES if (run.path / n).is_file()
         ]
+        if not (run.path / CHECKPOINT_NAME).is_file() and (run.path / POLICY_FILE).is_file():
+            names.append(POLICY_FILE)  # an exported run's policy, copied as it is
         for name in names:
             with open(run.path / name, "rb") as src, atomic_write(target / name) as dst:
                 shutil.copyfileobj(src, dst)
+        if (run.path / CHECKPOINT_NAME).is_file():
+            export_policy(run.path, target / POLICY_FILE)
         out.append(target)
     return out
 
@@ -229,9 +284,10 @@ def adopt(
     such a run's folder, so it is refused rather than filed as the experiment's own cell.
     """
     run_dir = Path(run_dir).resolve()
-    config = read_json(run_dir / "config.json")
-    if not isinstance(config, dict) or "train" not in config:
+    config = read_run_config(run_dir / "config.json")
+    if not is_train_config(config):
         raise ResultsError(f"{run_dir} has no agents.train config.json; adopt a run folder")
+    _check_against_checkpoint(run_dir, config)
     if cells is None:
         cell = cell_of(config)
         changed = [f"{k}: {old!r} -> {new!r}" for k, old, new in context_deviations(config)]

@@ -129,9 +129,12 @@ def env_tasks(suite: Suite, split: str | None, task: str | None) -> tuple[str, .
 
 
 def task_in_suite(suite: Suite, task: str) -> str:
-    """Short name of ``task``, checked to belong to ``suite``."""
-    name = get_task(task).name
-    if name not in suite.tasks:
+    """Short name of ``task``, checked to belong to ``suite`` (an unknown name is offered the suite's)."""
+    try:
+        name = get_task(task).name
+    except ValueError:
+        name = None
+    if name is None or name not in suite.tasks:
         raise unknown(f"task for suite {suite.name}", task, suite.tasks)
     return name
 
@@ -185,6 +188,24 @@ def check_options(options: Mapping[str, Any] | None, valid: Sequence[str]) -> di
     for key in options:
         if key not in valid:
             raise unknown("reset option", key, valid)
+    return options
+
+
+def check_reset_options(options: Mapping[str, Any] | None, suite: Suite) -> dict[str, Any]:
+    """A checked copy of a single env's ``reset(options=...)``: the keys, the task (its short name, of
+    the suite), the variation and the goal seed. An env checks them before its reset changes anything
+    (its seed included), so a refused reset leaves the env as it was."""
+    options = check_options(options, RESET_OPTIONS)
+    if options.get("task") is not None:
+        options["task"] = task_in_suite(suite, options["task"])
+    variation = options.get("variation")
+    for task in variation if isinstance(variation, Mapping) else [""]:
+        requested_variation(options, get_task(str(task)).name if task else task)
+    goal_seed = options.get("goal_seed")
+    if goal_seed is not None and (
+        isinstance(goal_seed, bool) or not isinstance(goal_seed, int | np.integer) or goal_seed < 0
+    ):
+        raise ValueError(f"options['goal_seed'] must be an int of 0 or more, got {goal_seed!r}")
     return options
 
 
@@ -375,9 +396,18 @@ def per_task_vector_env(
     return cls(list(env_fns), tasks, task_ids, **kwargs)
 
 
+def as_action_array(action: Any) -> np.ndarray:
+    """``action`` as a float array in the dtype it was given: Meta-World steps whatever dtype it gets
+    (the arithmetic of its step follows the action's dtype), so float32, float64 and other float arrays
+    pass unchanged; anything else (lists, ints, bools) becomes float64, as NumPy makes a list of floats."""
+    arr = np.asarray(action)
+    return arr if arr.dtype.kind == "f" else arr.astype(np.float64)
+
+
 def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """One sub-env's action as float32 of ``shape``; a wrong shape or NaN/inf is a clear error."""
-    arr = np.asarray(action, dtype=np.float32)
+    """One sub-env's action as a float array of ``shape`` (:func:`as_action_array`: its own float dtype);
+    a wrong shape or NaN/inf is a clear error."""
+    arr = as_action_array(action)
     if arr.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {arr.shape}")
     if not np.isfinite(arr).all():
@@ -389,9 +419,10 @@ def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def check_vector_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """A vector env's actions as float32 ``(num_envs, *action_shape)``: no reshaping of flat or transposed
-    arrays (which would scramble actions across sub-envs), no NaN/inf; errors name the sub-env."""
-    arr = np.asarray(actions, dtype=np.float32)
+    """A vector env's actions as a float array ``(num_envs, *action_shape)`` in their own float dtype
+    (:func:`as_action_array`): no reshaping of flat or transposed arrays (which would scramble actions
+    across sub-envs), no NaN/inf; errors name the sub-env."""
+    arr = as_action_array(actions)
     if arr.shape != shape:
         hint = " (transposed?)" if arr.shape == shape[::-1] else ""
         raise ValueError(f"actions must have shape {shape} (one row per sub-env), got {arr.shape}{hint}")

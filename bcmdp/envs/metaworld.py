@@ -34,13 +34,12 @@ from bcmdp._errors import RenderingUnavailable, unknown
 from bcmdp.context import CONTEXT_KWARGS, TaskContexts
 from bcmdp.envs.common import (
     N_VARIATIONS,
-    RESET_OPTIONS,
     Settings,
     TaskSampler,
     check_action,
     check_goals,
     check_normalize_reward,
-    check_options,
+    check_reset_options,
     check_vector_strategy,
     checked_keywords,
     env_settings,
@@ -95,7 +94,10 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
 
     Meta-World declares goal bounds of [0, 0] and clips step observations (not reset ones) to the
     task's ``goal_space``; here the goal bounds are the union of each task's goal space and the goals
-    its reset observations show over all 50 variations.
+    its reset observations show over all 50 variations. A goal coordinate that is one value ``c`` for
+    every variation (assembly's goal height, for one) gets the bounds one float32 step either side of
+    ``c``: Gymnasium's and Stable-Baselines3's env checkers warn about a Box dimension whose low equals
+    its high, and a float32 copy of the space keeps the two apart.
     """
     hand = SawyerXYZEnv._HAND_SPACE
     block_low = np.concatenate([hand.low, [-1.0], np.full(14, -np.inf)])
@@ -107,6 +109,10 @@ def state_space(tasks: Iterable[str]) -> spaces.Box:
         goals = entry["reset_obs"][:, GOAL_SLICE]
         goal_low = np.minimum(goal_low, np.minimum(entry["goal_space"][0], goals.min(axis=0)))
         goal_high = np.maximum(goal_high, np.maximum(entry["goal_space"][1], goals.max(axis=0)))
+    fixed = goal_low == goal_high
+    value = goal_low[fixed].astype(np.float32)
+    goal_low[fixed] = np.nextafter(value, np.float32(-np.inf))
+    goal_high[fixed] = np.nextafter(value, np.float32(np.inf))
     low = np.concatenate([block_low, block_low, goal_low])
     high = np.concatenate([block_high, block_high, goal_high])
     return spaces.Box(low, high, dtype=np.float64)
@@ -339,8 +345,8 @@ class MetaWorldBCMDP(gym.Env):
 
     # -- gymnasium API ----------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = check_reset_options(options, self.suite)  # before anything changes
         super().reset(seed=seed)
-        options = check_options(options, RESET_OPTIONS)
         if seed is not None:
             self.sampler.reseed()
         self._goal_seed = goal_seed_after_reset(self._goal_seed, seed, options, self.goals, self.np_random)

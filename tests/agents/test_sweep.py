@@ -18,6 +18,8 @@ import pytest
 import torch
 
 from agents.checkpoint import load_checkpoint
+from agents.policy import RUN_LOADER
+from agents.policy_file import POLICY_FILE, is_policy_file
 from agents.sweep import engine
 from agents.sweep.cli import main
 from agents.sweep.grid import (
@@ -30,10 +32,20 @@ from agents.sweep.grid import (
     parse_budget,
     parse_seeds,
 )
-from agents.sweep.paper import CARE, MT_SAC, paper_row, paper_table
-from agents.sweep.report import BETTER, WORSE, _marker, write_sweep_report
+from agents.sweep.paper import (
+    CARE,
+    MT_SAC,
+    MT_SAC_ONE_HOT,
+    NOT_IN_PAPER,
+    TABLES,
+    paper_row,
+    paper_table,
+    system,
+)
+from agents.sweep.report import BETTER, WORSE, _marker, tables, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
+from bcmdp.evaluation import variation_schedule
 
 ray = pytest.importorskip("ray")
 
@@ -180,7 +192,10 @@ def test_budgets_and_seeds_parse():
     assert [parse_budget(b) for b in ("100k", "2M", 1500, "0.5M")] == [100_000, 2_000_000, 1500, 500_000]
     assert [budget_name(n) for n in (100_000, 2_000_000, 1500)] == ["100k", "2M", "1500"]
     assert parse_seeds(["0-2", "5,7", 1]) == (0, 1, 2, 5, 7)
-    for bad in ("0", "-3", "1e3"):
+    # exact, never through a float (which made this 99,999,999,999,999,991,433,150,857,216)
+    assert parse_budget("99999999999999999999999M") == 99_999_999_999_999_999_999_999 * 10**6
+    assert parse_budget("0.000001M") == 1 and budget_name(parse_budget("12345678901234567890k")).endswith("k")
+    for bad in ("0", "-3", "1e3", "0.0000001M"):
         with pytest.raises(GridError):
             parse_budget(bad)
 
@@ -189,7 +204,10 @@ def test_paper_numbers_and_markers():
     table = paper_table("bcmdp/MT10-v0", "all", 100_000)
     assert table is not None and table.label == "table::mt10::care_100k"
     assert paper_row(table, "care-mtrl-mt10").system == CARE and paper_row(table, "care-mt10").mean == 0.36
-    assert paper_row(table, "sac-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    # the paper's multi-task SAC is the state-only network; the one-hot id is a row the paper lacks
+    assert paper_row(table, "sac-notask-mt10") == table.row(MT_SAC) and table.row(MT_SAC).marked
+    assert paper_row(table, "sac-mt10") is None and system("sac-mt10") == MT_SAC_ONE_HOT in NOT_IN_PAPER
+    assert all(t.row(MT_SAC_ONE_HOT) is None for t in TABLES)
     assert paper_table("bcmdp/Toy-v0", "all", 100_000) is None
     assert paper_table("bcmdp/MT10-ZS-v0", "test", 2_000_000).row(CARE).mean == 0.3
     # the reference first: `*` when it is better, `°` when the row is, nothing when the test says neither
@@ -240,7 +258,9 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
     export(root, tmp_path / "exported")
     shutil.copytree(runs[0].path, plain)
     (plain / "cell.json").unlink()
-    assert not (tmp_path / "exported" / runs[0].path.relative_to(root) / "checkpoint.pt").exists()
+    exported = tmp_path / "exported" / runs[0].path.relative_to(root)
+    assert not (exported / "checkpoint.pt").exists()
+    assert is_policy_file(exported / POLICY_FILE) and RUN_LOADER.claims(str(exported))  # its final policy
     assert [r.method for r in find_runs(tmp_path / "plain")] == [runs[0].method]
     assert len(find_runs(tmp_path / "exported")) == 4
     # a hand-started run's wall time comes from its training log, never from its evaluations alone
@@ -360,6 +380,97 @@ def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_
     )
 
 
+def test_runs_of_other_context_settings_get_tables_of_their_own():
+    """Runs of one experiment whose context differs (the MT10 records with bcmdp's own text and model)
+    are measured on other observations: never one table, and the titles say what differs."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10"
+    found = tables(find_runs(records))
+    assert len(found) == 2 and len({t.slug for t in found}) == 2
+    by_text = {t.comparison.env_settings["descriptions"]: t for t in found}
+    former = "+actor_attention=shared+target_context=copy"  # care-mtrl runs made before its switches
+    bcmdp_context = ["care-mt10+bcmdp-context", f"care-mtrl-mt10+bcmdp-context{former}"]
+    assert sorted(by_text["bcmdp"].runs) == bcmdp_context
+    assert sorted(by_text["mtrl"].runs) == ["care-mt10", f"care-mtrl-mt10{former}", "sac-mt10"]
+    assert by_text["bcmdp"].title.endswith(
+        "experiment 'paper' (descriptions 'bcmdp', embedding_model 'all-MiniLM-L6-v2')"
+    )
+
+
+def test_a_run_copied_under_another_seed_is_refused(tmp_path, capsys):
+    """A run folder copied and its seed edited (config and records) is the same episodes under a seed
+    that draws other goals: refused, naming both records, instead of tabled as a second seed."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-toy"
+    run = next(r for r in find_runs(records) if r.env_id == "bcmdp/Toy-v0")
+    root = tmp_path / "runs"
+    original = root / run.path.relative_to(records)
+    shutil.copytree(run.path, original)
+    copy = original.with_name(f"s{run.seed + 7}")
+    shutil.copytree(original, copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["train"]["seed"] += 7
+    (copy / "config.json").write_text(json.dumps(config))
+    for path in copy.glob("eval-*.json"):
+        record = json.loads(path.read_text())
+        record["seed"] += 7
+        path.write_text(json.dumps(record))
+    assert main(["report", str(root), "--out", str(tmp_path / "report"), "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ") and "one is a copy of the other" in err
+    assert str(original / "eval-all.json") in err and str(copy / "eval-all.json") in err
+
+
+def _table_rows(md: str) -> dict[str, list[str]]:
+    rows = [line.strip("|").split(" | ") for line in md.splitlines() if line.startswith("| ")]
+    return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}
+
+
+def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
+    """The committed MT10 records: the best over training at the paper's cadence (every 10,000 steps) and
+    at the released loop's (every 30,000), from the same records, each marked as biased upward (3 seeds,
+    not 10); ``sac-mt10`` set beside no paper row."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10"
+    md = write_sweep_report([records], tmp_path, plots=False).read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| method"))
+    assert "best mean over training, every 10,000 steps (the paper's cadence) | at step" in header
+    assert "best mean over training, every 30,000 steps (the released loop's) | at step" in header
+    rows = _table_rows(md)
+    care, sac = rows["care-mt10 (ref)"], rows["sac-mt10"]
+    assert care[1] == "3" and care[2:6] == ["0.37 ± 0.033 †", "100,050", "0.27 ± 0.033 †", "90,000"]
+    assert sac[1] == "3" and sac[2:6] == ["0.37 ± 0.067 †", "60,000", "0.37 ± 0.067 †", "60,000"]
+    assert sac[-1] == "none: Multi-task SAC + one-hot id (not in the paper)"
+    assert care[-1] == "0.36 ± 0.035 (CARE (SAC + Metadata + ME))"
+    assert "† Best over training over fewer than 10 seeds: biased upward against the CARE paper's" in md
+
+
+def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tmp_path):
+    """The committed care-mtrl-mt10 records ran before the preset took the released code's actor
+    attention and target context (their config.json lacks both fields): a run of today's preset is
+    reported apart from them, never as one more seed."""
+    records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10" / "MT10-v0"
+    old = records / "care-mtrl-mt10" / "paper" / "100k"
+    root = tmp_path / "runs"
+    for seed in ("s0", "s1"):
+        shutil.copytree(old / seed, root / "MT10-v0" / "care-mtrl-mt10" / "paper" / "100k" / seed)
+    new = root / "MT10-v0" / "care-mtrl-mt10" / "paper" / "100k" / "s2"
+    shutil.copytree(old / "s0", new)
+    config = json.loads((new / "config.json").read_text())
+    config["train"]["seed"] = 2
+    config["agent"].update(actor_attention="untrained", target_context="online")  # as a new run writes it
+    (new / "config.json").write_text(json.dumps(config))
+    record = json.loads((new / "eval-all.json").read_text())
+    record["seed"] = 2
+    p = record["protocol"]
+    drawn = variation_schedule([t["task_id"] for t in record["tasks"]], p["episodes_per_task"], 2, p["goals"])
+    for task, variations in zip(record["tasks"], drawn.tolist()):
+        task["variations"] = variations  # the goals seed 2 draws, so not a copy of seed 0's record
+    (new / "eval-all.json").write_text(json.dumps(record))
+    runs = {r.seed: r.method for r in find_runs(root)}
+    former = "care-mtrl-mt10+actor_attention=shared+target_context=copy"
+    assert runs == {0: former, 1: former, 2: "care-mtrl-mt10"}
+    rows = _table_rows(write_sweep_report([root], tmp_path / "report", plots=False).read_text())
+    assert rows[former][1] == "2" and rows["care-mtrl-mt10 (ref)"][1] == "1"
+
+
 def test_runs_short_of_their_budget_are_listed_not_tabled_unless_asked(tmp_path):
     records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-toy"
     run = find_runs(records)[0]
@@ -462,3 +573,38 @@ def test_batch_seeds_trains_a_cells_seeds_in_one_process_with_the_same_records(l
 
 def _successes(run_dir: Path) -> list[tuple[str, int]]:
     return [(t["task"], t["successes"]) for t in json.loads((run_dir / "eval-all.json").read_text())["tasks"]]
+
+
+def test_the_sweep_shows_which_cells_are_evaluating_and_how_far(tmp_path):
+    """A cell's bar of env steps stands still while its trainer evaluates; the sweep's status line
+    names the cell, the split and the episodes done, read from the trainer's own progress file."""
+    from agents.trainer import Trainer
+    from tests._runs import tiny_config
+
+    (cell,) = expand([tiny_grid(presets=("care-toy",), seeds=(0,))])
+    p = engine.plan_cells([cell], tmp_path)[0]
+    trainer = Trainer(tiny_config(p.run_dir), quiet=True)
+    assert engine.evaluating([p]) == []
+    trainer._evaluation_progress("all")(0, None)
+    assert engine.evaluating([p]) == [f"{cell.name}: evaluating all 0/?"]
+    trainer._evaluation_progress("all")(12, 24)
+    assert engine.evaluating([p]) == [f"{cell.name}: evaluating all 12/24"]
+    trainer.run()  # its evaluations end with the file saying it is not evaluating
+    trainer.close()
+    assert engine.evaluating([p]) == []
+
+
+def test_help_lists_every_command_with_a_line(capsys):
+    from agents.sweep.cli import COMMANDS
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert set(COMMANDS) == {"run", "report", "export", "adopt"}
+    for name, line in COMMANDS.items():
+        assert f"  {name:8s}{line}" in out.splitlines()
+    for name in ("report", "export", "adopt"):  # each command's own help answers too
+        with pytest.raises(SystemExit):
+            main([name, "--help"])
+        assert f"usage: python -m agents.sweep {name}" in capsys.readouterr().out

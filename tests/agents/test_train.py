@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -323,3 +327,60 @@ def test_a_sac_run_writes_no_meaningless_similarity_figure(tmp_path):
     assert main([*argv, "--set", "num_threads=1", "--set", "buffer_capacity=2400"]) == 0
     assert (run / "interpret.json").is_file()
     assert not (run / "similarity.png").exists() and not (run / "attention.png").exists()
+
+
+def test_the_progress_bar_follows_each_evaluation_and_ends_on_the_final_one(tmp_path, capsys):
+    """While it evaluates, the bar says which split and how many episodes are done; after the final
+    evaluation its last line shows that evaluation's success (not the one before it)."""
+    from agents.run_folder import PROGRESS_FILE
+    from agents.trainer import Trainer
+
+    run = tmp_path / "run"
+    cfg = tiny_config(run, steps_per_task=100, eval_every=50, eval_episodes=2, progress=True)
+    trainer = Trainer(cfg)
+    summary = trainer.run()
+    trainer.close()
+    err = capsys.readouterr().err
+    assert "evaluating=all" in err and "evaluating=all 12/24 episodes" in err
+    final = err.rindex("evaluating=all 24/24 episodes")  # the final evaluation's last round
+    after = err[final:].split("\r")[1:]  # the redraws after it
+    assert after and all(f"eval_succ={summary['success']:.2f}" in line for line in after)
+    assert "evaluating" not in after[-1]
+    assert [int(r["step"]) for r in _rows(run / "eval.csv")] == [0, 50, 100]
+    progress = json.loads((run / PROGRESS_FILE).read_text())
+    assert progress == {"step": 100, "total_steps": 100, "evaluating": None}
+
+
+def test_the_trainers_notices_are_plain_lines(tmp_path, capsys, monkeypatch):
+    """A notice of the trainer's (here: TensorBoard missing, made so by hiding its module) prints as one
+    line ``python -m agents.train: warning: ...`` rather than a Python warning with its source."""
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # `import` of it now fails
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "care-toy", "--steps-per-task", "50", "--eval-every", "0"]
+    argv += ["--eval-episodes", "1", "--run-dir", str(tmp_path / "r"), "--no-progress", "--no-interpret"]
+    assert main([*argv, *TINY]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert "python -m agents.train: warning: tensorboard is not installed; logging to CSV only" in err
+    assert not [line for line in err if "UserWarning" in line or "run_log.py" in line]
+
+
+@pytest.mark.slow
+def test_the_documented_metaworld_check_trains_and_its_numbers_move(tmp_path):
+    """docs/training.md's "A Meta-World check in minutes", run as written: CARE on MT10 evaluates at
+    steps 0, 300, ..., 1500, its policy changes between evaluations (the random phase ends at 150), its
+    temperature falls and its critics' values rise (success is not asserted: at this budget it hinges on
+    the CPU's rounding)."""
+    doc = (Path(__file__).parents[2] / "docs" / "training.md").read_text()
+    (command,) = [line for line in doc.splitlines() if "--run-dir runs/mt10-check" in line]
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, check=True, capture_output=True)
+    run = tmp_path / "runs" / "mt10-check"
+    evals = _rows(run / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [0, 300, 600, 900, 1200, 1500]
+    returns = [float(r["all/return"]) for r in evals]
+    assert all(a != b for a, b in zip(returns, returns[1:])), returns  # a new policy at every evaluation
+    train = _rows(run / "train.csv")
+    alpha = [float(r["alpha_mean"]) for r in train]
+    q = [float(r["q_mean"]) for r in train if r.get("q_mean")]
+    assert float(train[0]["updates_per_s"]) == 0 and all(float(r["updates_per_s"]) > 0 for r in train[1:])
+    assert alpha == sorted(alpha, reverse=True) and alpha[-1] < 0.8 * alpha[0], alpha
+    assert len(q) == len(train) - 1 and q[-1] > 2 * q[0], q
