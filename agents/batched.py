@@ -90,8 +90,17 @@ def _each_seed(info: Any, in_dims: Sequence[int | None], fn: Callable[..., torch
 
 @torch.library.register_vmap("bcmdp::seeds_baddbmm")
 def _seeds_baddbmm_vmap(info: Any, in_dims: Sequence[int | None], bias, x, weight):  # type: ignore[no-untyped-def]
-    if weight.device.type == "cpu":
-        return _each_seed(info, in_dims, torch.baddbmm, bias, x, weight)
+    return _each_seed(info, in_dims, torch.baddbmm, bias, x, weight)
+
+
+@torch.library.custom_op("bcmdp::stacked_baddbmm", mutates_args=())
+def _stacked_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return torch.baddbmm(bias, x, weight)
+
+
+@torch.library.register_vmap("bcmdp::stacked_baddbmm")
+def _stacked_baddbmm_vmap(info: Any, in_dims: Sequence[int | None], bias, x, weight):  # type: ignore[no-untyped-def]
+    """One fused baddbmm over seeds x members (vmap's own rule would add the bias after a bmm)."""
     k = info.batch_size
     a, b, c = (
         t.movedim(d, 0) if d is not None else t.expand(k, *t.shape)
@@ -114,8 +123,9 @@ def _seeds_matmul_vmap(info: Any, in_dims: Sequence[int | None], a, b):  # type:
 
 
 class _SeedKernels(torch.overrides.TorchFunctionMode):
-    """Routes the vmapped networks' products through the ops above: ``baddbmm`` everywhere, ``linear``
-    and ``matmul`` on the CPU (``each_seed``)."""
+    """Routes the vmapped networks' products through the ops above: ``baddbmm`` through each seed's own
+    (``each_seed``, the CPU's default) or one stacked product, ``linear`` and ``matmul`` through each
+    seed's own with ``each_seed`` (else vmap's batched rules)."""
 
     def __init__(self, each_seed: bool) -> None:
         super().__init__()
@@ -127,7 +137,7 @@ class _SeedKernels(torch.overrides.TorchFunctionMode):
         if not batched or kwargs:
             return func(*args, **kwargs)
         if func is torch.baddbmm and len(args) == 3:
-            return _seeds_baddbmm(*args)
+            return (_seeds_baddbmm if self.each_seed else _stacked_baddbmm)(*args)
         if self.each_seed and func is torch.nn.functional.linear:
             return _seeds_linear(*args, *([None] if len(args) == 2 else []))
         if self.each_seed and func in (torch.matmul, torch.Tensor.__matmul__):
@@ -209,7 +219,7 @@ class SeedBatch:
     agent's tensors into views of the stacks; from then on :meth:`update` and :meth:`act` serve all
     seeds, and each agent keeps serving its own seed (evaluation, ``state_dict``)."""
 
-    def __init__(self, agents: Sequence[SACAgent]) -> None:
+    def __init__(self, agents: Sequence[SACAgent], each_seed: bool | None = None) -> None:
         if not agents:
             raise ValueError("SeedBatch needs at least one agent")
         self.agents = list(agents)
@@ -235,9 +245,10 @@ class SeedBatch:
             for name, _ in self.bound[0].named_buffers()
         }
         self.log_alpha = self._stack("log_alpha", [a.log_alpha for a in agents], template.log_alpha)
-        self.each_seed = self.device.type == "cpu"
-        """Run each seed's products, Adam and Polyak steps on its own tensors (the CPU: bit for bit the
-        seed's run alone), or all seeds' at once (a GPU, where batching is what makes seeds cheap)."""
+        self.each_seed = self.device.type == "cpu" if each_seed is None else each_seed
+        """Run each seed's products, Adam and Polyak steps on its own tensors (by default on the CPU: bit
+        for bit the seed's run alone), or all seeds' at once (by default on a GPU, where batching is what
+        makes seeds cheap; ``each_seed=False`` runs that path on the CPU too, as its test does)."""
         name_of = {id(p): n for n, p in names.items()}
         name_of[id(template.log_alpha)] = "log_alpha"
         self.optimizers = {

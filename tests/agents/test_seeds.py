@@ -249,18 +249,15 @@ def test_two_seeds_together_train_as_two_alone_on_mt10(tmp_path):
 TOY_PRESETS = sorted(name for name in PRESETS if name.endswith("-toy") and not name.startswith("pcgrad"))
 
 
-@pytest.mark.parametrize("preset", TOY_PRESETS)
-def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
-    """Each method of the registry (but PCGrad, refused above): two seeds' batched updates and their
-    vmapped exploration (the GPU path, run here on the CPU) against each seed's own."""
+def _toy_agents_and_buffers(preset, seeds):
+    """Each seed's agent built twice (to train alone and in a batch), its replay buffer of 10 random steps
+    and its first observation, on the toy suite."""
     env = gym.make_vec("bcmdp/Toy-v0")
     spaces_ = (env.single_observation_space, env.single_action_space)
-    alone = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in (0, 1)]
-    together = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in (0, 1)]
-    batch = SeedBatch(together)
-    cfg = alone[0].config
+    alone = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in seeds]
+    together = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in seeds]
     buffers, obs = [], []
-    for s in (0, 1):
+    for s in seeds:
         buf = ReplayBuffer(*spaces_, capacity=2400)
         o, _ = env.reset(seed=s)
         obs.append(o)
@@ -274,9 +271,25 @@ def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
             buf.add(o, a, r, o2, term)
             o = o2
         buffers.append(buf)
-    stratified = cfg.batch_sampling == "per_task"
+    env.close()
+    return alone, together, buffers, obs
+
+
+def _batches(buffers, update, config):
+    return [
+        b.sample(np.random.default_rng([s, update]), 8, config.batch_sampling == "per_task")
+        for s, b in enumerate(buffers)
+    ]
+
+
+@pytest.mark.parametrize("preset", TOY_PRESETS)
+def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
+    """Each method of the registry (but PCGrad, refused above): two seeds' batched updates and their
+    vmapped exploration (the GPU path, run here on the CPU) against each seed's own."""
+    alone, together, buffers, obs = _toy_agents_and_buffers(preset, (0, 1))
+    batch = SeedBatch(together)
     for u in range(3):
-        batches = [b.sample(np.random.default_rng([s, u]), 8, stratified) for s, b in enumerate(buffers)]
+        batches = _batches(buffers, u, alone[0].config)
         theirs = [agent.update(b) for agent, b in zip(alone, batches)]
         ours = batch.update(batches)
         for a, b in zip(theirs, ours):
@@ -291,7 +304,56 @@ def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
     acts = batch.act(obs)
     for k in (0, 1):
         np.testing.assert_allclose(acts[k], alone[k].act(obs[k]), rtol=RTOL, atol=ATOL)
-    env.close()
+
+
+STACKED_RTOL, STACKED_ATOL = 1e-4, 1e-5
+"""How far a seed of the stacked path (the GPU's: one batched product over all seeds, one Adam and one
+Polyak step over the stacked tensors) may be from the seed alone after 5 updates. A batched product sums
+in another order than a seed's own, so each product differs by a few float32 ulps (about 1e-7
+relative), which 5 Adam steps carry into the parameters. Measured on this EPYC over the 11 toy methods,
+3 seeds: at most 2.4e-7 absolute in any loss or metric (3.5e-6 relative, on a metric near zero) and
+3.2e-6 absolute in any parameter; the bounds leave 3x room or more. Training one seed on another seed's
+batch (the control below) moves them by far more."""
+
+
+@pytest.mark.parametrize("preset", TOY_PRESETS)
+def test_the_stacked_gpu_path_run_on_the_cpu_matches_three_seeds_alone(preset):
+    """``SeedBatch(each_seed=False)`` forces on the CPU what a GPU runs (products, Adam and Polyak steps
+    over the stacked tensors, exploration in one vmapped forward): three seeds' losses, metrics and
+    parameters after 5 updates, and their actions, against each seed trained alone."""
+    seeds = (0, 1, 2)
+    alone, together, buffers, obs = _toy_agents_and_buffers(preset, seeds)
+    batch = SeedBatch(together, each_seed=False)
+    assert not batch.each_seed and batch.vmapped_act
+    updates = [_batches(buffers, u, alone[0].config) for u in range(5)]
+    for batches in updates:
+        theirs = [agent.update(b) for agent, b in zip(alone, batches)]
+        ours = batch.update(batches)
+        for a, b in zip(theirs, ours):
+            assert a.keys() == b.keys() and {"critic_loss", "actor_loss"} <= set(a)
+            torch.testing.assert_close(
+                torch.stack(list(b.values())),
+                torch.stack(list(a.values())),
+                rtol=STACKED_RTOL,
+                atol=STACKED_ATOL,
+            )
+    for k in range(len(seeds)):
+        for name, value in alone[k].state_dict()["nets"].items():
+            torch.testing.assert_close(
+                together[k].state_dict()["nets"][name], value, rtol=STACKED_RTOL, atol=STACKED_ATOL
+            )
+    acts = batch.act(obs)
+    for k in range(len(seeds)):
+        np.testing.assert_allclose(acts[k], alone[k].act(obs[k]), rtol=STACKED_RTOL, atol=STACKED_ATOL)
+    # the control: seed 1 trained on seed 0's batches is outside the bounds
+    control, _, _, _ = _toy_agents_and_buffers(preset, (1,))
+    for batches in updates:
+        control[0].update(batches[0])
+    with pytest.raises(AssertionError):
+        for name, value in alone[1].state_dict()["nets"].items():
+            torch.testing.assert_close(
+                control[0].state_dict()["nets"][name], value, rtol=STACKED_RTOL, atol=STACKED_ATOL
+            )
 
 
 def test_ctrl_c_stops_every_seed_at_one_episode_boundary_with_its_checkpoint(tmp_path):
