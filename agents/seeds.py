@@ -15,9 +15,11 @@ concurrently and each one's code runs in the order it runs alone.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -249,6 +251,7 @@ class SeedTrainer:
             raise ValueError("each seed of a batch needs its own seed and run folder")
         self.quiet = quiet
         self.trainers: list[Trainer] = []
+        before = FolderSnapshot([Path(c.run_dir) for c in cfgs if c.run_dir])
         try:
             for k, cfg in enumerate(cfgs):
                 hook = None if on_update is None else _seed_hook(on_update, k)
@@ -272,6 +275,7 @@ class SeedTrainer:
             self.agents = SeedBatch([t.agent for t in self.trainers])
         except BaseException:
             self.close()
+            before.take_back()  # a refused batch leaves the folders as they were
             raise
         self.k = len(self.trainers)
         self.lockstep = Lockstep(self.k)
@@ -372,6 +376,33 @@ class SeedTrainer:
     def close(self) -> None:
         for t in self.trainers:
             t.close()
+
+
+class FolderSnapshot:
+    """Which of ``folders`` (and of their parents) exist, and what each holds, before an attempt to build
+    a batch, so that a refused attempt can take back what it added."""
+
+    def __init__(self, folders: Sequence[Path]) -> None:
+        self.entries = {f: set(os.listdir(f)) if f.is_dir() else None for f in folders}
+        parents = {p for f in folders for p in (f.parent, *f.parent.parents) if not p.exists()}
+        self.made_parents = sorted(parents, key=lambda p: len(p.parts), reverse=True)
+
+    def take_back(self) -> None:
+        """Delete what was added since: a folder that did not exist, or the new entries of one that did,
+        then the parents that did not exist if nothing else is in them."""
+        for folder, before in self.entries.items():
+            if before is None:
+                shutil.rmtree(folder, ignore_errors=True)
+                continue
+            for name in set(os.listdir(folder)) - before if folder.is_dir() else ():
+                path = folder / name
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    path.unlink(missing_ok=True)
+        for parent in self.made_parents:
+            with contextlib.suppress(OSError):  # not empty: something else is in it now
+                parent.rmdir()
 
 
 def _standalone_agent(config: Any, spaces: tuple[Any, Any], state: dict[str, Any], device: str) -> Any:

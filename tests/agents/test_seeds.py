@@ -212,6 +212,23 @@ def test_the_cli_refuses_what_it_cannot_batch_in_one_line(tmp_path, capsys, extr
     assert says in err and len(err.splitlines()) == 1 and err.startswith("error: ")
 
 
+def test_a_refused_seeds_run_leaves_no_run_folders_behind(tmp_path, capsys):
+    """A method that cannot batch is refused once every seed's trainer is built (their folders locked,
+    their logs opened): what the attempt made is taken back, and a folder that was there keeps what it
+    held, so the same command with another method starts cleanly."""
+    argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "pcgrad-toy", "--steps-per-task", "50", "--no-progress"]
+    fresh = tmp_path / "new" / "runs"
+    assert main([*argv, "--seeds", "0-1", "--run-dir", str(fresh)]) == 2
+    assert not (tmp_path / "new").exists()
+    there = tmp_path / "there"
+    (there / "s1").mkdir(parents=True)
+    (there / "notes.txt").write_text("mine")
+    assert main([*argv, "--seeds", "0-2", "--run-dir", str(there)]) == 2
+    assert sorted(p.relative_to(there).as_posix() for p in there.rglob("*")) == ["notes.txt", "s1"]
+    assert "PCGrad" in capsys.readouterr().err
+    assert main([*argv[:3], "sac-toy", *argv[4:], "--seeds", "0-1", "--run-dir", str(there)]) == 0
+
+
 def test_a_method_that_cannot_batch_is_refused_before_training(tmp_path):
     with pytest.raises(SeedBatchError, match="PCGrad"):
         SeedTrainer([_config(tmp_path / f"s{s}", seed=s, agent="pcgrad-toy") for s in (0, 1)], quiet=True)
