@@ -26,6 +26,7 @@ Methods whose gradient rule is not the gradient of a per-seed objective (PCGrad'
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,7 @@ from torch import nn
 
 from agents.common.buffer import Batch
 from agents.sac.agent import SACAgent, finish_update
+from agents.sac.config import SACConfig
 from agents.sac.losses import soft_q_target, squashed_gaussian, temperature_loss
 from agents.sac.parts import LOSSES, GradientRule
 
@@ -163,26 +165,46 @@ class _Bound(nn.Module):
         return fn(*args)
 
 
+@dataclass(frozen=True)
+class BatchRefusal:
+    """Why the seeds of a method or setting cannot train as one batch, and what to do instead."""
+
+    why: str
+    fix: str
+
+    def __str__(self) -> str:
+        return f"{self.why}: {self.fix}"
+
+
+def batch_refusal(config: SACConfig, gradient: GradientRule) -> BatchRefusal | None:
+    """Why the batched update cannot run the seeds of ``config`` (an agent config whose gradient rule is
+    ``gradient``) exactly as alone, or None when it can."""
+    if config.compile_mode is not None:
+        return BatchRefusal(
+            f"--seeds runs the networks under torch.func.vmap, which compile_mode={config.compile_mode!r} "
+            "does not support here",
+            "drop --set compile_mode, or train the seeds as separate runs",
+        )
+    if type(gradient).objective is GradientRule.objective:
+        return BatchRefusal(
+            f"{config.name}'s gradient rule ({type(gradient).__name__}) is not the gradient of one "
+            "objective per seed, so its seeds cannot share one backward",
+            "train them as separate runs (without --seeds)",
+        )
+    if config.name == "sac-single" and config.batch_sampling != "per_task":
+        return BatchRefusal(
+            "sac-single with --seeds needs batch_sampling=per_task (its per-task networks sort each "
+            "seed's batch by task, which the seeds can share only when every batch has the same tasks)",
+            "drop --set batch_sampling",
+        )
+    return None
+
+
 def check_batchable(agent: SACAgent) -> None:
     """Refuse a method or setting the batched update cannot run exactly (:class:`SeedBatchError`)."""
-    cfg = agent.config
-    if cfg.compile_mode is not None:
-        raise SeedBatchError(
-            f"--seeds runs the networks under torch.func.vmap, which compile_mode={cfg.compile_mode!r} does "
-            "not support here: drop --set compile_mode, or train the seeds as separate runs"
-        )
-    if type(agent.gradient).objective is GradientRule.objective:
-        raise SeedBatchError(
-            f"{cfg.name}'s gradient rule ({type(agent.gradient).__name__}) is not the gradient of one "
-            "objective per seed, so its seeds cannot share one backward: train them as separate runs "
-            "(without --seeds)"
-        )
-    if cfg.name == "sac-single" and cfg.batch_sampling != "per_task":
-        raise SeedBatchError(
-            "sac-single with --seeds needs batch_sampling=per_task (its per-task networks sort each "
-            "seed's batch by task, which the seeds can share only when every batch has the same tasks): "
-            "drop --set batch_sampling"
-        )
+    refusal = batch_refusal(agent.config, agent.gradient)
+    if refusal is not None:
+        raise SeedBatchError(str(refusal))
 
 
 class _SeedAdam:

@@ -3,7 +3,8 @@
 
 Cells group when they are the same cell but for the seed, sit in one folder (``.../s<seed>``, the
 layout of :attr:`Cell.path`), and are at the same point: all to be started, or all to be resumed from
-the same step. Any other cell, and a group of one, runs alone as before. A group's trainer writes its
+the same step. Any other cell, a group of one, and every cell of a method whose seeds cannot share one
+batch (:func:`refusal`: PCGrad) runs alone as before. A group's trainer writes its
 output to ``seeds.log`` in the group's folder; when it ends, each cell's ``cell.log`` gets that output and
 its ``cell.json`` the group's outcome (the trainer stops or fails its seeds together).
 """
@@ -14,17 +15,39 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from agents.batched import BatchRefusal, batch_refusal
+from agents.common.config import apply_overrides
+from agents.common.spaces import ObsSpec
+from agents.envs import train_suite
+from agents.registry import METHODS, get_config, preset_for
+from agents.sac.parts import MeanGradient
+from agents.sweep.grid import Cell
 from agents.sweep.state import Plan
 
 GROUP_LOG = "seeds.log"
 """The output of a group's trainer, in the group's folder (each cell's ``cell.log`` gets it at the end)."""
 
 
+def refusal(cell: Cell) -> BatchRefusal | None:
+    """Why the seeds of ``cell``'s method cannot train as one batch (:func:`agents.batched.batch_refusal`
+    of its agent config and its method's gradient rule, as the trainer would build them), or None."""
+    cfg = cell.config(started=True)
+    suite = train_suite(cfg.env_id, cfg.task)
+    config = apply_overrides(get_config(preset_for(cfg.agent, suite)), cfg.agent_overrides)
+    spec = ObsSpec(1, len(suite.tasks), 1, action_dim=1, action_low=(-1.0,), action_high=(1.0,))
+    parts = METHODS[config.name].build(spec, config)  # the gradient rule does not depend on the sizes
+    return batch_refusal(config, parts.gradient or MeanGradient())
+
+
 def seed_groups(plans: Sequence[Plan]) -> list[list[Plan]]:
-    """The plans that run, in groups that can train as one batch (in the plans' order)."""
+    """The plans that run, in groups that can train as one batch (in the plans' order); a cell whose
+    method cannot batch (:func:`refusal`) is a group of its own."""
     groups: dict[str, list[Plan]] = {}
     for p in plans:
         if not p.runs:
+            continue
+        if refusal(p.cell) is not None:
+            groups[f"alone#{p.run_dir}"] = [p]
             continue
         identity = {k: v for k, v in p.cell.identity().items() if k != "seed"}
         resume = p.action == "resume"
@@ -33,6 +56,24 @@ def seed_groups(plans: Sequence[Plan]) -> list[list[Plan]]:
             key += f"#{p.run_dir}"
         groups.setdefault(key, []).append(p)
     return list(groups.values())
+
+
+def describe_groups(plans: Sequence[Plan]) -> list[str]:
+    """What ``--batch-seeds`` does with the plans that run: a line per group of seeds trained in one
+    process, and one per folder of seeds that run one per process because their method cannot batch."""
+    lines, alone = [], {}
+    for group in seed_groups(plans):
+        first = group[0].cell
+        seeds = ",".join(str(p.cell.seed) for p in group)
+        if len(group) > 1:
+            lines.append(f"batched: seeds {seeds} of {first.path.parent} in one process")
+            continue
+        why = refusal(first)
+        if why is not None:
+            alone.setdefault(first.path.parent, (why, []))[1].append(str(first.seed))
+    for folder, (why, seeds_alone) in alone.items():
+        lines.append(f"one per process: seeds {','.join(seeds_alone)} of {folder}, since {why.why}")
+    return lines
 
 
 def group_spec(group: Sequence[Plan], threads: int, cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from agents.policy_file import POLICY_FILE
 from agents.sweep import engine
+from agents.sweep.batch import describe_groups
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
 from agents.sweep.results import ResultsError, adopt, export
@@ -97,7 +98,8 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--batch-seeds",
         action="store_true",
-        help="train the cells that differ only in their seed in one process per group (agents.train --seeds)",
+        help="train the cells that differ only in their seed in one process per group (agents.train "
+        "--seeds); a method that cannot batch (PCGrad) runs its seeds one per process",
     )
     return p
 
@@ -169,6 +171,9 @@ def cmd_run(argv: Sequence[str]) -> int:
         + ", ".join(f"{n} {a}" for a, n in sorted(counts.items())),
         flush=True,
     )
+    if args.batch_seeds:
+        for line in describe_groups(plans):
+            print(f"--batch-seeds {line}", flush=True)
     if args.dry_run:
         return 0
     try:

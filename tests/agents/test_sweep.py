@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -569,6 +570,28 @@ def test_batch_seeds_trains_a_cells_seeds_in_one_process_with_the_same_records(l
     # a rerun with --batch-seeds finds both finished and starts nothing
     again = engine.plan_cells(expand([grid]), tmp_path / "batched")
     assert [p.action for p in again] == ["finished", "finished"]
+
+
+def test_batch_seeds_runs_a_method_that_cannot_batch_one_seed_per_process(local_ray, tmp_path, capsys):
+    """PCGrad's seeds cannot share a backward: with --batch-seeds its cells run one per process (the plan
+    says so), while another method's seeds still form a group."""
+    root = tmp_path / "mixed"
+    assert main([*cli_args(root, presets=("pcgrad-toy", "sac-toy")), "--batch-seeds", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    batched = r"^--batch-seeds batched: seeds 0,1 of Toy-v0/sac-toy\S*/bcmdp/300 in one process$"
+    assert re.search(batched, out, re.M)
+    assert re.search(
+        r"^--batch-seeds one per process: seeds 0,1 of Toy-v0/pcgrad-toy\S*/bcmdp/300, since pcgrad's "
+        r"gradient rule \(PCGrad\) is not the gradient of one objective per seed",
+        out,
+        re.M,
+    )
+    assert main([*cli_args(root, presets=("pcgrad-toy",)), "--batch-seeds"]) == 0
+    (folder,) = root.glob("Toy-v0/pcgrad-toy*/bcmdp/300")
+    states = [read_state(folder / f"s{s}") for s in (0, 1)]
+    assert [s["status"] for s in states] == [FINISHED, FINISHED]
+    assert states[0]["pid"] != states[1]["pid"] and not any("batched_with" in s for s in states)
+    assert all("--seeds" not in s["command"] for s in states)
 
 
 def _successes(run_dir: Path) -> list[tuple[str, int]]:
