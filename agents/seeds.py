@@ -31,10 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.batched import SeedBatch, detached_state
+from agents.batched import BatchRefusal, SeedBatch, SeedBatchError, batch_refusal, detached_state
+from agents.common.config import apply_overrides
+from agents.common.spaces import ObsSpec
 from agents.env_process import EnvProcess
 from agents.envs import make_train_envs, train_suite
-from agents.registry import make_agent, preset_for
+from agents.registry import METHODS, get_config, make_agent, preset_for
+from agents.sac.parts import MeanGradient
 from agents.train_config import TrainConfig
 from agents.trainer import StopRequest, Trainer
 from bcmdp.io import atomic_write
@@ -67,6 +70,17 @@ def parse_seeds(spec: str) -> tuple[int, ...]:
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"--seeds {spec!r} names a seed twice: each seed is one run")
     return tuple(seeds)
+
+
+def new_run_refusal(cfg: TrainConfig) -> BatchRefusal | None:
+    """Why the seeds of a new run of ``cfg`` cannot train as one batch
+    (:func:`agents.batched.batch_refusal` of the agent config and the method's gradient rule the trainer
+    would build), or None; known before any run folder is touched."""
+    suite = train_suite(cfg.env_id, cfg.task)
+    config = apply_overrides(get_config(preset_for(cfg.agent, suite)), cfg.agent_overrides)
+    spec = ObsSpec(1, len(suite.tasks), 1, action_dim=1, action_low=(-1.0,), action_high=(1.0,))
+    parts = METHODS[config.name].build(spec, config)  # the gradient rule does not depend on the sizes
+    return batch_refusal(config, parts.gradient or MeanGradient())
 
 
 def seed_run_dirs(cfg: TrainConfig, seeds: Sequence[int]) -> tuple[Path, list[Path]]:
@@ -249,6 +263,9 @@ class SeedTrainer:
                 raise ValueError("the seeds of a batch must share every setting but seed and run_dir")
         if len({c.seed for c in cfgs}) != len(cfgs) or len({c.run_dir for c in cfgs}) != len(cfgs):
             raise ValueError("each seed of a batch needs its own seed and run folder")
+        refused = None if resume else new_run_refusal(first)
+        if refused is not None:  # before a folder is claimed (with --overwrite, its old run deleted)
+            raise SeedBatchError(str(refused))
         self.quiet = quiet
         self.trainers: list[Trainer] = []
         before = FolderSnapshot([Path(c.run_dir) for c in cfgs if c.run_dir])

@@ -15,12 +15,8 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from agents.batched import BatchRefusal, batch_refusal
-from agents.common.config import apply_overrides
-from agents.common.spaces import ObsSpec
-from agents.envs import train_suite
-from agents.registry import METHODS, get_config, preset_for
-from agents.sac.parts import MeanGradient
+from agents.batched import BatchRefusal
+from agents.seeds import new_run_refusal
 from agents.sweep.grid import Cell
 from agents.sweep.state import Plan
 
@@ -29,14 +25,9 @@ GROUP_LOG = "seeds.log"
 
 
 def refusal(cell: Cell) -> BatchRefusal | None:
-    """Why the seeds of ``cell``'s method cannot train as one batch (:func:`agents.batched.batch_refusal`
-    of its agent config and its method's gradient rule, as the trainer would build them), or None."""
-    cfg = cell.config(started=True)
-    suite = train_suite(cfg.env_id, cfg.task)
-    config = apply_overrides(get_config(preset_for(cfg.agent, suite)), cfg.agent_overrides)
-    spec = ObsSpec(1, len(suite.tasks), 1, action_dim=1, action_low=(-1.0,), action_high=(1.0,))
-    parts = METHODS[config.name].build(spec, config)  # the gradient rule does not depend on the sizes
-    return batch_refusal(config, parts.gradient or MeanGradient())
+    """Why the seeds of ``cell``'s method cannot train as one batch (:func:`agents.seeds.new_run_refusal`
+    of its config), or None."""
+    return new_run_refusal(cell.config(started=True))
 
 
 def seed_groups(plans: Sequence[Plan]) -> list[list[Plan]]:

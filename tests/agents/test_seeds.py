@@ -227,6 +227,10 @@ def test_a_refused_seeds_run_leaves_no_run_folders_behind(tmp_path, capsys):
     assert sorted(p.relative_to(there).as_posix() for p in there.rglob("*")) == ["notes.txt", "s1"]
     assert "PCGrad" in capsys.readouterr().err
     assert main([*argv[:3], "sac-toy", *argv[4:], "--seeds", "0-1", "--run-dir", str(there)]) == 0
+    # refused before any folder is claimed: --overwrite deletes nothing of the runs there
+    runs = {p: p.read_bytes() for p in there.rglob("*") if p.is_file()}
+    assert main([*argv, "--seeds", "0-1", "--run-dir", str(there), "--overwrite"]) == 2
+    assert {p: p.read_bytes() for p in there.rglob("*") if p.is_file()} == runs
 
 
 def test_a_method_that_cannot_batch_is_refused_before_training(tmp_path):
