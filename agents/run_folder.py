@@ -55,7 +55,8 @@ LOCK_FILE = "run.lock"
 """The file a writer of the folder locks (never deleted)."""
 LOCK_FD_ENV = "BCMDP_RUN_LOCK_FD"
 """A process that holds a folder's lock and starts its trainer (a sweep cell) hands the lock over by
-passing the locked file descriptor to the child and naming it in this environment variable."""
+passing the locked file descriptor to the child and naming it in this environment variable (several,
+comma-separated, for a trainer of several seeds' folders)."""
 
 RESUMABLE_CHANGES = (
     "run_dir",
@@ -167,10 +168,6 @@ class RunLock:
         os.set_inheritable(fd, False)  # handed over, it was inheritable; no child of this process writes
         return cls(run_dir, fd)
 
-    def hand_over(self) -> dict[str, str]:
-        """The environment that lets a child started with ``pass_fds=(lock.fd,)`` take this lock over."""
-        return {LOCK_FD_ENV: str(self.fd)}
-
     def release(self) -> None:
         if self.fd >= 0:
             os.close(self.fd)
@@ -183,17 +180,29 @@ class RunLock:
         self.release()
 
 
+def hand_over(locks: Iterable[RunLock]) -> dict[str, str]:
+    """The environment that lets a child started with ``pass_fds`` of these locks' descriptors take them
+    over (each when it locks that lock's folder)."""
+    return {LOCK_FD_ENV: ",".join(str(lock.fd) for lock in locks)}
+
+
 def _handed_over(path: Path) -> int | None:
-    """The descriptor of ``path`` this process was handed (:data:`LOCK_FD_ENV`), or None."""
-    value = os.environ.pop(LOCK_FD_ENV, None)
-    if value is None or not value.isdigit():
-        return None
-    fd = int(value)
+    """The descriptor of ``path`` this process was handed (:data:`LOCK_FD_ENV`), or None; the others
+    stay named there for the folders they lock."""
+    fds = [int(v) for v in os.environ.pop(LOCK_FD_ENV, "").split(",") if v.isdigit()]
+    found = next((fd for fd in fds if _is_open_file_of(fd, path)), None)
+    rest = [str(fd) for fd in fds if fd != found]
+    if rest:
+        os.environ[LOCK_FD_ENV] = ",".join(rest)
+    return found
+
+
+def _is_open_file_of(fd: int, path: Path) -> bool:
     try:
         mine, theirs = os.fstat(fd), os.stat(path)
     except OSError:
-        return None
-    return fd if (mine.st_dev, mine.st_ino) == (theirs.st_dev, theirs.st_ino) else None
+        return False
+    return (mine.st_dev, mine.st_ino) == (theirs.st_dev, theirs.st_ino)
 
 
 # -- what the folder holds --------------------------------------------------------------------------------

@@ -24,7 +24,8 @@ import signal
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Literal
 
 import tyro
 
@@ -49,6 +50,13 @@ class TrainArgs:
     (nothing else; a folder that holds no run of this trainer is refused)."""
     list_presets: bool = False
     """Print the agent presets and exit."""
+    seeds: str | None = None
+    """Train these seeds of the run as one batch in one process (``0-9``, ``0,3,5``): each seed exactly
+    as alone, in its own run folder ``RUN_DIR/s<seed>``, its networks and envs batched with the others'
+    (docs/agents.md, "Seeds as one batch"). ``--resume RUN_DIR`` continues all of them."""
+    seed_envs: Literal["sync", "async"] = "sync"
+    """With ``--seeds``: ``sync`` steps every seed's envs in this process, ``async`` each seed's in a
+    process of its own, all at once (for Meta-World on several cores)."""
 
 
 def parse(argv: Sequence[str]) -> TrainArgs:
@@ -120,15 +128,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(argv: list[str]) -> int:
     args = parse(argv)  # --help and usage errors end here, before torch is imported
-    from agents.checkpoint import CheckpointError
     from agents.registry import PRESETS
-    from agents.run_folder import RunFolderInUse
+    from agents.seeds import MANIFEST
     from agents.trainer import NonFiniteTransition, Trainer
 
     if args.list_presets:
         for name, config in PRESETS.items():
             print(f"{name:16s} {type(config).__name__}")
         return 0
+    if args.seeds is not None or (args.resume is not None and (Path(args.resume) / MANIFEST).is_file()):
+        return train_seeds(args, argv)
     cfg = args.config
     try:
         if args.resume is not None:
@@ -139,21 +148,8 @@ def _main(argv: list[str]) -> int:
     except RunFinished as done:
         print(done, file=sys.stderr)
         return 0
-    except WriteError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return WRITE_FAILED_EXIT
-    except (
-        CheckpointError,
-        FileNotFoundError,
-        FileExistsError,
-        RunFolderInUse,
-        KeyError,
-        ValueError,
-        TypeError,
-    ) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"error: {message}", file=sys.stderr)
-        return 2
+    except Exception as err:
+        return _refused(err)
     try:
         summary = trainer.run()
     except NonFiniteTransition as err:
@@ -167,6 +163,97 @@ def _main(argv: list[str]) -> int:
         trainer.close()
     if summary["stopped_early"]:
         signum = trainer.stop.signum
+        return 128 + int(signum) if signum is not None else 128 + int(signal.SIGINT)
+    return 0
+
+
+def _refused(err: Exception) -> int:
+    """A run that could not start: one line and its exit status (74 for a file that could not be
+    written, 2 for an input error); anything else is a bug and raised."""
+    from agents.checkpoint import CheckpointError
+    from agents.run_folder import RunFolderInUse
+
+    if isinstance(err, WriteError):
+        print(f"error: {err}", file=sys.stderr)
+        return WRITE_FAILED_EXIT
+    input_errors = (
+        CheckpointError,
+        FileNotFoundError,
+        FileExistsError,
+        RunFolderInUse,
+        KeyError,
+        ValueError,
+        TypeError,
+    )
+    if isinstance(err, input_errors):
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+    raise err
+
+
+def train_seeds(args: TrainArgs, argv: Sequence[str]) -> int:
+    """``--seeds`` (or ``--resume`` of a K-seed run): the seeds as one :class:`SeedTrainer`; the exit
+    status is :func:`main`'s."""
+    from agents.seeds import SeedTrainer, parse_seeds, read_manifest, seed_run_dirs, write_manifest
+    from agents.trainer import NonFiniteTransition
+
+    given = given_fields(argv)
+    try:
+        if args.resume is not None:
+            root = Path(args.resume)
+            if args.seeds is not None:  # these seeds' folders (a sweep resumes the group it runs)
+                seeds = list(parse_seeds(args.seeds))
+                run_dirs = [root / f"s{s}" for s in seeds]
+            else:
+                seeds, run_dirs = read_manifest(root)
+            cfgs, finished = [], []
+            for run_dir in run_dirs:
+                try:
+                    cfg, notes = resumed_config(str(run_dir), args.config, given)
+                except RunFinished as done:
+                    finished.append(str(done))
+                    continue
+                cfgs.append(cfg)
+            if finished and not cfgs:
+                print(finished[0].replace(str(run_dirs[0]), str(root)), file=sys.stderr)
+                return 0
+            if finished:
+                raise ValueError(
+                    f"some seeds of {root} are finished and others not: resume the others one by one"
+                )
+            for note in notes:
+                print(f"resume: {note}", file=sys.stderr)
+        else:
+            if "seed" in given:
+                raise ValueError("give either --seed (one run) or --seeds (several in one process), not both")
+            seeds = list(parse_seeds(args.seeds or ""))
+            root, run_dirs = seed_run_dirs(args.config, seeds)
+            cfgs = [dataclasses.replace(args.config, seed=s, run_dir=str(d)) for s, d in zip(seeds, run_dirs)]
+        trainer = SeedTrainer(
+            cfgs, resume=args.resume is not None, overwrite=args.overwrite, seed_envs=args.seed_envs
+        )
+    except Exception as err:
+        return _refused(err)
+    try:
+        write_manifest(root, seeds, run_dirs)
+        summaries = trainer.run()
+    except NonFiniteTransition as err:
+        print(f"error: {err}", file=sys.stderr)
+        print(
+            f"the other seeds stopped with it, each at its last checkpoint ({PROG} --resume {root} "
+            "continues them all)",
+            file=sys.stderr,
+        )
+        return 1
+    except WriteError as err:
+        kept = "; ".join(f"seed {t.cfg.seed}: {t.kept_checkpoint()}" for t in trainer.trainers)
+        print(f"error: {err}. The seeds stopped together ({kept})", file=sys.stderr)
+        return WRITE_FAILED_EXIT
+    finally:
+        trainer.close()
+    if any(s["stopped_early"] for s in summaries):
+        signum = trainer.trainers[0].stop.signum
         return 128 + int(signum) if signum is not None else 128 + int(signal.SIGINT)
     return 0
 

@@ -177,7 +177,9 @@ class Trainer:
     ``on_update`` (tests) sees every update's metrics (0-d tensors, as :meth:`SACAgent.update` returns
     them). A new run refuses a folder that holds a run unless ``overwrite`` is set (then the old run's
     files are deleted first), and any folder with files of a run's names that holds no run of this
-    trainer. The run folder's lock is held from construction to :meth:`close`.
+    trainer. The run folder's lock is held from construction to :meth:`close`. ``make_envs`` builds the
+    training envs (``make_train_envs``'s arguments; :mod:`agents.seeds` passes one that builds them in a
+    subprocess).
     """
 
     def __init__(
@@ -188,6 +190,7 @@ class Trainer:
         on_update: Callable[[int, dict[str, torch.Tensor]], None] | None = None,
         quiet: bool = False,
         overwrite: bool = False,
+        make_envs: Callable[..., Any] = make_train_envs,
     ) -> None:
         self.quiet = quiet
         self.stop_after_steps = stop_after_steps
@@ -229,12 +232,14 @@ class Trainer:
         self.run_dir = run_dir
         self.lock = RunLock.acquire(run_dir)  # one writer per run folder, for the trainer's whole life
         try:
-            self._open(state, overwrite, quiet)
+            self._open(state, overwrite, quiet, make_envs)
         except BaseException:
             self.lock.release()
             raise
 
-    def _open(self, state: dict[str, Any] | None, overwrite: bool, quiet: bool) -> None:
+    def _open(
+        self, state: dict[str, Any] | None, overwrite: bool, quiet: bool, make_envs: Callable[..., Any]
+    ) -> None:
         """The rest of the construction, holding the run folder's lock: the folder checked and claimed
         (or the checkpoint's run restored), envs, agent, buffer, counters and logs."""
         cfg = self.cfg
@@ -246,7 +251,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         self.horizon = int(cfg.max_episode_steps)
         self.total_steps = total_steps(cfg.steps_per_task, self.horizon)
-        self.envs = make_train_envs(
+        self.envs = make_envs(
             cfg.env_id, self.suite, self.split, self.horizon, cfg.goals, cfg.vector_strategy, cfg.env_kwargs()
         )
         self.tasks = tuple(self.envs.tasks)

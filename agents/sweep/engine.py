@@ -5,7 +5,9 @@ terminal's Ctrl-C reaches only the sweep) with ``cpus_per_cell`` torch, OpenMP a
 appended to the cell's ``cell.log``, and ``cell.json`` written when it starts and ends. The task decides
 at the moment it runs, holding the cell folder's lock (which the trainer takes over), whether to start or
 resume (a checkpoint in the folder means resume), so a task that Ray re-runs after a lost worker or node
-continues from the last checkpoint, and a folder that another process writes is left alone.
+continues from the last checkpoint, and a folder that another process writes is left alone. With
+``batch_seeds`` a task runs a group of cells that differ only in their seed (:mod:`agents.sweep.batch`)
+in one ``--seeds`` trainer, deciding each cell in the same way, holding every cell folder's lock.
 
 The trainer gets SIGHUP when the worker that started it dies (a parent-death signal) and stops at the end
 of its episode with a checkpoint, so a killed driver or a lost node costs at most that episode. A local
@@ -43,11 +45,13 @@ from agents.run_folder import (
     CheckpointSummary,
     RunFolderInUse,
     RunLock,
+    hand_over,
     lock_holder,
     read_summary,
     run_files,
 )
 from agents.sweep import reaper
+from agents.sweep.batch import GROUP_LOG, group_spec, seed_groups
 from agents.sweep.grid import Cell
 from agents.sweep.state import (
     FAILED,
@@ -170,12 +174,32 @@ def run_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     except RunFolderInUse as busy:
         return {"cell": spec["name"], "status": RUNNING, "note": str(busy)}
     with lock:
-        return _run_locked(spec, run_dir, lock)
+        decision = _decide(spec, run_dir)
+        if decision.state is not None:
+            return decision.state
+        return _run_locked(spec, run_dir, lock, decision)
 
 
-def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock) -> dict[str, Any]:
-    log = run_dir / LOG_FILE
-    write_target(log)  # appended to: a FIFO or a folder there is refused before anything starts
+@dataclass(frozen=True)
+class Decision:
+    """What a cell's task does, decided holding the cell folder's lock: ``start``, ``restart`` (start with
+    ``--overwrite``: a run this sweep started, killed before its first checkpoint) or ``resume`` from the
+    checkpoint at ``step``; or nothing, the cell's ``state`` (finished, or refused) being final."""
+
+    action: str | None
+    step: int = 0
+    state: dict[str, Any] | None = None
+
+    def argv(self, cell: Mapping[str, Any]) -> list[str]:
+        """The trainer's arguments for this decision (``cell``: a :func:`cell_spec`)."""
+        if self.action == "resume":
+            return list(cell["resume_argv"])
+        return [*cell["start_argv"], *(["--overwrite"] if self.action == "restart" else [])]
+
+
+def _decide(cell: Mapping[str, Any], run_dir: Path) -> Decision:
+    """The cell's :class:`Decision` (call it holding the folder's lock)."""
+    write_target(run_dir / LOG_FILE)  # appended to: a FIFO or a folder there is refused up front
     write_target(run_dir / STATE_FILE)
     prior = read_state(run_dir) or {}
     try:
@@ -185,45 +209,102 @@ def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock) -> dict[s
     except CheckpointError:  # resumed anyway: the trainer says what is wrong with it
         summary = None
     if summary is not None and summary.finished:
-        return {
-            "cell": spec["name"],
-            "status": FINISHED,
-            "steps_per_task": summary.step,
-            "success": final_success(run_dir),
-            "note": "finished before this task started",
-        }
+        return Decision(
+            None,
+            state={
+                "cell": cell["name"],
+                "status": FINISHED,
+                "steps_per_task": summary.step,
+                "success": final_success(run_dir),
+                "note": "finished before this task started",
+            },
+        )
     if (run_dir / CHECKPOINT_NAME).is_file():
-        action, argv = "resume", list(spec["resume_argv"])
-    elif not run_files(run_dir):
-        action, argv = "start", list(spec["start_argv"])
-    elif made_by_sweep(prior, spec["identity"]):  # a run this sweep started, killed before its checkpoint
-        action, argv = "start", [*spec["start_argv"], "--overwrite"]
-    else:
-        error = not_ours(run_dir, spec["name"])
-        return {"cell": spec["name"], "status": FAILED, "exit_code": None, "error": error}
-    command = [sys.executable, "-m", "agents.train", *argv]
-    threads = str(spec["threads"])
-    env = {
-        **os.environ,
-        "OMP_NUM_THREADS": threads,
-        "MKL_NUM_THREADS": threads,
-        "PYTHONUNBUFFERED": "1",
-        **lock.hand_over(),
-    }
-    offset = log.stat().st_size if log.exists() else 0
-    state: dict[str, Any] = {
-        "cell": spec["name"],
-        "method": spec["method"],
-        "identity": spec["identity"],
+        return Decision("resume", step=summary.step if summary is not None else -1)
+    if not run_files(run_dir):
+        return Decision("start")
+    if made_by_sweep(prior, cell["identity"]):
+        return Decision("restart")
+    error = not_ours(run_dir, cell["name"])
+    return Decision(None, state={"cell": cell["name"], "status": FAILED, "exit_code": None, "error": error})
+
+
+def _running_state(
+    cell: Mapping[str, Any], prior: Mapping[str, Any], action: str, command: list[str]
+) -> dict[str, Any]:
+    """A cell's ``cell.json`` as its trainer starts (``cell``: its :func:`cell_spec`)."""
+    return {
+        "cell": cell["name"],
+        "method": cell["method"],
+        "identity": cell["identity"],
         "status": RUNNING,
-        "action": action,
+        "action": "resume" if action == "resume" else "start",
         "attempt": int(prior.get("attempt", 0)) + 1,
         "command": command,
         "host": os.uname().nodename,
         "node": _node_id(),
-        "sweep": spec["sweep"],
+        "sweep": cell["sweep"],
         "started": time.time(),
     }
+
+
+def _start_trainer(
+    command: list[str], log: Any, threads: int, cwd: Path, locks: Sequence[RunLock]
+) -> subprocess.Popen:
+    """The trainer's process: output to ``log``, ``threads`` threads, its own session, SIGHUP when its
+    worker dies; it takes over the run folders' ``locks``."""
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "PYTHONUNBUFFERED": "1",
+        **hand_over(locks),
+    }
+    return subprocess.Popen(
+        command,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        cwd=cwd,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,
+        pass_fds=tuple(lock.fd for lock in locks),  # the trainer takes the folders' locks over
+    )
+
+
+def _ended_state(
+    state: dict[str, Any],
+    prior: Mapping[str, Any],
+    run_dir: Path,
+    rc: int,
+    signalled: bool,
+    wall: float,
+    since: int,
+) -> dict[str, Any]:
+    """``state`` updated with how the trainer ended, written to the cell folder's ``cell.json``."""
+    # a trainer stopped before it installed its handler (still starting) dies of the signal: no loss
+    stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)
+    state.update(
+        status=FINISHED if rc == 0 else STOPPED if stopped else FAILED,
+        exit_code=rc,
+        ended=time.time(),
+        wall_s=wall,
+        total_wall_s=float(prior.get("total_wall_s", 0.0)) + wall,
+        steps_per_task=latest_step(run_dir),
+        success=final_success(run_dir),
+        log_tail=log_tail(run_dir, since=since),
+    )
+    write_state(run_dir, state)
+    return state
+
+
+def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock, decision: Decision) -> dict[str, Any]:
+    log = run_dir / LOG_FILE
+    prior = read_state(run_dir) or {}
+    command = [sys.executable, "-m", "agents.train", *decision.argv(spec)]
+    offset = log.stat().st_size if log.exists() else 0
+    state = _running_state(spec, prior, decision.action or "start", command)
     t0 = time.monotonic()
     with open(log, "ab") as fh:
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -231,17 +312,7 @@ def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock) -> dict[s
             f"\n=== {stamp} attempt {state['attempt']} on {state['host']}: {' '.join(command)}\n".encode()
         )
         fh.flush()
-        proc = subprocess.Popen(
-            command,
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            cwd=run_dir,
-            start_new_session=True,
-            preexec_fn=_die_with_parent,
-            pass_fds=(lock.fd,),  # the trainer takes the folder's lock over
-        )
+        proc = _start_trainer(command, fh, spec["threads"], run_dir, [lock])
         state["pid"] = proc.pid
         signalled = False
         try:
@@ -250,22 +321,91 @@ def _run_locked(spec: Mapping[str, Any], run_dir: Path, lock: RunLock) -> dict[s
             proc.send_signal(signal.SIGTERM)
             signalled = True
         rc, signalled = _wait(proc, signalled)
+    return _ended_state(state, prior, run_dir, rc, signalled, time.monotonic() - t0, offset)
+
+
+def run_seed_group(spec: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Run a group's seeds (:func:`agents.sweep.batch.group_spec`) in one trainer to their end (or until
+    cancelled); returns each cell's ``cell.json`` state. Runs in a Ray worker.
+
+    Each cell is decided as :func:`run_cell` decides it, holding its folder's lock: a folder in use is
+    left alone, a finished one is not run again, one that holds another run is refused. The rest train
+    together, their locks handed to the trainer; should they no longer agree on where to begin (all to
+    start, or all to resume from one step), each part of them that does trains in turn."""
+    locks: dict[str, RunLock] = {}
+    out: dict[str, dict[str, Any]] = {}
+    parts: dict[tuple[bool, int], list[tuple[Mapping[str, Any], Decision]]] = {}
+    try:
+        for cell in spec["cells"]:
+            run_dir = Path(cell["run_dir"])
+            try:
+                locks[cell["name"]] = _lock_cell(run_dir, cell)
+            except RunFolderInUse as busy:
+                out[cell["name"]] = {"cell": cell["name"], "status": RUNNING, "note": str(busy)}
+                continue
+            decision = _decide(cell, run_dir)
+            if decision.state is not None:
+                out[cell["name"]] = decision.state
+            else:
+                resume = decision.action == "resume"
+                parts.setdefault((resume, decision.step if resume else 0), []).append((cell, decision))
+        for part in parts.values():
+            states = _run_seeds(spec, part, [locks[cell["name"]] for cell, _ in part])
+            out.update((cell["name"], state) for (cell, _), state in zip(part, states))
+    finally:
+        for lock in locks.values():
+            lock.release()
+    return [out[cell["name"]] for cell in spec["cells"]]
+
+
+def _run_seeds(
+    spec: Mapping[str, Any], part: Sequence[tuple[Mapping[str, Any], Decision]], locks: Sequence[RunLock]
+) -> list[dict[str, Any]]:
+    """Train the cells of ``part`` (decided alike) as one ``--seeds`` trainer; their ended states."""
+    root = Path(spec["root"])
+    seeds = ",".join(str(cell["seed"]) for cell, _ in part)
+    if part[0][1].action == "resume":
+        argv = [*spec["resume_argv"], "--seeds", seeds]
+    else:
+        restart = any(d.action == "restart" for _, d in part)
+        argv = [*spec["start_argv"], "--seeds", seeds, *(["--overwrite"] if restart else [])]
+    command = [sys.executable, "-m", "agents.train", *argv]
+    log = root / GROUP_LOG
+    offset = log.stat().st_size if log.exists() else 0
+    names = [cell["name"] for cell, _ in part]
+    priors, states = [], []
+    for cell, decision in part:
+        prior = read_state(Path(cell["run_dir"])) or {}
+        priors.append(prior)
+        state = _running_state(cell, prior, decision.action or "start", command)
+        states.append({**state, "batched_with": names})
+    t0 = time.monotonic()
+    with open(log, "ab") as fh:
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        fh.write(f"\n=== {stamp} on {os.uname().nodename}: {' '.join(command)}\n".encode())
+        fh.flush()
+        proc = _start_trainer(command, fh, spec["threads"], root, locks)
+        signalled = False
+        try:
+            for state, (cell, _) in zip(states, part):
+                state["pid"] = proc.pid
+                write_state(Path(cell["run_dir"]), state)
+        except KeyboardInterrupt:  # cancelled just as it started: the trainer still stops cleanly
+            proc.send_signal(signal.SIGTERM)
+            signalled = True
+        rc, signalled = _wait(proc, signalled)
     wall = time.monotonic() - t0
-    # a trainer stopped before it installed its handler (still starting) dies of the signal: no loss
-    stopped = rc in STOP_EXIT_CODES or (signalled and rc == -signal.SIGTERM)
-    status = FINISHED if rc == 0 else STOPPED if stopped else FAILED
-    state.update(
-        status=status,
-        exit_code=rc,
-        ended=time.time(),
-        wall_s=wall,
-        total_wall_s=float(prior.get("total_wall_s", 0.0)) + wall,
-        steps_per_task=latest_step(run_dir),
-        success=final_success(run_dir),
-        log_tail=log_tail(run_dir, since=offset),
-    )
-    write_state(run_dir, state)
-    return state
+    with open(log, "rb") as fh:
+        fh.seek(offset)
+        output = fh.read()
+    ended = []
+    for state, prior, (cell, _) in zip(states, priors, part):
+        run_dir = Path(cell["run_dir"])
+        with open(run_dir / LOG_FILE, "ab") as fh:
+            fh.write(output)
+        since = (run_dir / LOG_FILE).stat().st_size - len(output)
+        ended.append(_ended_state(state, prior, run_dir, rc, signalled, wall, since))
+    return ended
 
 
 # -- the driver ---------------------------------------------------------------------------------------
@@ -367,9 +507,11 @@ def run_plans(
     out: TextIO | None = None,
     progress: bool = True,
     on_start: Callable[[], None] | None = None,
+    batch_seeds: bool = False,
 ) -> Outcome:
     """Run the cells whose plan says so, on Ray (a local instance unless ``address`` names a cluster, or
-    the instance this process already joined), and report each as it ends."""
+    the instance this process already joined), and report each as it ends. ``batch_seeds``: the cells
+    that differ only in their seed train in one process each group (:mod:`agents.sweep.batch`)."""
     out = out or sys.stdout
     outcome = Outcome(list(plans))
     todo = [p for p in plans if p.runs]
@@ -407,17 +549,22 @@ def run_plans(
                 f"a cell asks for {cpus_per_cell} CPUs and {gpus_per_cell} GPUs; the Ray cluster has "
                 f"{cpus:g} CPUs and {gpus:g} GPUs in all, so no cell could ever start"
             )
-        remote = ray.remote(run_cell)
+        remote, group_remote = ray.remote(run_cell), ray.remote(run_seed_group)
         resources = {
             "num_cpus": cpus_per_cell,
             "num_gpus": gpus_per_cell,
             "max_retries": MAX_RETRIES,
             "retry_exceptions": False,
         }
-        refs = {}
-        for p in todo:
-            spec = cell_spec(p, cpus_per_cell, sweep_id)
-            refs[remote.options(name=p.cell.name, **resources).remote(spec)] = p
+        refs: dict[Any, list[Plan]] = {}
+        for unit in seed_groups(todo) if batch_seeds else [[p] for p in todo]:
+            if len(unit) > 1:
+                name = f"{unit[0].cell.name} +{len(unit) - 1} seeds"
+                group = group_spec(unit, cpus_per_cell, [cell_spec(p, cpus_per_cell, sweep_id) for p in unit])
+                refs[group_remote.options(name=name, **resources).remote(group)] = unit
+            else:
+                spec = cell_spec(unit[0], cpus_per_cell, sweep_id)
+                refs[remote.options(name=unit[0].cell.name, **resources).remote(spec)] = unit
         if on_start is not None:
             on_start()
         _drive(ray, refs, outcome, out, progress)
@@ -429,12 +576,14 @@ def run_plans(
 
 
 def _drive(
-    ray: types.ModuleType, refs: dict[Any, Plan], outcome: Outcome, out: TextIO, progress: bool
+    ray: types.ModuleType, refs: dict[Any, list[Plan]], outcome: Outcome, out: TextIO, progress: bool
 ) -> None:
-    """Wait for the tasks, printing a line per finished cell and a bar of env steps; handle signals."""
-    tasks = {p.cell.name: n_tasks(p.cell) for p in refs.values()}
-    budget = sum(p.cell.steps_per_task * tasks[p.cell.name] for p in refs.values())
-    done_steps = {p.cell.name: p.step for p in refs.values()}
+    """Wait for the tasks (each runs one cell or a group of seeds), printing a line per finished cell and
+    a bar of env steps; handle signals."""
+    plans = [p for unit in refs.values() for p in unit]
+    tasks = {p.cell.name: n_tasks(p.cell) for p in plans}
+    budget = sum(p.cell.steps_per_task * tasks[p.cell.name] for p in plans)
+    done_steps = {p.cell.name: p.step for p in plans}
     bar = tqdm(
         total=budget,
         initial=sum(done_steps[n] * tasks[n] for n in done_steps),
@@ -458,22 +607,22 @@ def _drive(
                     ray.cancel(ref)
             ready, pending = ray.wait(pending, num_returns=1, timeout=POLL_S)
             for ref in ready:
-                p = refs[ref]
-                state = _result(ray, ref, p)
-                outcome.results[p.cell.name] = state
-                n_done += 1
-                if state.get("steps_per_task") is not None:
-                    done_steps[p.cell.name] = state["steps_per_task"]
-                bar.write(f"[{n_done}/{len(refs)}] {p.cell.name}: {describe_result(state)}", file=out)
+                for p, state in zip(refs[ref], _result(ray, ref, refs[ref])):
+                    outcome.results[p.cell.name] = state
+                    n_done += 1
+                    if state.get("steps_per_task") is not None:
+                        done_steps[p.cell.name] = state["steps_per_task"]
+                    bar.write(f"[{n_done}/{len(plans)}] {p.cell.name}: {describe_result(state)}", file=out)
             for ref in pending:
-                name = refs[ref].cell.name
-                step = latest_step(refs[ref].run_dir)
-                if step is not None:
-                    done_steps[name] = max(done_steps[name], step)
+                for p in refs[ref]:
+                    step = latest_step(p.run_dir)
+                    if step is not None:
+                        done_steps[p.cell.name] = max(done_steps[p.cell.name], step)
             delta = min(budget, sum(done_steps[n] * tasks[n] for n in done_steps)) - bar.n
             if delta > 0:
                 bar.update(delta)  # through update(), so the rate and the ETA follow
-            status = "; ".join([f"{n_done}/{len(refs)} cells", *evaluating([refs[r] for r in pending])])
+            running = [p for ref in pending for p in refs[ref]]
+            status = "; ".join([f"{n_done}/{len(plans)} cells", *evaluating(running)])
             bar.set_postfix_str(status, refresh=True)
     except KeyboardInterrupt:
         for ref in pending:
@@ -496,23 +645,28 @@ def evaluating(plans: Sequence[Plan]) -> list[str]:
     return out
 
 
-def _result(ray: types.ModuleType, ref: Any, p: Plan) -> dict[str, Any]:
+def _result(ray: types.ModuleType, ref: Any, unit: list[Plan]) -> list[dict[str, Any]]:
+    """The states of a task's cells (one, or a group of seeds)."""
     try:
-        return ray.get(ref)
+        result = ray.get(ref)
+        return result if isinstance(result, list) else [result]
     except ray.exceptions.TaskCancelledError:
-        return {"cell": p.cell.name, "status": NOT_STARTED}
+        return [{"cell": p.cell.name, "status": NOT_STARTED} for p in unit]
     except ray.exceptions.RayError as err:  # the task raised, or its worker died more than MAX_RETRIES times
-        state = read_state(p.run_dir) or {}
-        state.update(
-            cell=p.cell.name,
-            status=FAILED,
-            exit_code=None,
-            error=f"{type(err).__name__}: {str(err).strip()[-2000:]}",
-            log_tail=log_tail(p.run_dir),
-        )
-        if p.run_dir.is_dir():
-            write_state(p.run_dir, state)
-        return state
+        states = []
+        for p in unit:
+            state = read_state(p.run_dir) or {}
+            state.update(
+                cell=p.cell.name,
+                status=FAILED,
+                exit_code=None,
+                error=f"{type(err).__name__}: {str(err).strip()[-2000:]}",
+                log_tail=log_tail(p.run_dir),
+            )
+            if p.run_dir.is_dir():
+                write_state(p.run_dir, state)
+            states.append(state)
+        return states
 
 
 def summary(outcome: Outcome) -> str:

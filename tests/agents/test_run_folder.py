@@ -23,10 +23,12 @@ from agents.policy import RUN_LOADER
 from agents.run_folder import (
     LOCK_FILE,
     RunFolderInUse,
+    RunLock,
     lock_holder,
     read_summary,
 )
 from agents.sweep import engine
+from agents.sweep.batch import group_spec
 from agents.sweep.cli import main as sweep_main
 from agents.sweep.grid import Grid, GridError, expand
 from agents.sweep.results import ResultsError, adopt, find_runs
@@ -148,6 +150,48 @@ def test_a_sweep_cell_leaves_a_live_writer_alone_and_never_deletes_a_run_it_did_
     state = engine.run_cell(spec)
     assert state["status"] == FAILED and "the sweep deletes nothing it did not make" in state["error"]
     assert files_of(folder) == before
+
+
+def test_a_batched_seed_group_locks_each_seeds_folder_and_writes_what_a_single_cell_writes(tmp_path):
+    """``--batch-seeds``: the group's task locks every seed's folder and hands the locks to one ``--seeds``
+    trainer; a folder another process holds is left alone while the others train; each trained folder
+    holds the files and config a cell run alone writes."""
+    train = {"eval_every": 0, "eval_episodes": 1, "checkpoint_every": 50, "interpret": False}
+    grid = Grid(
+        presets=("care-toy",),
+        seeds=(0, 1, 2),
+        env_ids=("bcmdp/Toy-v0",),
+        steps_per_task=(100,),
+        train={**train, "tensorboard": False},
+        overrides=CELL_AGENT,
+    )
+    cells = expand([grid])
+    plans = engine.plan_cells(cells, tmp_path / "batched")
+    group = group_spec(plans, 1, [engine.cell_spec(p, 1, "a-sweep") for p in plans])
+    held = RunLock.acquire(plans[2].run_dir)  # another writer has seed 2's folder
+    try:
+        states = engine.run_seed_group(group)
+    finally:
+        held.release()
+    assert [s["status"] for s in states] == [FINISHED, FINISHED, RUNNING], states
+    assert states[0]["batched_with"] == [cells[0].name, cells[1].name] and "--seeds" in states[0]["command"]
+    assert "is in use" in states[2]["note"] and files_of(plans[2].run_dir) == {}
+    alone = engine.run_cell(engine.cell_spec(engine.plan_cells(cells[:1], tmp_path / "alone")[0], 1, "b"))
+    assert alone["status"] == FINISHED
+    single = tmp_path / "alone" / cells[0].path
+    assert set(files_of(plans[0].run_dir)) == set(files_of(single))  # progress.json, records, cell files
+    batched, solo = (json.loads((d / "config.json").read_text()) for d in (plans[0].run_dir, single))
+    assert {k: v for k, v in batched["train"].items() if k != "run_dir"} == {
+        k: v for k, v in solo["train"].items() if k != "run_dir"
+    }
+    assert (batched["preset"], batched["agent"]) == (solo["preset"], solo["agent"])
+    assert all(read_summary(p.run_dir).finished for p in plans[:2]) and lock_holder(plans[0].run_dir) is None
+
+    again = engine.run_seed_group(group)  # the finished seeds are not run again; seed 2 trains now
+    assert [s["status"] for s in again] == [FINISHED, FINISHED, FINISHED]
+    assert "finished before this task started" in again[0]["note"]
+    assert again[2]["batched_with"] == [cells[2].name]
+    assert read_summary(plans[2].run_dir).finished
 
 
 # -- --overwrite deletes only a run ------------------------------------------------------------------------
