@@ -110,7 +110,7 @@ for _name, _config in _SYSTEMS.items():
     PRESETS[f"{_name}-mt10"] = PRESETS[f"{_name}-mt50"] = _config
     PRESETS[f"{_name}-toy"] = _config.replace(**{**_TOY, **_TOY_CHANGES.get(_name, {})})
 
-# CARE's ablations and its variant with multi-headed SAC (tables 5, 6 and 15; section 5.3), from the
+# CARE's ablations and its variant with multi-headed SAC (its ablation tables; section 4.1's text), from the
 # CARE preset of each size
 _CARE_VARIANTS = {
     "sac-me": {"context_source": "task_id"},  # the mixture of encoders without metadata

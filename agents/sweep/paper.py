@@ -152,8 +152,9 @@ ABLATIONS: tuple[PaperTable, ...] = (
         (CARE_MANUAL, 0.80, 0.037, False),
         (CARE, 0.84, 0.051, False),
     )),
-    # no table: a figure in the text of section 5.3, "CARE can be combined with multi-headed SAC"
-    PaperTable("section 5.3, text", "bcmdp/MT50-v0", "all", 2_000_000, _rows(
+    # no table: a figure in the text of section 4.1 (CARE with multi-headed SAC on MT50; the budget,
+    # 2M, is inferred from the tables it sits among)
+    PaperTable("section 4.1, text", "bcmdp/MT50-v0", "all", 2_000_000, _rows(
         (CARE_MH, 0.61, 0.0287, False),
     )),
 )  # fmt: skip
@@ -176,7 +177,7 @@ SYSTEMS = {
     "soft-mod": SOFT_MOD,
     "film": FILM,
     "care": CARE,
-    "care-mtrl": CARE,
+    "care-mtrl": CARE,  # the released code's CARE (4 experts on MT10), beside the paper's 6-encoder row
     "care-mlp-critic": CARE,
     "sac-single": PER_TASK,
     "sac-me": SAC_ME,

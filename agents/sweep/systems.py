@@ -119,7 +119,9 @@ def systems_markdown(runs: Sequence[Run]) -> str:
     lines += [f"- [{letter}] {text}" for text, letter in settings.items()]
     lines += [
         "",
-        "Paper: its best mean over training ± standard error over 10 seeds, Meta-World v1. bcmdp: the best "
+        "Paper: its best mean over training ± standard error over 10 seeds (where its table says how many; "
+        "the metadata / ME ablation tables and the CARE + multi-headed SAC figure of its text do not), "
+        "Meta-World v1. bcmdp: the best "
         "mean over training at the paper's cadence (every 10,000 steps per task) ± standard error over the "
         "seeds named, from the records under docs/results/. " + FEW_SEEDS_NOTE,
     ]
