@@ -366,7 +366,12 @@ class SeedBatch:
         bound = self.bound[0]
 
         def one(p: dict[str, torch.Tensor], b: dict[str, torch.Tensor], *a: Any) -> Any:
-            return torch.func.functional_call(bound, (p, b), (fn, *a), strict=True)
+            # Every tensor once, by its first name. A module shared by two networks (care-mtrl's context
+            # encoder, read by the encoder and by its target) is one object, so swapping its tensors
+            # under one name swaps them for both. torch's tie_weights would swap the second name as
+            # well and then restore the two in the order it swapped them, which leaves the second
+            # holding the vmapped tensor (escaped from vmap, it breaks the seed's state_dict).
+            return torch.func.functional_call(bound, (p, b), (fn, *a), strict=False, tie_weights=False)
 
         with _SeedKernels(each_seed=self.each_seed):
             return torch.func.vmap(one, in_dims=(0, 0, *dims))(params, self.buffers, *args)
@@ -449,7 +454,7 @@ class SeedBatch:
 
         def target_fn(o: dict[str, torch.Tensor], noise: torch.Tensor, r, d, al, t) -> torch.Tensor:
             mean, log_std = a.actor(a.actor_encoder(o), t)
-            next_action, next_log_prob = squashed_gaussian(mean, log_std, noise)
+            next_action, next_log_prob = squashed_gaussian(mean, log_std, noise, cfg.squash_log_det)
             next_q = a.critic_target(a.encoder_target(o), next_action, t)
             return soft_q_target(r, d, next_q, next_log_prob, al, cfg.discount, cfg.reward_scale)
 

@@ -53,7 +53,7 @@ _MLP_CRITIC = {"attention": "mlp", "context_losses": ("critic",), "encoder_losse
 # in docs_src/source/pages/tutorials/baseline.rst), read from its source; docs/fidelity.md lists each
 # difference from the paper's text and from bcmdp's defaults. MT10 uses its command's 4 experts; it has
 # no MT50 command, so MT50 keeps the paper's 10.
-_MTRL_CARE = {
+RELEASED_CARE = {
     "attention": "mlp",  # moe_layer.AttentionBasedExperts: an MLP of the task encoding
     "attention_layers": 2,  # build_mlp(50, 50, k, num_layers=2)
     "mixture_mlp": False,  # MixtureofExpertsEncoder returns the weighted mean of the experts
@@ -68,6 +68,7 @@ _MTRL_CARE = {
     "encoder_tau": 0.05,
     "init": "xavier_uniform",
     "log_std_bounding": "tanh",
+    "squash_log_det": "floored",  # actor.py _squash: log(relu(1 - a^2) + 1e-6)
     "batch_sampling": "uniform",  # mtrl.replay_buffer: one buffer, batches drawn over all of it
     "warmup_update_burst": True,  # experiment/multitask.py: init_steps updates when learning starts
 }
@@ -82,8 +83,8 @@ PRESETS: dict[str, SACConfig] = {
     "care-mlp-critic-mt10": CAREConfig.for_suite(10, **_MLP_CRITIC),
     "care-mlp-critic-mt50": CAREConfig.for_suite(50, **_MLP_CRITIC),
     # the CARE of the authors' released code (facebookresearch/mtrl), every difference switched over
-    "care-mtrl-mt10": CAREConfig.for_suite(10, **_MTRL_CARE, n_experts=4),
-    "care-mtrl-mt50": CAREConfig.for_suite(50, **_MTRL_CARE),
+    "care-mtrl-mt10": CAREConfig.for_suite(10, **RELEASED_CARE, n_experts=4),
+    "care-mtrl-mt50": CAREConfig.for_suite(50, **RELEASED_CARE),
     # fast settings for the toy suite (tests, smoke runs)
     "sac-toy": SACConfig(**_TOY),
     "care-toy": CAREConfig(n_experts=4, mixture_mlp=False, **_TOY),
@@ -97,7 +98,8 @@ SUITE_SIZES = ("toy", "mt10", "mt50")
 # tables), "-toy" with the toy settings above (pcgrad keeps the toy's 2 layers; soft-mod splits the
 # toy's 256 units of a layer into 4 modules of 64)
 _SYSTEMS = {
-    "sac-notask": SACConfig(task_input="none"),  # multi-task SAC on the state alone (the released baseline)
+    # multi-task SAC on the state alone (what the released command feeds it)
+    "sac-notask": SACConfig(task_input="none"),
     "sac-te": task_encoder.TaskEncoderSACConfig(),
     "mh-sac": SACConfig(multi_head=True, task_input="none"),  # multi-headed SAC: a head per task
     "pcgrad": pcgrad.PCGradConfig(),

@@ -96,7 +96,7 @@ def test_fidelity_table_names_only_switches_that_exist():
     assert set(named) <= agent_fields, set(named) - agent_fields
     assert flags <= train_flags, flags - train_flags
     rows = [line for line in text.splitlines() if re.match(r"\| \d+ \|", line)]
-    assert len(rows) == 27 and [int(r.split("|")[1]) for r in rows] == list(range(1, 28))
+    assert len(rows) == 31 and [int(r.split("|")[1]) for r in rows] == list(range(1, 32))
 
 
 @dataclass(frozen=True)

@@ -202,7 +202,7 @@ class SACAgent:
         if deterministic:
             return torch.tanh(mean), None
         noise = torch.randn(mean.shape, generator=self.generator, device=mean.device, dtype=mean.dtype)
-        return squashed_gaussian(mean, log_std, noise)
+        return squashed_gaussian(mean, log_std, noise, self.config.squash_log_det)
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
@@ -238,7 +238,7 @@ class SACAgent:
         with self._autocast():
             z = x["z"] if "z" in x else self.actor_encoder(x["obs"])
             mean, log_std = self.actor(z, x["task"])
-            action, log_prob = squashed_gaussian(mean, log_std, x["noise"])
+            action, log_prob = squashed_gaussian(mean, log_std, x["noise"], self.config.squash_log_det)
             q_pi = self._min_q(x["z_critic"], action, x["task"])
             return actor_loss(log_prob, q_pi, x["alpha"], per_sample=True), {"log_prob": log_prob}
 

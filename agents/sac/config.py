@@ -9,6 +9,7 @@ from agents.common.config import Config
 LOG_STD_BOUNDING = ("clamp", "tanh")
 INITS = ("orthogonal", "xavier_uniform")
 BATCH_SAMPLING = ("per_task", "uniform")
+SQUASH_LOG_DET = ("exact", "floored")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune")
 
 
@@ -82,6 +83,11 @@ class SACConfig(Config):
     """How the actor's log-std output is kept in ``[log_std_min, log_std_max]``: ``"clamp"`` (bcmdp; the
     paper does not say) or ``"tanh"``: ``min + (max - min) (tanh(x) + 1) / 2``, a smooth squashing
     (the released code, ``mtrl/agent/components/actor.py``)."""
+    squash_log_det: str = "exact"
+    """The tanh squashing's term ``log(1 - tanh(u)^2)`` in the policy's log-density: ``"exact"`` (bcmdp;
+    ``2 (log 2 - u - softplus(-2u))``, exact for any ``u``) or ``"floored"``: ``log(relu(1 - a^2) + 1e-6)``
+    of the squashed action ``a`` (the released code, ``mtrl/agent/components/actor.py``, ``_squash``),
+    which stops near ``log(1e-6)`` per action dimension once the action saturates (``|u|`` above about 7)."""
     init: str = "orthogonal"
     """Weight initialisation of every linear layer, biases zero: ``"orthogonal"`` (bcmdp; the paper does not
     say) or ``"xavier_uniform"`` (the released code's ``weight_init``)."""
@@ -112,6 +118,8 @@ class SACConfig(Config):
             raise ValueError("log_std_min must be below log_std_max")
         if self.log_std_bounding not in LOG_STD_BOUNDING:
             raise ValueError(f"log_std_bounding must be in {LOG_STD_BOUNDING}, not {self.log_std_bounding!r}")
+        if self.squash_log_det not in SQUASH_LOG_DET:
+            raise ValueError(f"squash_log_det must be in {SQUASH_LOG_DET}, not {self.squash_log_det!r}")
         if self.batch_sampling not in BATCH_SAMPLING:
             raise ValueError(f"batch_sampling must be in {BATCH_SAMPLING}, not {self.batch_sampling!r}")
         if self.compile_mode not in COMPILE_MODES:

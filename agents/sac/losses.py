@@ -13,19 +13,25 @@ _LOG_2 = math.log(2.0)
 
 
 def squashed_gaussian(
-    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor
+    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor, log_det: str = "exact"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Reparameterised tanh-Gaussian sample and its log-density.
 
     ``u = mean + exp(log_std) * noise``, ``a = tanh(u)``, and
     ``log pi(a|s) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)]`` (SAC appendix C, eq. 21),
-    with ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` for numerical stability.
+    with ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` for numerical stability (``log_det``
+    ``"exact"``), or ``log(relu(1 - a^2) + 1e-6)`` (``"floored"``, the released code's; see
+    :attr:`~agents.sac.config.SACConfig.squash_log_det`).
     Returns ``(a, log_prob)`` with ``log_prob`` of shape ``mean.shape[:-1]``.
     """
     u = mean + log_std.exp() * noise
+    action = torch.tanh(u)
     log_normal = -0.5 * noise.pow(2) - log_std - 0.5 * _LOG_2PI
-    log_det = 2.0 * (_LOG_2 - u - torch.nn.functional.softplus(-2.0 * u))
-    return torch.tanh(u), (log_normal - log_det).sum(-1)
+    if log_det == "floored":
+        log_jacobian = torch.log(torch.relu(1.0 - action.pow(2)) + 1e-6)
+    else:
+        log_jacobian = 2.0 * (_LOG_2 - u - torch.nn.functional.softplus(-2.0 * u))
+    return action, (log_normal - log_jacobian).sum(-1)
 
 
 def soft_q_target(

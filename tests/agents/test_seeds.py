@@ -18,7 +18,7 @@ from agents.batched import SeedBatch, SeedBatchError
 from agents.checkpoint import load_checkpoint
 from agents.common.buffer import ReplayBuffer
 from agents.policy import load_agent
-from agents.registry import PRESETS, make_agent
+from agents.registry import PRESETS, RELEASED_CARE, make_agent
 from agents.seeds import SeedTrainer, parse_seeds
 from agents.train import main
 from agents.trainer import Trainer
@@ -270,13 +270,13 @@ def test_two_seeds_together_train_as_two_alone_on_mt10(tmp_path):
 TOY_PRESETS = sorted(name for name in PRESETS if name.endswith("-toy") and not name.startswith("pcgrad"))
 
 
-def _toy_agents_and_buffers(preset, seeds):
+def _toy_agents_and_buffers(preset, seeds, **overrides):
     """Each seed's agent built twice (to train alone and in a batch), its replay buffer of 10 random steps
     and its first observation, on the toy suite."""
     env = gym.make_vec("bcmdp/Toy-v0")
     spaces_ = (env.single_observation_space, env.single_action_space)
-    alone = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in seeds]
-    together = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1) for s in seeds]
+    alone = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1, **overrides) for s in seeds]
+    together = [make_agent(preset, *spaces_, device="cpu", seed=s, num_threads=1, **overrides) for s in seeds]
     buffers, obs = [], []
     for s in seeds:
         buf = ReplayBuffer(*spaces_, capacity=2400)
@@ -303,11 +303,19 @@ def _batches(buffers, update, config):
     ]
 
 
-@pytest.mark.parametrize("preset", TOY_PRESETS)
-def test_every_method_updates_and_acts_as_its_seeds_alone(preset):
-    """Each method of the registry (but PCGrad, refused above): two seeds' batched updates and their
-    vmapped exploration (the GPU path, run here on the CPU) against each seed's own."""
-    alone, together, buffers, obs = _toy_agents_and_buffers(preset, (0, 1))
+WITH_RELEASED_CARE = [pytest.param(p, {}, id=p) for p in TOY_PRESETS] + [
+    pytest.param("care-toy", RELEASED_CARE, id="care-toy+released-switches")
+]
+"""Every toy method, and CARE with the released code's switches (care-mtrl's, which has no toy preset:
+its context encoder is shared by the encoder and its target)."""
+
+
+@pytest.mark.parametrize("preset, overrides", WITH_RELEASED_CARE)
+def test_every_method_updates_and_acts_as_its_seeds_alone(preset, overrides):
+    """Each method of the registry (but PCGrad, refused above), and CARE with the released code's
+    switches: two seeds' batched updates and their vmapped exploration (the GPU path, run here on the
+    CPU) against each seed's own."""
+    alone, together, buffers, obs = _toy_agents_and_buffers(preset, (0, 1), **overrides)
     batch = SeedBatch(together)
     for u in range(3):
         batches = _batches(buffers, u, alone[0].config)
@@ -337,13 +345,13 @@ relative), which 5 Adam steps carry into the parameters. Measured on this EPYC o
 batch (the control below) moves them by far more."""
 
 
-@pytest.mark.parametrize("preset", TOY_PRESETS)
-def test_the_stacked_gpu_path_run_on_the_cpu_matches_three_seeds_alone(preset):
+@pytest.mark.parametrize("preset, overrides", WITH_RELEASED_CARE)
+def test_the_stacked_gpu_path_run_on_the_cpu_matches_three_seeds_alone(preset, overrides):
     """``SeedBatch(each_seed=False)`` forces on the CPU what a GPU runs (products, Adam and Polyak steps
     over the stacked tensors, exploration in one vmapped forward): three seeds' losses, metrics and
     parameters after 5 updates, and their actions, against each seed trained alone."""
     seeds = (0, 1, 2)
-    alone, together, buffers, obs = _toy_agents_and_buffers(preset, seeds)
+    alone, together, buffers, obs = _toy_agents_and_buffers(preset, seeds, **overrides)
     batch = SeedBatch(together, each_seed=False)
     assert not batch.each_seed and batch.vmapped_act
     updates = [_batches(buffers, u, alone[0].config) for u in range(5)]
@@ -367,7 +375,7 @@ def test_the_stacked_gpu_path_run_on_the_cpu_matches_three_seeds_alone(preset):
     for k in range(len(seeds)):
         np.testing.assert_allclose(acts[k], alone[k].act(obs[k]), rtol=STACKED_RTOL, atol=STACKED_ATOL)
     # the control: seed 1 trained on seed 0's batches is outside the bounds
-    control, _, _, _ = _toy_agents_and_buffers(preset, (1,))
+    control, _, _, _ = _toy_agents_and_buffers(preset, (1,), **overrides)
     for batches in updates:
         control[0].update(batches[0])
     with pytest.raises(AssertionError):

@@ -388,7 +388,8 @@ def test_runs_of_other_context_settings_get_tables_of_their_own():
     found = tables(find_runs(records))
     assert len(found) == 2 and len({t.slug for t in found}) == 2
     by_text = {t.comparison.env_settings["descriptions"]: t for t in found}
-    former = "+actor_attention=shared+target_context=copy"  # care-mtrl runs made before its switches
+    # care-mtrl runs made before its switches
+    former = "+squash_log_det=exact+actor_attention=shared+target_context=copy"
     bcmdp_context = ["care-mt10+bcmdp-context", f"care-mtrl-mt10+bcmdp-context{former}"]
     assert sorted(by_text["bcmdp"].runs) == bcmdp_context
     assert sorted(by_text["mtrl"].runs) == ["care-mt10", f"care-mtrl-mt10{former}", "sac-mt10"]
@@ -466,7 +467,7 @@ def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tm
         task["variations"] = variations  # the goals seed 2 draws, so not a copy of seed 0's record
     (new / "eval-all.json").write_text(json.dumps(record))
     runs = {r.seed: r.method for r in find_runs(root)}
-    former = "care-mtrl-mt10+actor_attention=shared+target_context=copy"
+    former = "care-mtrl-mt10+squash_log_det=exact+actor_attention=shared+target_context=copy"
     assert runs == {0: former, 1: former, 2: "care-mtrl-mt10"}
     rows = _table_rows(write_sweep_report([root], tmp_path / "report", plots=False).read_text())
     assert rows[former][1] == "2" and rows["care-mtrl-mt10 (ref)"][1] == "1"

@@ -18,6 +18,7 @@ from agents.care.encoders import ActorAttention
 from agents.common import EnsembleLinear, ReplayBuffer, init_weights
 from agents.registry import config_from_dict
 from agents.sac.config import SACConfig
+from agents.sac.losses import squashed_gaussian
 from agents.sac.networks import bound_log_std
 
 RECORDS = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10" / "MT10-v0"
@@ -35,6 +36,29 @@ def test_log_std_bounding_clamp_and_tanh() -> None:
     assert (tanh >= -20).all() and (tanh <= 2).all()
     with pytest.raises(ValueError, match="log_std_bounding"):
         SACConfig(log_std_bounding="clip")
+
+
+def test_squash_log_det_exact_and_floored() -> None:
+    mean = torch.tensor([[0.0, 0.5], [3.0, -4.0], [8.0, -12.0], [30.0, -60.0]])
+    log_std, noise = torch.zeros_like(mean), torch.zeros_like(mean)
+    log_normal = -0.5 * np.log(2 * np.pi) * 2  # two action dimensions at noise 0, std 1
+    a, exact = squashed_gaussian(mean, log_std, noise)
+    a2, floored = squashed_gaussian(mean, log_std, noise, "floored")
+    assert torch.equal(a, a2) and torch.equal(a, torch.tanh(mean))
+    u = mean.double().abs()  # log(1 - tanh(u)^2) = log(sech(u)^2) = -2 (|u| + log(1 + e^-2|u|) - log 2)
+    true = log_normal + (2 * (u + torch.log1p(torch.exp(-2 * u)) - np.log(2))).sum(-1)
+    torch.testing.assert_close(exact.double(), true, rtol=1e-5, atol=1e-4)
+    # the released formula, as mtrl's _squash writes it, on the float32 action
+    released = log_normal - torch.log(torch.relu(1 - a.pow(2)) + 1e-6).sum(-1)
+    torch.testing.assert_close(floored, released)
+    torch.testing.assert_close(floored[:2].double(), true[:2], rtol=1e-3, atol=1e-3)  # unsaturated: equal
+    # saturated: the released term stops at -log(1e-6) = 13.8 per dimension, the exact one grows ~2|u|
+    assert floored[3].item() == pytest.approx(log_normal + 2 * 13.8155, abs=1e-3)
+    assert exact[3].item() > 170.0
+    assert PRESETS["care-mtrl-mt10"].squash_log_det == "floored"
+    assert PRESETS["care-mt10"].squash_log_det == "exact"
+    with pytest.raises(ValueError, match="squash_log_det"):
+        SACConfig(squash_log_det="clipped")
 
 
 def test_init_schemes_orthogonal_and_xavier_are_what_they_say() -> None:
@@ -170,15 +194,17 @@ def test_target_context_online_reads_the_online_context_encoder(small_spaces, fi
     assert len(copied._encoder_pairs[0]) == len(list(copied.encoder.parameters()))
 
 
-def test_care_mtrl_configs_from_before_the_two_switches_load_as_they_ran(small_spaces) -> None:
-    """A care-mtrl run's config.json written before ``actor_attention`` and ``target_context`` existed
-    (the committed MT10 records) reads back with bcmdp's behaviour, which is what it ran, not the preset's
-    new released-code side."""
+def test_care_mtrl_configs_from_before_the_switches_load_as_they_ran(small_spaces) -> None:
+    """A care-mtrl run's config.json written before ``actor_attention``, ``target_context`` and
+    ``squash_log_det`` existed (the committed MT10 records) reads back with bcmdp's behaviour, which is
+    what it ran, not the preset's new released-code side."""
     saved = json.loads((RECORDS / "care-mtrl-mt10" / "paper" / "100k" / "s0" / "config.json").read_text())
-    assert "actor_attention" not in saved["agent"] and "target_context" not in saved["agent"]
+    assert not {"actor_attention", "target_context", "squash_log_det"} & set(saved["agent"])
     old = config_from_dict(saved["agent"])
-    assert (old.actor_attention, old.target_context) == ("shared", "copy")
-    former = PRESETS["care-mtrl-mt10"].replace(actor_attention="shared", target_context="copy")
+    assert (old.actor_attention, old.target_context, old.squash_log_det) == ("shared", "copy", "exact")
+    former = PRESETS["care-mtrl-mt10"].replace(
+        actor_attention="shared", target_context="copy", squash_log_det="exact"
+    )
     assert old == former.replace(num_threads=1)  # its one --set
     agent = make_agent(old.replace(**SMALL), *small_spaces, device="cpu", seed=0)
     assert agent.actor_encoder is agent.encoder and agent.encoder_target.context is not agent.encoder.context
