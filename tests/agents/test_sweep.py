@@ -446,8 +446,8 @@ def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
 
 def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tmp_path):
     """The committed care-mtrl-mt10 records ran before the preset took the released code's actor
-    attention and target context (their config.json lacks both fields): a run of today's preset is
-    reported apart from them, never as one more seed."""
+    attention, target context and log-density correction (their config.json lacks those fields): a run
+    of today's preset is reported apart from them, never as one more seed."""
     records = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10" / "MT10-v0"
     old = records / "care-mtrl-mt10" / "paper" / "100k"
     root = tmp_path / "runs"
@@ -457,7 +457,8 @@ def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tm
     shutil.copytree(old / "s0", new)
     config = json.loads((new / "config.json").read_text())
     config["train"]["seed"] = 2
-    config["agent"].update(actor_attention="untrained", target_context="online")  # as a new run writes it
+    # as a new run writes it
+    config["agent"].update(actor_attention="untrained", target_context="online", squash_log_det="floored")
     (new / "config.json").write_text(json.dumps(config))
     record = json.loads((new / "eval-all.json").read_text())
     record["seed"] = 2
