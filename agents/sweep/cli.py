@@ -87,6 +87,14 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true", help="print each cell and what it would do; run nothing")
     p.add_argument("--retry-failed", action="store_true", help="run cells whose last attempt failed again")
     p.add_argument(
+        "--recorded",
+        nargs="+",
+        default=[],
+        metavar="DIR",
+        help="folders of exported records (agents.sweep export, e.g. docs/results/sweep-mt10): a cell with "
+        "nothing under --root whose finished records are there is skipped",
+    )
+    p.add_argument(
         "--address", help="join this Ray cluster (e.g. 10.0.0.1:6379 or auto) instead of a local one"
     )
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
@@ -155,8 +163,8 @@ def cmd_run(argv: Sequence[str]) -> int:
         if args.cpus_per_cell < 1 or args.gpus_per_cell < 0:
             raise GridError("--cpus-per-cell is at least 1 and --gpus-per-cell at least 0")
         cells = expand(grids)
-        plans = engine.plan_cells(cells, root, retry_failed=args.retry_failed)
-    except GridError as err:
+        plans = engine.plan_cells(cells, root, retry_failed=args.retry_failed, recorded=args.recorded)
+    except (GridError, ResultsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     width = max(len(p.cell.name) for p in plans)

@@ -53,6 +53,7 @@ from agents.run_folder import (
 from agents.sweep import reaper
 from agents.sweep.batch import GROUP_LOG, group_spec, seed_groups
 from agents.sweep.grid import Cell
+from agents.sweep.results import recorded_run
 from agents.sweep.state import (
     FAILED,
     FINISHED,
@@ -411,10 +412,19 @@ def _run_seeds(
 # -- the driver ---------------------------------------------------------------------------------------
 
 
-def plan_cells(cells: Sequence[Cell], root: str | Path, retry_failed: bool = False) -> list[Plan]:
-    """Every cell's next action (checked up front: a folder holding another run is an error)."""
+def plan_cells(
+    cells: Sequence[Cell], root: str | Path, retry_failed: bool = False, recorded: Sequence[str | Path] = ()
+) -> list[Plan]:
+    """Every cell's next action (checked up front: a folder holding another run is an error). A cell
+    with nothing under ``root`` whose finished records are under one of the ``recorded`` folders
+    (exported records, :func:`agents.sweep.results.recorded_run`) is skipped as ``recorded``."""
     root = Path(root).resolve()
-    return [plan(cell, root, retry_failed) for cell in cells]
+    plans = [plan(cell, root, retry_failed) for cell in cells]
+    for i, p in enumerate(plans):
+        run = recorded_run(p.cell, recorded) if p.action == "start" and recorded else None
+        if run is not None:
+            plans[i] = Plan(p.cell, p.run_dir, "recorded", step=run.last_step, note=f"records in {run.path}")
+    return plans
 
 
 def cell_spec(p: Plan, cpus_per_cell: int, sweep_id: str) -> dict[str, Any]:
@@ -471,7 +481,8 @@ class Outcome:
     def status(self, p: Plan) -> str:
         if p.cell.name in self.results:
             return self.results[p.cell.name].get("status", FAILED)
-        return {"finished": FINISHED, "failed": FAILED, "running": RUNNING}.get(p.action, NOT_STARTED)
+        done = {"finished": FINISHED, "recorded": FINISHED, "failed": FAILED, "running": RUNNING}
+        return done.get(p.action, NOT_STARTED)
 
     def failed(self) -> list[Plan]:
         return [p for p in self.plans if self.status(p) == FAILED]

@@ -256,6 +256,22 @@ def export(
     return out
 
 
+def recorded_run(cell: Cell, dirs: Sequence[str | os.PathLike[str]]) -> Run | None:
+    """The finished run of ``cell`` among exported records (``agents.sweep export``): the folder at the
+    cell's place under one of ``dirs`` whose config is the cell's, with its preset as defined today, and
+    whose final evaluation is on record; None where there is none. A folder there with other settings or
+    short of its budget is not the cell's (the cell is then trained)."""
+    for d in dirs:
+        path = Path(d) / cell.path
+        if not (path / "config.json").is_file():
+            continue
+        run = read_run(path)
+        if run is None or mismatches(cell, run.config) or preset_deviations(run.config) or not run.finished:
+            continue
+        return run
+    return None
+
+
 def cell_of(config: dict[str, Any]) -> Cell:
     """The sweep cell a hand-started run is (preset and changes, seed, env, split, budget, experiment)."""
     train = config["train"]

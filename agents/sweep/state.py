@@ -199,6 +199,7 @@ ACTIONS = {
     "restart": "start again (the folder has no checkpoint yet)",
     "resume": "resume",
     "finished": "skip (finished)",
+    "recorded": "skip (recorded)",
     "failed": "skip (failed; --retry-failed reruns it)",
     "running": "skip (running)",
 }
@@ -211,7 +212,8 @@ class Plan:
     cell: Cell
     run_dir: Path
     action: str
-    """``start``, ``restart``, ``resume`` (run it) or ``finished``, ``failed``, ``running`` (skip it)."""
+    """``start``, ``restart``, ``resume`` (run it) or ``finished``, ``recorded`` (finished records
+    exported elsewhere), ``failed``, ``running`` (skip it)."""
     step: int = 0
     """Steps per task already trained (from the checkpoint)."""
     note: str = ""
@@ -224,7 +226,7 @@ class Plan:
         text = ACTIONS[self.action]
         if self.action == "resume":
             text += f" from step {self.step:,}"
-        elif self.action == "finished":
+        elif self.action in ("finished", "recorded"):
             text += f" at {self.step:,} steps per task"
         return text + (f" ({self.note})" if self.note else "")
 

@@ -633,3 +633,69 @@ def test_help_lists_every_command_with_a_line(capsys):
         with pytest.raises(SystemExit):
             main([name, "--help"])
         assert f"usage: python -m agents.sweep {name}" in capsys.readouterr().out
+
+
+MT10_RECORDS = Path(__file__).resolve().parents[2] / "docs" / "results" / "sweep-mt10"
+MT10_GRID = Path(__file__).resolve().parents[2] / "sweeps" / "mt10-100k.toml"
+
+
+def test_cells_whose_finished_records_are_committed_are_skipped_as_recorded(tmp_path, capsys):
+    """``--recorded docs/results/sweep-mt10``: on a fresh root the cells of the committed MT10 records
+    are skipped, the others start; a record of a preset since changed (care-mtrl before its switches),
+    or one short of its budget, is not its cell's."""
+    cells = expand(load_file(MT10_GRID)[0])
+    plans = {p.cell.name: p for p in engine.plan_cells(cells, tmp_path / "root", recorded=[MT10_RECORDS])}
+    recorded = sorted(n for n, p in plans.items() if p.action == "recorded")
+    assert recorded == sorted(
+        [f"MT10-v0/{m}/paper/100k/s{s}" for m in ("care-mt10", "sac-mt10") for s in (0, 1, 2)]
+        + ["MT10-v0/care-mt10+bcmdp-context/paper/100k/s0"]
+    )
+    assert all(
+        p.step == 100_050 and p.describe().startswith("skip (recorded) at 100,050")
+        for n, p in plans.items()
+        if n in recorded
+    )
+    assert plans["MT10-v0/care-mtrl-mt10/paper/100k/s0"].action == "start"  # ran the former preset
+    assert {p.action for n, p in plans.items() if n not in recorded} == {"start"}
+    assert {p.action for p in engine.plan_cells(cells, tmp_path / "root")} == {"start"}
+
+    # the same curve at a cell of twice the budget: half way, so not that cell's finished run
+    cell = "MT10-v0/care-mt10/paper/100k/s0"
+    longer = Grid(
+        presets=("care-mt10",),
+        seeds=(0,),
+        env_ids=("bcmdp/MT10-v0",),
+        steps_per_task=(200_000,),
+        experiments=("paper",),
+    )
+    (long_cell,) = expand([longer])
+    shutil.copytree(MT10_RECORDS / cell, tmp_path / "short" / str(long_cell.path))
+    config_file = tmp_path / "short" / str(long_cell.path) / "config.json"
+    config = json.loads(config_file.read_text())
+    config["train"]["steps_per_task"] = 200_000
+    config_file.write_text(json.dumps(config))
+    (short,) = engine.plan_cells([long_cell], tmp_path / "root", recorded=[tmp_path / "short"])
+    assert short.action == "start"
+    config["train"]["steps_per_task"] = 100_000  # not the cell's budget: not the cell's run either
+    config_file.write_text(json.dumps(config))
+    assert (
+        engine.plan_cells([long_cell], tmp_path / "root", recorded=[tmp_path / "short"])[0].action == "start"
+    )
+
+    assert (
+        main(
+            [
+                "--config",
+                str(MT10_GRID),
+                "--root",
+                str(tmp_path / "root"),
+                "--recorded",
+                str(MT10_RECORDS),
+                "--dry-run",
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert f"{cell}" in out and "skip (recorded) at 100,050 steps per task" in out
+    assert "18 cells under" in out and "7 recorded, 11 start" in out
