@@ -19,8 +19,13 @@ On the CPU every product, Adam and Polyak step runs on each seed's own tensors (
 so that a seed's numbers are those of its run alone to the last bit nearly always; on a GPU they run
 once over the stacked tensors (docs/agents.md, "Seeds as one batch").
 
-Methods whose gradient rule is not the gradient of a per-seed objective (PCGrad's projection) and
-``compile_mode`` are refused with a message (:class:`SeedBatchError`).
+A gradient rule that is not the gradient of one objective but a weighted sum of per-task gradients
+(PCGrad's projection, :meth:`~agents.sac.parts.GradientRule.task_weights`) nests its task axis inside
+the seed axis: every seed's per-task gradients in one ``vmap`` over seeds of the rule's ``vmap`` over
+tasks, each seed's weights from its own Gram matrix and random order. On the CPU such a method's seeds
+take their own updates in turn instead (each is then its run alone bit for bit; a CPU gains nothing from
+batching). ``compile_mode``, and a rule that is neither, are refused with a message
+(:class:`SeedBatchError`).
 """
 
 from __future__ import annotations
@@ -37,7 +42,9 @@ from agents.common.buffer import Batch
 from agents.sac.agent import SACAgent, finish_update
 from agents.sac.config import SACConfig
 from agents.sac.losses import soft_q_target, squashed_gaussian, temperature_loss
-from agents.sac.parts import LOSSES, GradientRule
+from agents.sac.parts import LOSSES, GradientRule, task_gradients, task_groups
+
+Params = dict[str, torch.Tensor]
 
 CONTEXT_KEYS = ("task_id", "embedding", "embedding_table")
 """Observation keys that every seed's batch holds alike when the seeds share a batch layout (the same
@@ -185,11 +192,18 @@ def batch_refusal(config: SACConfig, gradient: GradientRule) -> BatchRefusal | N
             "does not support here",
             "drop --set compile_mode, or train the seeds as separate runs",
         )
-    if type(gradient).objective is GradientRule.objective:
+    if not (_has_objective(gradient) or _weights_tasks(gradient)):
         return BatchRefusal(
-            f"{config.name}'s gradient rule ({type(gradient).__name__}) is not the gradient of one "
-            "objective per seed, so its seeds cannot share one backward",
+            f"{config.name}'s gradient rule ({type(gradient).__name__}) is neither the gradient of one "
+            "objective per seed nor a weighted sum of per-task gradients, so its seeds cannot share "
+            "one backward",
             "train them as separate runs (without --seeds)",
+        )
+    if _weights_tasks(gradient) and not _has_objective(gradient) and config.batch_sampling != "per_task":
+        return BatchRefusal(
+            f"{config.name} with --seeds needs batch_sampling=per_task (every seed's batch in the same "
+            "task groups, whose gradients its rule weights)",
+            "drop --set batch_sampling",
         )
     if config.name == "sac-single" and config.batch_sampling != "per_task":
         return BatchRefusal(
@@ -198,6 +212,14 @@ def batch_refusal(config: SACConfig, gradient: GradientRule) -> BatchRefusal | N
             "drop --set batch_sampling",
         )
     return None
+
+
+def _has_objective(gradient: GradientRule) -> bool:
+    return type(gradient).objective is not GradientRule.objective
+
+
+def _weights_tasks(gradient: GradientRule) -> bool:
+    return type(gradient).task_weights is not GradientRule.task_weights
 
 
 def check_batchable(agent: SACAgent) -> None:
@@ -277,10 +299,14 @@ class SeedBatch:
             key: self._stack_optimizer(key, opt, name_of) for key, opt in template.optimizers.items()
         }
         self.trains = {
-            key: {name_of[id(p)] for g in opt.param_groups for p in g["params"]}
+            key: tuple(name_of[id(p)] for g in opt.param_groups for p in g["params"])
             for key, opt in template.optimizers.items()
         }
-        """Which stacked parameters each optimizer steps (what each loss trains)."""
+        """Which stacked parameters each optimizer steps (what each loss trains), in its order."""
+        self.per_task = not _has_objective(template.gradient)
+        """Whether the gradient rule weights per-task gradients (PCGrad) rather than taking one
+        objective's gradient: on the stacked path its task axis nests inside the seed axis; on the CPU
+        path each seed takes its own update."""
         enc, crit = "nets.encoder.", "nets.critic."
         if self.each_seed:  # one foreach call over every seed's own tensors
             self._critic_pairs = tuple(sum((list(a._critic_pairs[i]) for a in agents), []) for i in (0, 1))
@@ -355,7 +381,7 @@ class SeedBatch:
     def _vmap(
         self,
         fn: Callable[..., Any],
-        trained: set[str],
+        trained: Sequence[str],
         args: Sequence[Any],
         dims: Sequence[Any],
     ) -> Any:
@@ -417,7 +443,7 @@ class SeedBatch:
         def policy(o: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
             return a.actor(a.actor_encoder(o), o["task_id"])
 
-        mean, log_std = self._vmap(policy, set(), (x,), (dims,))
+        mean, log_std = self._vmap(policy, (), (x,), (dims,))
         action, _ = squashed_gaussian(mean, log_std, self._noise(tuple(mean.shape[1:])))
         out = (action * a._action_scale + a._action_bias).cpu().numpy().astype(np.float32)
         return list(out)
@@ -430,9 +456,54 @@ class SeedBatch:
         ]
         return torch.stack(terms).sum()
 
+    def _backward(
+        self, fn: Callable[..., Any], key: str, x: dict[str, Any], x_dims: dict[str, Any], task: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Every seed's loss ``fn`` on its inputs ``x`` and its gradients, as its gradient rule takes them,
+        on the parameters the ``key`` optimizer steps (and on the inputs that require grad)."""
+        if not self.per_task:
+            losses, out = self._vmap(fn, self.trains[key], (x,), (x_dims,))
+            self._objective(losses, task, x_dims["task"] is None).backward()
+            return losses, out
+        n = task_groups(task)  # one layout for every seed (batch_refusal: stratified batches)
+        names = self.trains[key]
+        wanted = {k: v.detach() for k, v in x.items() if isinstance(v, torch.Tensor) and v.requires_grad}
+        rest = {k: v for k, v in x.items() if k not in wanted}
+        trained = {name: self.params[name].detach() for name in names}
+        frozen = {name: p.detach() for name, p in self.params.items() if name not in trained}
+        bound = self.bound[0]
+
+        def one(tp: Params, fp: Params, b: Params, w: Params, r: dict[str, Any]) -> Any:
+            def loss(p: Params, inputs: dict[str, Any]) -> Any:
+                return torch.func.functional_call(
+                    bound, ({**fp, **p}, b), (fn, inputs), strict=False, tie_weights=False
+                )
+
+            return task_gradients(loss, tp, w, r, n)
+
+        dims = ({k: x_dims[k] for k in wanted}, {k: x_dims[k] for k in rest})
+        # vmap's own rules here (the seed kernels' ops have no rule for torch.func.grad): the stacked
+        # path's products, which this path is (the CPU's takes each seed's own update instead)
+        g_params, g_wanted, losses, out = torch.func.vmap(one, in_dims=(0, 0, 0, *dims))(
+            trained, frozen, self.buffers, wanted, rest
+        )
+        grads = [g_params[name].reshape(self.k, n, -1).float() for name in names]
+        gram = sum(g @ g.transpose(1, 2) for g in grads)
+        weights = torch.stack([a.gradient.task_weights(gram[k]) for k, a in enumerate(self.agents)])
+        for name, g in zip(names, grads):
+            p = self.params[name]
+            _accumulate(p, (weights.unsqueeze(1) @ g).view_as(p).to(p.dtype))
+        for k, g in g_wanted.items():  # d mean / d x_s = (1 / n) d mean_t / d x_s, per seed
+            _accumulate(x[k], (g / n).reshape(x[k].shape))
+        return losses, out
+
     def update(self, batches: Sequence[Batch]) -> list[dict[str, torch.Tensor]]:
         """One SAC step of every seed on its own batch (``SACAgent.update(batches[k])`` for each k);
         returns each seed's metrics."""
+        if self.per_task and self.each_seed:  # each seed's own update, in turn
+            metrics = [agent.update(b) for agent, b in zip(self.agents, batches)]
+            self.num_updates = self.agents[0].num_updates
+            return metrics
         a, cfg = self.template, self.config
         shared = cfg.batch_sampling == "per_task"  # stratified batches: every seed's tasks in one order
         obs, dims = self.stack_obs([b.obs for b in batches], shared)
@@ -465,12 +536,12 @@ class SeedBatch:
             with torch.no_grad():
                 target = self._vmap(
                     target_fn,
-                    set(),
+                    (),
                     (next_obs, next_noise, reward, done, alpha, task),
                     (dims, 0, 0, 0, 0, t_dim),
                 )
             z = (
-                self._vmap(encode, self.trains.get("encoder", set()), (obs,), (dims,))
+                self._vmap(encode, self.trains.get("encoder", ()), (obs,), (dims,))
                 if a.shared_encoder
                 else None
             )
@@ -490,8 +561,7 @@ class SeedBatch:
             return a._critic_loss(inputs)
 
         opt["critic"].zero_grad(set_to_none=True)
-        loss_q, out = self._vmap(critic_fn, self.trains["critic"], (x,), (x_dims,))
-        self._objective(loss_q, task, shared).backward()
+        loss_q, out = self._backward(critic_fn, "critic", x, x_dims, task)
         opt["critic"].step()
         grad_z = a.encoder.route(x["z"].grad, "critic") if z_grad["critic"] else None
         metrics: list[dict[str, torch.Tensor]] = [
@@ -517,8 +587,7 @@ class SeedBatch:
                 return a._actor_loss(inputs)
 
             opt["actor"].zero_grad(set_to_none=True)
-            loss_pi, out = self._vmap(actor_fn, self.trains["actor"], (x,), (x_dims,))
-            self._objective(loss_pi, task, shared).backward()
+            loss_pi, out = self._backward(actor_fn, "actor", x, x_dims, task)
             opt["actor"].step()
             if z_grad["actor"]:
                 g = a.encoder.route(x["z"].grad, "actor")
@@ -551,6 +620,10 @@ class SeedBatch:
         for agent in self.agents:
             agent.num_updates = self.num_updates
         return [{k: v.detach().float() for k, v in m.items()} for m in metrics]
+
+
+def _accumulate(t: torch.Tensor, grad: torch.Tensor) -> None:
+    t.grad = grad if t.grad is None else t.grad + grad
 
 
 def detached_state(agent: SACAgent) -> dict[str, Any]:

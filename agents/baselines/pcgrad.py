@@ -28,12 +28,11 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.utils._pytree import tree_map
 
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
 from agents.sac.networks import StateTaskInput, with_heads
-from agents.sac.parts import GradientRule, Loss, Method, Parts
+from agents.sac.parts import GradientRule, Loss, Method, Parts, task_gradients, task_groups
 
 
 @dataclass(frozen=True)
@@ -114,44 +113,32 @@ class PCGrad(GradientRule):
         keys.fill_diagonal_(2.0)  # each task sorts itself last, then is dropped
         return keys.argsort(dim=1)[:, : n_tasks - 1]
 
+    def task_weights(self, gram: torch.Tensor) -> torch.Tensor:
+        """``(n,)`` weights ``w`` with ``sum_i g_i^PC / n = sum_k w[k] g_k``: the mean of the projected
+        gradients as one combination of the ``n`` task gradients whose Gram matrix is ``gram``, in a
+        fresh random order (one draw from this rule's generator)."""
+        n = gram.shape[0]
+        return projection_weights(gram, self.orders(n).to(gram.device)).mean(dim=0)
+
     def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        task = loss.task
-        ids, counts = torch.unique_consecutive(task, return_counts=True)
-        n = len(ids)
-        if (counts != counts[0]).any() or len(torch.unique(ids)) != n:
-            raise ValueError(
-                "PCGrad needs a task-major batch with the same number of samples from every task "
-                "(ReplayBuffer.sample gives one)"
-            )
+        n = task_groups(loss.task)
         params = {k: p.detach() for k, p in loss.module.named_parameters() if p.requires_grad}
         inputs = dict(loss.inputs)
         wanted = {k: inputs.pop(k).detach() for k in list(inputs) if _requires_grad(inputs[k])}
-
-        def group(t: Any) -> Any:
-            return t.reshape(n, -1, *t.shape[1:]) if isinstance(t, torch.Tensor) else t
-
         bound = _Bound(loss)
 
-        def task_loss(p: dict[str, torch.Tensor], w: dict[str, torch.Tensor], rest: dict[str, Any]):
-            named = {f"module.{k}": v for k, v in p.items()}
-            losses, out = torch.func.functional_call(bound, named, ({**rest, **w},))
-            return losses.mean(), (losses, out)
+        def fn(p: dict[str, torch.Tensor], x: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            return torch.func.functional_call(bound, {f"module.{k}": v for k, v in p.items()}, (x,))
 
-        grad_fn = torch.func.grad(task_loss, argnums=(0, 1), has_aux=True)
-        (g_params, g_wanted), (losses, out) = torch.func.vmap(grad_fn, in_dims=(None, 0, 0))(
-            params, tree_map(group, wanted), tree_map(group, inputs)
-        )
+        g_params, g_wanted, losses, out = task_gradients(fn, params, wanted, inputs, n)
         grads = [g.reshape(n, -1).float() for g in g_params.values()]
-        gram = sum(g @ g.T for g in grads)
-        # the mean of the projected gradients, sum_i g_i^PC / n, as one combination of the originals
-        weights = projection_weights(gram, self.orders(n).to(gram.device)).mean(dim=0)
+        weights = self.task_weights(sum(g @ g.T for g in grads))
         trained = (p for p in loss.module.parameters() if p.requires_grad)
         for p, g in zip(trained, grads):
             _accumulate(p, (weights @ g).view_as(p).to(p.dtype))
         for k, g in g_wanted.items():  # d mean / d x_s = (1 / n) d mean_t / d x_s
             _accumulate(loss.inputs[k], (g / n).reshape(loss.inputs[k].shape))
-        ungroup = lambda t: t.reshape(-1, *t.shape[2:])  # noqa: E731
-        return ungroup(losses), tree_map(ungroup, out)
+        return losses, out
 
 
 def _requires_grad(x: Any) -> bool:

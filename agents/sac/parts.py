@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.utils._pytree import tree_map
 
 from agents.common.spaces import ObsSpec
 
@@ -134,6 +135,13 @@ class GradientRule:
         sum their objectives and share one backward); ``None`` for a rule that is not (a projection)."""
         return None
 
+    def task_weights(self, gram: torch.Tensor) -> torch.Tensor | None:
+        """For a rule whose gradient is a weighted sum of the tasks' own gradients (each task's mean loss,
+        :func:`task_gradients`), the ``(n,)`` weights given their ``(n, n)`` Gram matrix, drawing what
+        the rule's backward draws (PCGrad: its random order); ``None`` for a rule that is not. Seeds
+        trained as a batch compute every seed's task gradients at once and weight them per seed."""
+        return None
+
     def seed(self, seed: int) -> None:
         """Seed the rule's own random generator (called once by the agent, from its seed)."""
 
@@ -186,3 +194,40 @@ class Method:
     """``build(spec, config) -> Parts``."""
     summary: str
     """One line: what it is and which paper it follows."""
+
+
+def task_groups(task: torch.Tensor) -> int:
+    """The number of task groups of a batch's ``(B,)`` task ids, which per-task gradients (PCGrad's)
+    need task-major with the same number of samples from every task present."""
+    ids, counts = torch.unique_consecutive(task, return_counts=True)
+    n = len(ids)
+    if (counts != counts[0]).any() or len(torch.unique(ids)) != n:
+        raise ValueError(
+            "PCGrad's per-task gradients need a task-major batch with the same number of samples from "
+            "every task (ReplayBuffer.sample gives one)"
+        )
+    return n
+
+
+def task_gradients(
+    fn: Any, params: dict[str, torch.Tensor], wanted: dict[str, torch.Tensor], inputs: dict[str, Any], n: int
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
+    """Each of ``n`` task groups' gradient of its mean loss, for all groups at once (``vmap`` of ``grad``
+    over the groups of a task-major batch). ``fn(params, inputs) -> (losses, by_products)`` is the loss
+    as a function of the parameters; ``wanted`` are inputs whose gradient is wanted too. Returns the
+    parameters' gradients ``(n, *shape)``, the wanted inputs' ``(n, B / n, ...)`` (each group's, of its
+    own mean), and ``fn``'s losses and by-products in batch order."""
+
+    def group(t: Any) -> Any:
+        return t.reshape(n, -1, *t.shape[1:]) if isinstance(t, torch.Tensor) else t
+
+    def task_loss(p: dict[str, torch.Tensor], w: dict[str, torch.Tensor], rest: dict[str, Any]):
+        losses, out = fn(p, {**rest, **w})
+        return losses.mean(), (losses, out)
+
+    grad_fn = torch.func.grad(task_loss, argnums=(0, 1), has_aux=True)
+    (g_params, g_wanted), (losses, out) = torch.func.vmap(grad_fn, in_dims=(None, 0, 0))(
+        params, tree_map(group, wanted), tree_map(group, inputs)
+    )
+    ungroup = lambda t: t.reshape(-1, *t.shape[2:])  # noqa: E731
+    return g_params, g_wanted, ungroup(losses), tree_map(ungroup, out)

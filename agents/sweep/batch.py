@@ -3,10 +3,11 @@
 
 Cells group when they are the same cell but for the seed, sit in one folder (``.../s<seed>``, the
 layout of :attr:`Cell.path`), and are at the same point: all to be started, or all to be resumed from
-the same step. Any other cell, a group of one, and every cell of a method whose seeds cannot share one
-batch (:func:`refusal`: PCGrad) runs alone as before. A group's trainer writes its
-output to ``seeds.log`` in the group's folder; when it ends, each cell's ``cell.log`` gets that output and
-its ``cell.json`` the group's outcome (the trainer stops or fails its seeds together).
+the same step. Any other cell, a group of one, and every cell whose settings cannot share one batch
+(:func:`refusal`: ``compile_mode``, unstratified batches for PCGrad or sac-single) runs alone as
+before. A group's trainer writes its output to ``seeds.log`` in the group's folder; when it ends, each
+cell's ``cell.log`` gets that output and its ``cell.json`` the group's outcome (the trainer stops or
+fails its seeds together).
 """
 
 from __future__ import annotations

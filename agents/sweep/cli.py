@@ -107,7 +107,7 @@ def run_parser() -> argparse.ArgumentParser:
         "--batch-seeds",
         action="store_true",
         help="train the cells that differ only in their seed in one process per group (agents.train "
-        "--seeds); a method that cannot batch (PCGrad) runs its seeds one per process",
+        "--seeds); cells whose settings --seeds refuses run one per process",
     )
     return p
 

@@ -14,11 +14,13 @@ import pytest
 import torch
 
 import bcmdp  # noqa: F401
-from agents.batched import SeedBatch, SeedBatchError
+from agents.baselines.pcgrad import PCGrad
+from agents.batched import SeedBatch, SeedBatchError, batch_refusal
 from agents.checkpoint import load_checkpoint
 from agents.common.buffer import ReplayBuffer
 from agents.policy import load_agent
 from agents.registry import PRESETS, RELEASED_CARE, make_agent
+from agents.sac.parts import GradientRule, MeanGradient
 from agents.seeds import SeedTrainer, parse_seeds
 from agents.train import main
 from agents.trainer import Trainer
@@ -46,7 +48,7 @@ parameter; the bounds leave 25x room for other CPUs' kernels. A real mismatch (a
 noise or temperature) moves them by 1e-2 or more: sharing seed 0's noise generator fails this test."""
 
 
-def _config(run_dir, **kw):
+def _config(run_dir, extra=(), **kw):
     base: dict = dict(
         agent="care-toy",
         steps_per_task=150,
@@ -56,7 +58,7 @@ def _config(run_dir, **kw):
         goals="resample",
     )
     base.update(kw)
-    overrides = TINY + (("n_experts=2",) if base["agent"].startswith("care") else ())
+    overrides = TINY + (("n_experts=2",) if base["agent"].startswith("care") else ()) + tuple(extra)
     return tiny_config(run_dir, **{**base, "agent_overrides": overrides})
 
 
@@ -112,7 +114,7 @@ def test_parse_seeds_reads_ranges_and_lists_and_refuses_the_rest():
             parse_seeds(bad)
 
 
-@pytest.mark.parametrize("agent", ["care-toy", "sac-single-toy"])
+@pytest.mark.parametrize("agent", ["care-toy", "sac-single-toy", "pcgrad-toy"])
 def test_three_seeds_together_train_as_three_alone(tmp_path, agent):
     seeds = (0, 1, 2)
     alone = [_alone(_config(tmp_path / f"alone{s}", seed=s, agent=agent)) for s in seeds]
@@ -202,7 +204,7 @@ def test_the_cli_trains_seeds_into_one_folder_each_and_resumes_them(tmp_path, ca
     [
         (["--seeds", "0,0"], "names a seed twice"),
         (["--seeds", "0-1", "--seed", "4"], "either --seed"),
-        (["--seeds", "0-1", "--agent", "pcgrad-toy"], "train them as separate runs"),
+        (["--seeds", "0-1", "--agent", "pcgrad-toy", "--set", "batch_sampling=uniform"], "batch_sampling"),
     ],
 )
 def test_the_cli_refuses_what_it_cannot_batch_in_one_line(tmp_path, capsys, extra, says):
@@ -217,6 +219,7 @@ def test_a_refused_seeds_run_leaves_no_run_folders_behind(tmp_path, capsys):
     their logs opened): what the attempt made is taken back, and a folder that was there keeps what it
     held, so the same command with another method starts cleanly."""
     argv = ["--env-id", "bcmdp/Toy-v0", "--agent", "pcgrad-toy", "--steps-per-task", "50", "--no-progress"]
+    argv += ["--set", "batch_sampling=uniform"]  # PCGrad's task groups need stratified batches
     fresh = tmp_path / "new" / "runs"
     assert main([*argv, "--seeds", "0-1", "--run-dir", str(fresh)]) == 2
     assert not (tmp_path / "new").exists()
@@ -225,7 +228,7 @@ def test_a_refused_seeds_run_leaves_no_run_folders_behind(tmp_path, capsys):
     (there / "notes.txt").write_text("mine")
     assert main([*argv, "--seeds", "0-2", "--run-dir", str(there)]) == 2
     assert sorted(p.relative_to(there).as_posix() for p in there.rglob("*")) == ["notes.txt", "s1"]
-    assert "PCGrad" in capsys.readouterr().err
+    assert "batch_sampling=per_task" in capsys.readouterr().err
     assert main([*argv[:3], "sac-toy", *argv[4:], "--seeds", "0-1", "--run-dir", str(there)]) == 0
     # refused before any folder is claimed: --overwrite deletes nothing of the runs there
     runs = {p: p.read_bytes() for p in there.rglob("*") if p.is_file()}
@@ -234,8 +237,25 @@ def test_a_refused_seeds_run_leaves_no_run_folders_behind(tmp_path, capsys):
 
 
 def test_a_method_that_cannot_batch_is_refused_before_training(tmp_path):
-    with pytest.raises(SeedBatchError, match="PCGrad"):
-        SeedTrainer([_config(tmp_path / f"s{s}", seed=s, agent="pcgrad-toy") for s in (0, 1)], quiet=True)
+    uniform = ("batch_sampling=uniform",)
+    with pytest.raises(SeedBatchError, match="pcgrad with --seeds needs batch_sampling=per_task"):
+        SeedTrainer(
+            [_config(tmp_path / f"s{s}", uniform, seed=s, agent="pcgrad-toy") for s in (0, 1)], quiet=True
+        )
+
+
+class _Projection(GradientRule):
+    """A rule that is neither one objective's gradient nor a weighting of per-task gradients."""
+
+    def backward(self, loss):
+        raise NotImplementedError
+
+
+def test_a_gradient_rule_the_batch_cannot_share_is_refused_with_the_fix():
+    refusal = batch_refusal(PRESETS["sac-toy"], _Projection())
+    assert refusal is not None and "_Projection" in refusal.why and "without --seeds" in refusal.fix
+    for rule in (MeanGradient(), PCGrad()):
+        assert batch_refusal(PRESETS["sac-toy"], rule) is None
 
 
 @pytest.mark.slow
@@ -267,7 +287,7 @@ def test_two_seeds_together_train_as_two_alone_on_mt10(tmp_path):
         np.testing.assert_allclose([r for *_, r in b["all"]], [r for *_, r in a["all"]], rtol=RTOL)
 
 
-TOY_PRESETS = sorted(name for name in PRESETS if name.endswith("-toy") and not name.startswith("pcgrad"))
+TOY_PRESETS = sorted(name for name in PRESETS if name.endswith("-toy"))
 
 
 def _toy_agents_and_buffers(preset, seeds, **overrides):
@@ -312,9 +332,9 @@ its context encoder is shared by the encoder and its target)."""
 
 @pytest.mark.parametrize("preset, overrides", WITH_RELEASED_CARE)
 def test_every_method_updates_and_acts_as_its_seeds_alone(preset, overrides):
-    """Each method of the registry (but PCGrad, refused above), and CARE with the released code's
-    switches: two seeds' batched updates and their vmapped exploration (the GPU path, run here on the
-    CPU) against each seed's own."""
+    """Each method of the registry (PCGrad's seeds taking their own updates in turn on the CPU), and CARE
+    with the released code's switches: two seeds' batched updates and their vmapped exploration (the
+    GPU path, run here on the CPU) against each seed's own."""
     alone, together, buffers, obs = _toy_agents_and_buffers(preset, (0, 1), **overrides)
     batch = SeedBatch(together)
     for u in range(3):

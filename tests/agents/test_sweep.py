@@ -575,21 +575,23 @@ def test_batch_seeds_trains_a_cells_seeds_in_one_process_with_the_same_records(l
 
 
 def test_batch_seeds_runs_a_method_that_cannot_batch_one_seed_per_process(local_ray, tmp_path, capsys):
-    """PCGrad's seeds cannot share a backward: with --batch-seeds its cells run one per process (the plan
-    says so), while another method's seeds still form a group."""
+    """sac-single's seeds cannot share a batch without stratified batches: with --batch-seeds its cells
+    run one per process (the plan says so), while another method's seeds still form a group."""
     root = tmp_path / "mixed"
-    assert main([*cli_args(root, presets=("pcgrad-toy", "sac-toy")), "--batch-seeds", "--dry-run"]) == 0
+    uniform = "--set=batch_sampling=uniform"
+    presets = ("sac-single-toy", "sac-toy")
+    assert main([*cli_args(root, presets=presets), uniform, "--batch-seeds", "--dry-run"]) == 0
     out = capsys.readouterr().out
     batched = r"^--batch-seeds batched: seeds 0,1 of Toy-v0/sac-toy\S*/bcmdp/300 in one process$"
     assert re.search(batched, out, re.M)
     assert re.search(
-        r"^--batch-seeds one per process: seeds 0,1 of Toy-v0/pcgrad-toy\S*/bcmdp/300, since pcgrad's "
-        r"gradient rule \(PCGrad\) is not the gradient of one objective per seed",
+        r"^--batch-seeds one per process: seeds 0,1 of Toy-v0/sac-single-toy\S*/bcmdp/300, since "
+        r"sac-single with --seeds needs batch_sampling=per_task",
         out,
         re.M,
     )
-    assert main([*cli_args(root, presets=("pcgrad-toy",)), "--batch-seeds"]) == 0
-    (folder,) = root.glob("Toy-v0/pcgrad-toy*/bcmdp/300")
+    assert main([*cli_args(root, presets=("sac-single-toy",)), uniform, "--batch-seeds"]) == 0
+    (folder,) = root.glob("Toy-v0/sac-single-toy*/bcmdp/300")
     states = [read_state(folder / f"s{s}") for s in (0, 1)]
     assert [s["status"] for s in states] == [FINISHED, FINISHED]
     assert states[0]["pid"] != states[1]["pid"] and not any("batched_with" in s for s in states)
