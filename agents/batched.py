@@ -23,7 +23,7 @@ A gradient rule that is not the gradient of one objective but a weighted sum of 
 (PCGrad's projection, :meth:`~agents.sac.parts.GradientRule.task_weights`) nests its task axis inside
 the seed axis: every seed's per-task gradients in one ``vmap`` over seeds of the rule's ``vmap`` over
 tasks, each seed's weights from its own Gram matrix and random order. On the CPU such a method's seeds
-take their own updates in turn instead (each is then its run alone bit for bit; a CPU gains nothing from
+take their own updates in turn instead, on their views of the stacked tensors (a CPU gains nothing from
 batching). ``compile_mode``, and a rule that is neither, are refused with a message
 (:class:`SeedBatchError`).
 """
@@ -201,8 +201,8 @@ def batch_refusal(config: SACConfig, gradient: GradientRule) -> BatchRefusal | N
         )
     if _weights_tasks(gradient) and not _has_objective(gradient) and config.batch_sampling != "per_task":
         return BatchRefusal(
-            f"{config.name} with --seeds needs batch_sampling=per_task (every seed's batch in the same "
-            "task groups, whose gradients its rule weights)",
+            f"{config.name} needs batch_sampling=per_task, with --seeds or alone (its gradient rule "
+            "weights the gradients of task groups of equal size)",
             "drop --set batch_sampling",
         )
     if config.name == "sac-single" and config.batch_sampling != "per_task":
@@ -489,7 +489,8 @@ class SeedBatch:
         )
         grads = [g_params[name].reshape(self.k, n, -1).float() for name in names]
         gram = sum(g @ g.transpose(1, 2) for g in grads)
-        weights = torch.stack([a.gradient.task_weights(gram[k]) for k, a in enumerate(self.agents)])
+        rules = [a.gradient for a in self.agents]
+        weights = type(rules[0]).seeds_task_weights(rules, gram)
         for name, g in zip(names, grads):
             p = self.params[name]
             _accumulate(p, (weights.unsqueeze(1) @ g).view_as(p).to(p.dtype))

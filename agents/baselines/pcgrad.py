@@ -23,6 +23,7 @@ SAC); the authors' released code (facebookresearch/mtrl, ``pcgrad_state_sac``) f
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,15 +53,18 @@ def projection_weights(gram: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
     treats every task at once: ``g_i <- g_i - min(g_i . u_j, 0) u_j`` with ``u_j = g_j / |g_j|`` the
     *original* gradient of the task visited; a zero ``g_j`` projects nothing. Every projected gradient
     stays a combination of the original ones, so the steps need only ``gram``, never the gradients.
+    Leading axes of ``gram`` and ``order`` (seeds) are independent projections, all in the same calls.
     """
-    n = gram.shape[0]
-    norms = gram.diagonal().clamp_min(torch.finfo(gram.dtype).tiny).sqrt()
-    coef = torch.eye(n, dtype=gram.dtype, device=gram.device)
-    rows = torch.arange(n, device=gram.device)
-    for step in range(order.shape[1]):  # T - 1 rounds of one projection per task; not a loop over tasks
-        j = order[:, step]
-        dot = (coef * gram[:, j].T).sum(dim=1) / norms[j]  # g_i^PC . u_j
-        coef[rows, j] -= dot.clamp(max=0.0) / norms[j]
+    n = gram.shape[-1]
+    norms = gram.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(gram.dtype).tiny).sqrt()
+    coef = torch.eye(n, dtype=gram.dtype, device=gram.device).expand(gram.shape).contiguous()
+    for step in range(order.shape[-1]):  # T - 1 rounds of one projection per task; not a loop over tasks
+        j = order[..., step : step + 1]  # (..., T, 1): the task that each task visits now
+        # [i, a] = g_a . g_j(i): the Gram column of the task each task visits
+        visited = gram.gather(-1, j.transpose(-1, -2).expand(gram.shape)).transpose(-1, -2)
+        norm_j = norms.gather(-1, j.squeeze(-1)).unsqueeze(-1)
+        dot = (coef * visited).sum(dim=-1, keepdim=True) / norm_j  # g_i^PC . u_j
+        coef.scatter_add_(-1, j, -(dot.clamp(max=0.0) / norm_j))
     return coef
 
 
@@ -117,8 +121,15 @@ class PCGrad(GradientRule):
         """``(n,)`` weights ``w`` with ``sum_i g_i^PC / n = sum_k w[k] g_k``: the mean of the projected
         gradients as one combination of the ``n`` task gradients whose Gram matrix is ``gram``, in a
         fresh random order (one draw from this rule's generator)."""
-        n = gram.shape[0]
-        return projection_weights(gram, self.orders(n).to(gram.device)).mean(dim=0)
+        return self.seeds_task_weights([self], gram.unsqueeze(0))[0]
+
+    @staticmethod
+    def seeds_task_weights(rules: Sequence[GradientRule], gram: torch.Tensor) -> torch.Tensor:
+        """Every seed's :meth:`task_weights` in one projection: each rule draws its order, one copy takes
+        them to the Gram matrices' device."""
+        n = gram.shape[-1]
+        orders = torch.stack([rule.orders(n) for rule in rules])  # type: ignore[attr-defined]
+        return projection_weights(gram, orders.to(gram.device)).mean(dim=-2)
 
     def backward(self, loss: Loss) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         n = task_groups(loss.task)

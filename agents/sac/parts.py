@@ -20,7 +20,7 @@ one file that defines its config and ``build`` function and one line in :data:`a
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -141,6 +141,12 @@ class GradientRule:
         the rule's backward draws (PCGrad: its random order); ``None`` for a rule that is not. Seeds
         trained as a batch compute every seed's task gradients at once and weight them per seed."""
         return None
+
+    @staticmethod
+    def seeds_task_weights(rules: Sequence[GradientRule], gram: torch.Tensor) -> torch.Tensor:
+        """``(K, n)``: the :meth:`task_weights` of K seeds' rules (one each, of this class) from their
+        ``(K, n, n)`` Gram matrices; a rule may compute them in one batched call instead of K."""
+        return torch.stack([rule.task_weights(g) for rule, g in zip(rules, gram)])  # type: ignore[misc]
 
     def seed(self, seed: int) -> None:
         """Seed the rule's own random generator (called once by the agent, from its seed)."""

@@ -91,6 +91,35 @@ def test_projection_in_the_gram_space_equals_the_papers_loop() -> None:
     torch.testing.assert_close(project_conflicting(g, order), expected)
 
 
+def test_pcgrad_weights_the_seeds_of_a_batch_as_each_seed_alone() -> None:
+    """K seeds' projections in one call (``seeds_task_weights``, batched seeds) equal each seed's own
+    ``task_weights``: its own Gram matrix, its own generator's order, drawn as alone."""
+    gen = torch.Generator().manual_seed(5)
+    grads = torch.randn(3, 6, 11, generator=gen)
+    gram = grads @ grads.transpose(1, 2)
+    assert gram.min() < 0  # conflicting tasks: the order matters
+
+    def rules():
+        out = [PCGrad() for _ in range(3)]
+        for seed, rule in enumerate(out):
+            rule.seed(seed)
+        return out
+
+    together, alone = rules(), rules()
+    for _ in range(2):  # and the next draw
+        batched = PCGrad.seeds_task_weights(together, gram)
+        each = torch.stack([rule.task_weights(g) for rule, g in zip(alone, gram)])
+        torch.testing.assert_close(batched, each, rtol=0, atol=0)
+    # the mean projected gradient of seed 0, computed from its weights, is the projection's mean
+    order = rules()[0].orders(6)
+    torch.testing.assert_close(
+        PCGrad.seeds_task_weights(rules()[:1], gram[:1])[0] @ grads[0],
+        project_conflicting(grads[0], order).mean(dim=0),
+    )
+    # another seed's order gives other weights
+    assert not torch.equal(PCGrad.seeds_task_weights(rules()[1:2], gram[:1]), batched[:1])
+
+
 def test_pcgrad_rule_gives_the_mean_of_projected_per_task_gradients() -> None:
     """The vmapped per-task gradients, projected, averaged, equal a per-task autograd loop; an input
     that requires grad gets the plain gradient of the batch mean."""

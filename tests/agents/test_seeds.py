@@ -38,8 +38,8 @@ TINY = (
 RTOL, ATOL = 1e-4, 1e-6
 """How far a seed trained in the batch may be from the same seed trained alone, relative and absolute.
 On the CPU the batch runs each seed's matrix products, Adam and Polyak steps on the seed's own tensors
-(agents.batched), so most runs are equal bit for bit: on this EPYC, care-toy's seeds 0 and 1 over all
-~110 updates of the run below, seed 2 up to update 41, and 11 of the 12 toy methods over 5 updates.
+(agents.batched), so most runs are equal bit for bit: on an EPYC, care-toy's seeds 0 and 1 over all
+~110 updates of the run below, seed 2 up to update 41, and every toy method over 5 updates.
 What remains is the CPU matmul library rounding one product of a seed differently now and then (its
 result depends on the operands' memory layout, which a slice of the stacked tensors cannot always
 reproduce; sac-te's task-encoder products, for one): about one float32 ulp, which training then
@@ -238,7 +238,7 @@ def test_a_refused_seeds_run_leaves_no_run_folders_behind(tmp_path, capsys):
 
 def test_a_method_that_cannot_batch_is_refused_before_training(tmp_path):
     uniform = ("batch_sampling=uniform",)
-    with pytest.raises(SeedBatchError, match="pcgrad with --seeds needs batch_sampling=per_task"):
+    with pytest.raises(SeedBatchError, match="pcgrad needs batch_sampling=per_task, with --seeds or alone"):
         SeedTrainer(
             [_config(tmp_path / f"s{s}", uniform, seed=s, agent="pcgrad-toy") for s in (0, 1)], quiet=True
         )
@@ -332,9 +332,9 @@ its context encoder is shared by the encoder and its target)."""
 
 @pytest.mark.parametrize("preset, overrides", WITH_RELEASED_CARE)
 def test_every_method_updates_and_acts_as_its_seeds_alone(preset, overrides):
-    """Each method of the registry (PCGrad's seeds taking their own updates in turn on the CPU), and CARE
-    with the released code's switches: two seeds' batched updates and their vmapped exploration (the
-    GPU path, run here on the CPU) against each seed's own."""
+    """Each method of the registry, and CARE with the released code's switches: two seeds' batched
+    updates on the CPU path (PCGrad's: each seed's own update on its views of the stacked tensors) and
+    their vmapped exploration (the GPU's, run here on the CPU) against each seed's own."""
     alone, together, buffers, obs = _toy_agents_and_buffers(preset, (0, 1), **overrides)
     batch = SeedBatch(together)
     for u in range(3):
@@ -359,10 +359,11 @@ STACKED_RTOL, STACKED_ATOL = 1e-4, 1e-5
 """How far a seed of the stacked path (the GPU's: one batched product over all seeds, one Adam and one
 Polyak step over the stacked tensors) may be from the seed alone after 5 updates. A batched product sums
 in another order than a seed's own, so each product differs by a few float32 ulps (about 1e-7
-relative), which 5 Adam steps carry into the parameters. Measured on this EPYC over the 11 toy methods,
-3 seeds: at most 2.4e-7 absolute in any loss or metric (3.5e-6 relative, on a metric near zero) and
-3.2e-6 absolute in any parameter; the bounds leave 3x room or more. Training one seed on another seed's
-batch (the control below) moves them by far more."""
+relative), which 5 Adam steps carry into the parameters. Measured on the Zen 3 EPYC over the 13 toy
+methods (PCGrad's nested per-task gradients included) and CARE with the released switches, 3 seeds: at
+most 9.5e-7 absolute in any loss or metric (9.5e-6 relative, released-switch CARE; 2.4e-7 for the
+rest) and 3.2e-6 absolute in any parameter; the bounds leave 3x room or more. Training one seed on
+another seed's batch (the control below) moves them by far more."""
 
 
 @pytest.mark.parametrize("preset, overrides", WITH_RELEASED_CARE)
