@@ -151,8 +151,9 @@ def test_three_seeds_together_train_as_three_alone(tmp_path, agent):
             torch.testing.assert_close(value, ours["nets"][name], rtol=0, atol=0)
 
 
-def test_a_three_seed_run_resumes_exactly(tmp_path):
-    cfgs = lambda root: [_config(root / f"s{s}", seed=s) for s in (4, 5, 6)]  # noqa: E731
+@pytest.mark.parametrize("agent", ["care-toy", "pcgrad-toy"])
+def test_a_three_seed_run_resumes_exactly(tmp_path, agent):
+    cfgs = lambda root: [_config(root / f"s{s}", seed=s, agent=agent) for s in (4, 5, 6)]  # noqa: E731
     full_logs, full, _ = _together(cfgs(tmp_path / "full"))
     part_logs, part, summaries = _together(cfgs(tmp_path / "split"), stop_after_steps=100)
     assert all(s["stopped_early"] for s in summaries) and part.trainers[0].step == 100
