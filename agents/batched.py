@@ -42,7 +42,7 @@ from agents.common.buffer import Batch
 from agents.sac.agent import SACAgent, finish_update
 from agents.sac.config import SACConfig
 from agents.sac.losses import soft_q_target, squashed_gaussian, temperature_loss
-from agents.sac.parts import LOSSES, GradientRule, task_gradients, task_groups
+from agents.sac.parts import LOSSES, GradientRule, accumulate_grad, task_gradients, task_groups
 
 Params = dict[str, torch.Tensor]
 
@@ -493,9 +493,9 @@ class SeedBatch:
         weights = type(rules[0]).seeds_task_weights(rules, gram)
         for name, g in zip(names, grads):
             p = self.params[name]
-            _accumulate(p, (weights.unsqueeze(1) @ g).view_as(p).to(p.dtype))
+            accumulate_grad(p, (weights.unsqueeze(1) @ g).view_as(p).to(p.dtype))
         for k, g in g_wanted.items():  # d mean / d x_s = (1 / n) d mean_t / d x_s, per seed
-            _accumulate(x[k], (g / n).reshape(x[k].shape))
+            accumulate_grad(x[k], (g / n).reshape(x[k].shape))
         return losses, out
 
     def update(self, batches: Sequence[Batch]) -> list[dict[str, torch.Tensor]]:
@@ -621,10 +621,6 @@ class SeedBatch:
         for agent in self.agents:
             agent.num_updates = self.num_updates
         return [{k: v.detach().float() for k, v in m.items()} for m in metrics]
-
-
-def _accumulate(t: torch.Tensor, grad: torch.Tensor) -> None:
-    t.grad = grad if t.grad is None else t.grad + grad
 
 
 def detached_state(agent: SACAgent) -> dict[str, Any]:

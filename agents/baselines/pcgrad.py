@@ -33,7 +33,7 @@ from torch import nn
 from agents.common.spaces import ObsSpec
 from agents.sac.config import SACConfig
 from agents.sac.networks import StateTaskInput, with_heads
-from agents.sac.parts import GradientRule, Loss, Method, Parts, task_gradients, task_groups
+from agents.sac.parts import GradientRule, Loss, Method, Parts, accumulate_grad, task_gradients, task_groups
 
 
 @dataclass(frozen=True)
@@ -146,18 +146,14 @@ class PCGrad(GradientRule):
         weights = self.task_weights(sum(g @ g.T for g in grads))
         trained = (p for p in loss.module.parameters() if p.requires_grad)
         for p, g in zip(trained, grads):
-            _accumulate(p, (weights @ g).view_as(p).to(p.dtype))
+            accumulate_grad(p, (weights @ g).view_as(p).to(p.dtype))
         for k, g in g_wanted.items():  # d mean / d x_s = (1 / n) d mean_t / d x_s
-            _accumulate(loss.inputs[k], (g / n).reshape(loss.inputs[k].shape))
+            accumulate_grad(loss.inputs[k], (g / n).reshape(loss.inputs[k].shape))
         return losses, out
 
 
 def _requires_grad(x: Any) -> bool:
     return isinstance(x, torch.Tensor) and x.requires_grad
-
-
-def _accumulate(t: torch.Tensor, grad: torch.Tensor) -> None:
-    t.grad = grad if t.grad is None else t.grad + grad
 
 
 def build(spec: ObsSpec, cfg: PCGradConfig) -> Parts:

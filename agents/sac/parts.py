@@ -237,3 +237,8 @@ def task_gradients(
     )
     ungroup = lambda t: t.reshape(-1, *t.shape[2:])  # noqa: E731
     return g_params, g_wanted, ungroup(losses), tree_map(ungroup, out)
+
+
+def accumulate_grad(t: torch.Tensor, grad: torch.Tensor) -> None:
+    """Add ``grad`` to ``t.grad`` (set it when there is none), as autograd accumulates."""
+    t.grad = grad if t.grad is None else t.grad + grad
