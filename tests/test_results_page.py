@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "docs" / "results.md"
 RECORDS = ROOT / "docs" / "results"
 SCRIPT = ROOT / "scripts" / "make_results_table.py"
-MACHINE_PATH = re.compile(r"(?<![\w.~-])/(work|root|home|Users)/\w")
+MACHINE_PATH = re.compile(r"(?<![\w.~-])/(work|root|home|Users|tmp)/\w")
 
 
 def test_results_page_holds_the_table_the_committed_records_give():
@@ -98,3 +98,12 @@ def test_no_doc_names_a_development_machines_folders():
         if MACHINE_PATH.search(line)
     ]
     assert not found, "machine paths in docs (write runs/..., or RUN_DIR):\n" + "\n".join(found)
+
+
+def test_no_committed_record_names_a_machines_folders():
+    records = sorted(RECORDS.rglob("*.json"))
+    assert len(records) > 100
+    found = [str(p.relative_to(ROOT)) for p in records if MACHINE_PATH.search(p.read_text())]
+    assert not found, "machine paths in records (agents.sweep export writes them relative):\n" + "\n".join(
+        found
+    )

@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
+import re
 import shutil
-from collections.abc import Sequence
+import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -247,13 +250,33 @@ def export(
         ]
         if not (run.path / CHECKPOINT_NAME).is_file() and (run.path / POLICY_FILE).is_file():
             names.append(POLICY_FILE)  # an exported run's policy, copied as it is
+        relative = run.path.relative_to(root).as_posix()
+        here = {
+            str(run.path.absolute()): relative,
+            str(run.path.resolve()): relative,
+            sys.executable: "python",
+        }
         for name in names:
             with open(run.path / name, "rb") as src, atomic_write(target / name) as dst:
-                shutil.copyfileobj(src, dst)
+                if name.endswith(".json"):
+                    dst.write(portable(src.read().decode(), here).encode())
+                else:
+                    shutil.copyfileobj(src, dst)
         if (run.path / CHECKPOINT_NAME).is_file():
             export_policy(run.path, target / POLICY_FILE)
         out.append(target)
     return out
+
+
+def portable(text: str, paths: Mapping[str, str]) -> str:
+    """``text`` (a JSON record) with each absolute path of ``paths`` written as its replacement, longest
+    first, where it stands as a whole path or a path's leading folders: an exported record names its
+    own folder relative to the sweep's root (``Toy-v0/care-toy/bcmdp/2k/s0``) and the interpreter as
+    ``python``, so committed records hold no machine's folders."""
+    for path in sorted(paths, key=len, reverse=True):
+        replacement = json.dumps(paths[path])[1:-1].replace("\\", "\\\\")  # re.sub reads backslashes
+        text = re.sub(re.escape(json.dumps(path)[1:-1]) + r'(?=[/"\\\s,:;)\]]|$)', replacement, text)
+    return text
 
 
 def recorded_run(cell: Cell, dirs: Sequence[str | os.PathLike[str]]) -> Run | None:

@@ -44,7 +44,7 @@ from agents.sweep.paper import (
     system,
 )
 from agents.sweep.report import BETTER, WORSE, _marker, tables, write_sweep_report
-from agents.sweep.results import adopt, export, find_runs
+from agents.sweep.results import adopt, export, find_runs, portable
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
 from bcmdp.evaluation import variation_schedule
 
@@ -264,6 +264,14 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
     assert is_policy_file(exported / POLICY_FILE) and RUN_LOADER.claims(str(exported))  # its final policy
     assert [r.method for r in find_runs(tmp_path / "plain")] == [runs[0].method]
     assert len(find_runs(tmp_path / "exported")) == 4
+    # the records name no folder of this machine: the run's own folder relative to the root, "python"
+    for record in (tmp_path / "exported").rglob("*.json"):
+        assert str(tmp_path) not in record.read_text() and sys.executable not in record.read_text(), record
+    assert (
+        json.loads((exported / "config.json").read_text())["train"]["run_dir"]
+        == exported.relative_to(tmp_path / "exported").as_posix()
+    )
+    assert read_state(exported)["command"][0] == "python"
     # a hand-started run's wall time comes from its training log, never from its evaluations alone
     (hand,) = find_runs(tmp_path / "plain")
     seconds, exact = hand.wall_time()
@@ -542,11 +550,33 @@ def test_a_run_that_left_its_experiment_is_adopted_only_into_its_labelled_cell(t
     assert [r.method for r in find_runs(root)] == ["care-toy+centred"]
     export(root, tmp_path / "exported")
     assert [r.method for r in find_runs(tmp_path / "exported")] == ["care-toy+centred"]
+    exported = json.loads((tmp_path / "exported" / centred.path / "config.json").read_text())
+    assert (
+        exported["train"]["run_dir"] == centred.path.as_posix()
+    )  # the adopted folder, as the sweep files it
     # read where it was made, outside any sweep's layout, it still says what it changed
     plain_name = method_label("care-toy", TINY)  # the preset and a digest of its changes
     assert [r.method for r in find_runs(tmp_path / "by-hand")] == [
         f"{plain_name}+embedding_transform=center"  # its context; its evaluation cadence is not named
     ]
+
+
+def test_portable_replaces_whole_paths_only():
+    text = json.dumps(
+        {
+            "run_dir": "/m/runs/a",
+            "log": "saved /m/runs/a/checkpoint.pt; /m/runs/ab kept",
+            "cmd": ["/m/bin/py"],
+        }
+    )
+    out = json.loads(portable(text, {"/m/runs/a": "MT10-v0/x/s0", "/m/bin/py": "python"}))
+    assert out == {
+        "run_dir": "MT10-v0/x/s0",
+        "log": "saved MT10-v0/x/s0/checkpoint.pt; /m/runs/ab kept",
+        "cmd": ["python"],
+    }
+    nested = json.dumps({"log_tail": json.dumps({"run_dir": "/m/runs/a"})})  # a JSON printout in the log
+    assert json.loads(json.loads(portable(nested, {"/m/runs/a": "r"}))["log_tail"]) == {"run_dir": "r"}
 
 
 def test_batch_seeds_trains_a_cells_seeds_in_one_process_with_the_same_records(local_ray, tmp_path):
