@@ -31,6 +31,7 @@ import torch
 from agents.registry import PRESETS
 from agents.trainer import TrainConfig, Trainer
 from bcmdp.evaluation import training_record
+from bcmdp.evaluation.report import compare, plot_learning_curves
 from bcmdp.evaluation.stats import final_and_best, welch_ttest
 from bcmdp.io import atomic_write
 
@@ -139,6 +140,7 @@ def main(argv=None) -> int:
         "--table-only", action="store_true", help="print the table of the results file, train nothing"
     )
     p.add_argument("--workers", type=int, default=1, help="runs in parallel (processes of one torch thread)")
+    p.add_argument("--plots", help="also write each (env, split)'s learning curves as PNGs into this folder")
     args = p.parse_args(argv)
     unknown = sorted(set(args.methods) - set(FAMILIES))
     if unknown:
@@ -180,7 +182,23 @@ def main(argv=None) -> int:
                 finals = {s: round(rec["overall"]["success_rate"], 3) for s, rec in r["records"].items()}
                 print(f"{key}: {r['wall_s']:.0f} s, final success {finals}", flush=True)
     print(table(results, args.methods, args.envs))
+    if args.plots:
+        for png in plot_curves(results, args.methods, args.envs, Path(args.plots)):
+            print(f"wrote {png}")
     return 0
+
+
+def plot_curves(results: dict, families: list[str], envs: list[str], out: Path) -> list[Path]:
+    """Each (env, split)'s learning curves, every method's mean over its seeds, as one PNG per table."""
+    keys = [k for k in sorted(results) if k.split("|")[0] in envs and k.split("|")[1] in families]
+    records = [(f"{k}|{split}", rec) for k in keys for split, rec in sorted(results[k]["records"].items())]
+    out.mkdir(parents=True, exist_ok=True)
+    made = []
+    for comp in compare([r for _, r in records], names=[n for n, _ in records]):
+        png = plot_learning_curves(comp, out / f"{comp.slug}_curves.png")
+        if png is not None:
+            made.append(png)
+    return made
 
 
 if __name__ == "__main__":

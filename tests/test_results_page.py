@@ -46,7 +46,7 @@ def test_check_fails_on_a_page_that_differs_from_the_records(tmp_path):
 
 
 @pytest.mark.parametrize("record", ["short-budget.json", "zero-shot-3000.json"])
-def test_toy_methods_tables_are_the_scripts_tables_of_the_records(record):
+def test_toy_methods_tables_are_the_scripts_tables_of_the_records(record, tmp_path):
     done = subprocess.run(
         [
             sys.executable,
@@ -54,6 +54,8 @@ def test_toy_methods_tables_are_the_scripts_tables_of_the_records(record):
             "--table-only",
             "--results",
             f"docs/results/toy-methods/{record}",
+            "--plots",
+            str(tmp_path),
         ],
         capture_output=True,
         text=True,
@@ -63,6 +65,11 @@ def test_toy_methods_tables_are_the_scripts_tables_of_the_records(record):
     rows = [line for line in done.stdout.splitlines() if line.startswith("| ")]
     page = PAGE.read_text()
     assert len(rows) >= 2 * 14 and not [r for r in rows if r not in page]
+    # the curves on the page are the ones the script draws from the record
+    committed = RECORDS / "toy-methods" / record.removesuffix(".json")
+    drawn = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert drawn and drawn == sorted(p.name for p in committed.glob("*.png"))
+    assert any(f"results/toy-methods/{committed.name}/{name}" in page for name in drawn)
 
 
 def test_run_counts_and_times_in_the_prose_are_the_records():
