@@ -115,7 +115,7 @@ TABLES: tuple[PaperTable, ...] = (
     PaperTable("table::mt50::care_500k", "bcmdp/MT50-v0", "all", 500_000, _rows(
         (MT_SAC, 0.28, 0.017, True),
         (MT_SAC_TE, 0.37, 0.016, True),
-        (MH_SAC, 0.45, 0.064, False),  # as in table::mt50::care (2M): the paper prints the same figure for both
+        (MH_SAC, 0.45, 0.064, False),  # the paper prints the same figure at 2M (table::mt50::care)
         (PCGRAD, 0.47, 0.016, False),
         (SOFT_MOD, 0.47, 0.012, False),
         (FILM, 0.30, 0.012, True),
