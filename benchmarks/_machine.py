@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 
 
 def cpu_description() -> str:
@@ -14,4 +15,7 @@ def cpu_description() -> str:
         return f"unknown CPU x{os.cpu_count()}"
     names = [line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")]
     features = [f for f in ("avx2", "avx512f", "amx_tile") if f" {f}" in text]
-    return f"{names[0] if names else 'unknown CPU'} x{os.cpu_count()} ({', '.join(features) or 'no AVX2'})"
+    family = re.search(r"^cpu family\s*:\s*(\d+)\s*$.*?^model\s*:\s*(\d+)", text, re.M | re.S)
+    ident = f", family {family.group(1)} model {family.group(2)}" if family else ""
+    name = (names[0] if names else "unknown CPU") + ident
+    return f"{name} x{os.cpu_count()} ({', '.join(features) or 'no AVX2'})"

@@ -28,7 +28,7 @@ import torch
 from gymnasium import spaces
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from agents.common.device import CPU_FLAGS, cpu_features, fast_bf16, keep_freed_memory
+from agents.common.device import CPU_FLAGS, cpu_features, cpu_id, fast_bf16, keep_freed_memory
 
 
 # -- the machine ------------------------------------------------------------------------------------
@@ -84,7 +84,8 @@ def machine_report(device: torch.device) -> list[str]:
     name, flags = cpu_features()
     features = ", ".join(flags) or f"none of {CPU_FLAGS}"
     lines = [
-        f"CPU: {name}, {os.cpu_count()} logical CPUs; features: {features}",
+        f"CPU: {name} ({cpu_id() or 'family not known'}), {os.cpu_count()} logical CPUs; "
+        f"features: {features}",
         f"torch {torch.__version__}: ATen vector kernels {torch.backends.cpu.get_cpu_capability()}, "
         f"oneDNN ISA {onednn_isa()}",
         f"fp32 matmul: {matmul_kernel(torch.float32)}; bf16 matmul: {matmul_kernel(torch.bfloat16)}",

@@ -52,6 +52,22 @@ def cpu_features() -> tuple[str, list[str]]:
     return (name.group(1).strip() if name else "unknown CPU"), [f for f in CPU_FLAGS if f in have]
 
 
+def cpu_id() -> str | None:
+    """The CPU's vendor, family and model numbers from Linux's ``/proc/cpuinfo``, e.g. ``AuthenticAMD
+    family 25 model 1`` (a Zen 3 EPYC; family 23 model 1 is a first-generation Zen): model names such
+    as ``AMD EPYC`` do not say the generation, which moves an update's speed 2.6x here. None elsewhere."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            info = fh.read()
+    except OSError:
+        return None
+    fields = [re.search(rf"^{key}\s*:\s*(\S+)", info, re.M) for key in ("vendor_id", "cpu family", "model")]
+    if not all(fields):
+        return None
+    vendor, family, model = (m.group(1) for m in fields if m)
+    return f"{vendor} family {family} model {model}"
+
+
 def fast_bf16(device: torch.device) -> bool:
     """Whether ``device`` has fast bfloat16 matmuls: a CPU with AMX tiles, or a CUDA GPU with bf16."""
     if device.type == "cuda":
@@ -64,8 +80,9 @@ def fast_bf16(device: torch.device) -> bool:
 
 def runtime_info(device: torch.device, bf16: bool) -> dict[str, object]:
     """What a run's numbers depend on beyond its config: the device, the precision its updates ran in
-    (``bf16=None`` resolves per machine), torch and its thread count, and the CPU's model and matmul
-    flags or the GPU's name. Recorded in a run's ``config.json`` and checkpoint."""
+    (``bf16=None`` resolves per machine), torch and its thread count, and the CPU's model name, matmul
+    flags and family and model numbers (:func:`cpu_id`), or the GPU's name. Recorded in a run's
+    ``config.json`` and checkpoint."""
     info: dict[str, object] = {
         "device": str(device),
         "precision": "bf16 autocast" if bf16 else "fp32",
@@ -76,6 +93,7 @@ def runtime_info(device: torch.device, bf16: bool) -> dict[str, object]:
         info["gpu"] = torch.cuda.get_device_name(device)
     else:
         info["cpu"], info["cpu_features"] = cpu_features()
+        info["cpu_id"] = cpu_id()
     return info
 
 

@@ -216,6 +216,46 @@ def _wall(run: Run) -> str:
     return text if exact else f"~{text}"
 
 
+def _trained_on(run: Run) -> str:
+    """Where a run trained, from its ``config.json``'s ``runtimes`` (one per process that trained it):
+    the CPU (name, family and model where recorded, its matmul extension) or GPU, and the precision."""
+    labels: list[str] = []
+    for stretch in run.config.get("runtimes") or ():
+        if "gpu" in stretch:
+            where = stretch["gpu"]
+        else:
+            features = stretch.get("cpu_features") or ()
+            isa = next((name for flag, name in _ISAS if flag in features), "no AVX2")
+            ident = f" {stretch['cpu_id']}" if stretch.get("cpu_id") else ""
+            where = f"{stretch.get('cpu', 'CPU')}{ident}, {isa}"
+        label = f"{where}, {stretch.get('precision', 'precision not recorded')}"
+        if label not in labels:
+            labels.append(label)
+    return " then ".join(labels) or "not recorded"
+
+
+_ISAS = (("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))
+
+
+def _trained_on_line(table: Table) -> str:
+    groups: dict[str, dict[str, list[str]]] = {}
+    for method, runs in table.runs.items():
+        for run in runs:
+            groups.setdefault(_trained_on(run), {}).setdefault(method, []).append(f"s{run.seed}")
+    if len(groups) == 1:
+        return (
+            f"Where the runs trained (the `runtimes` of their config.json): {next(iter(groups))}, every run."
+        )
+    return (
+        "Where the runs trained (the `runtimes` of their config.json): "
+        + "; ".join(
+            f"{label}: " + ", ".join(f"{m} {' '.join(seeds)}" for m, seeds in methods.items())
+            for label, methods in groups.items()
+        )
+        + "."
+    )
+
+
 def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfinished: Sequence[Run]) -> str:
     lines = [
         "# Sweep report",
@@ -233,7 +273,7 @@ def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfini
         "mean of all (seed, task) final success rates with a 95% stratified bootstrap interval (Agarwal et "
         "al. 2021). **Paper**: the paper's best mean ± s.e. over its 10 seeds for the row the preset runs, "
         "its `*` as printed; its runs used Meta-World v1 (see docs/fidelity.md). The paper's \"Multi-task "
-        "SAC\" is the state-only `sac-notask-*` (its released command gives the network no task input); "
+        'SAC" is the state-only `sac-notask-*` (its released command gives the network no task input); '
         "`sac-*`, which reads a one-hot task id, is a row the paper does not have.",
     ]
     for table in tables:
@@ -252,6 +292,7 @@ def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfini
             )
             + ".",
         ]
+        lines.append(_trained_on_line(table))
         if comp.settings_line():
             lines.append(comp.settings_line())
         partial = [r for rs in table.runs.values() for r in rs if not r.finished]

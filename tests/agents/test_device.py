@@ -4,12 +4,13 @@
 from __future__ import annotations
 
 import platform
+import re
 import resource
 
 import pytest
 import torch
 
-from agents.common.device import CPU_FLAGS, cpu_features, fast_bf16, keep_freed_memory, resolve_device
+from agents.common.device import CPU_FLAGS, cpu_features, cpu_id, fast_bf16, keep_freed_memory, resolve_device
 
 
 def test_devices_resolve_and_a_missing_gpu_is_a_clear_error() -> None:
@@ -29,6 +30,18 @@ def test_cpu_features_agree_with_torchs_own_probes() -> None:
     if platform.system() == "Linux" and platform.machine() == "x86_64":
         assert ("avx2" in flags) == torch.cpu._is_avx2_supported()
         assert ("amx_tile" in flags) == torch.cpu._is_amx_tile_supported()
+
+
+def test_cpu_id_names_the_generation_the_model_name_does_not() -> None:
+    ident = cpu_id()
+    if platform.system() != "Linux":
+        assert ident is None
+        return
+    with open("/proc/cpuinfo") as fh:
+        info = fh.read()
+    family = re.search(r"^cpu family\s*:\s*(\d+)", info, re.M)
+    assert ident is not None and family is not None
+    assert re.fullmatch(r"\S+ family \d+ model \d+", ident) and f" family {family.group(1)} " in ident
 
 
 def _faults_of_fresh_buffers(n: int = 20) -> int:

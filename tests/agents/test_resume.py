@@ -174,6 +174,7 @@ def test_a_run_records_where_it_trained_and_says_when_a_resume_changes_precision
     (first,) = json.loads(ckpt["runtimes"])
     assert first["from_step"] == 0 and first["device"] == "cpu" and first["torch_threads"] == 1
     assert first["precision"] in ("fp32", "bf16 autocast") and isinstance(first["cpu_features"], list)
+    assert "cpu_id" in first  # family and model: "AMD EPYC" alone does not say which generation
     stopped_at = ckpt["counters"]["step"]
     other = "fp32" if first["precision"] == "bf16 autocast" else "bf16 autocast"
     ckpt["runtimes"] = json.dumps([{**first, "precision": other, "cpu": "another CPU"}])

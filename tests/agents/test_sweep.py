@@ -382,6 +382,8 @@ def test_docs_results_show_the_committed_sweeps(tmp_path, folder, min_runs, min_
     md = write_sweep_report([records], tmp_path, plots=False).read_text()
     rows = [line for line in md.splitlines() if line.startswith("| ")]
     assert len(rows) >= min_rows
+    if folder == "sweep-mt10":  # its section says where each table's runs trained, as the report does
+        rows += [line for line in md.splitlines() if line.startswith("Where the runs trained")]
     missing = [line for line in rows if line not in page]
     assert not missing, (
         f"docs/results.md is not the report of docs/results/{folder}; rerun the report:\n"
@@ -450,6 +452,11 @@ def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
     assert sac[-1] == "none: Multi-task SAC + one-hot id (not in the paper)"
     assert care[-1] == "0.36 ± 0.035 (CARE (SAC + Metadata + ME))"
     assert "† Best over training over fewer than 10 seeds: biased upward against the CARE paper's" in md
+    # each row says where its runs trained: CPU (and its matmul extension) and precision, from the records
+    assert (
+        "Where the runs trained (the `runtimes` of their config.json): not recorded: care-mt10 s0, "
+        "sac-mt10 s0; Intel(R) Xeon(R) Processor, AMX, bf16 autocast: care-mt10 s1 s2, " in md
+    )
 
 
 def test_care_mtrl_runs_from_before_its_switches_are_not_pooled_with_new_ones(tmp_path):
