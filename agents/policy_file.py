@@ -76,12 +76,17 @@ def policy_payload(state: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], d
     return {k: v.detach().contiguous() for k, v in tensors.items()}, header
 
 
-def export_policy(run: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> Path:
+def export_policy(
+    run: str | os.PathLike[str], out: str | os.PathLike[str] | None = None, run_dir: str | None = None
+) -> Path:
     """Write the policy file of a run folder's (or checkpoint file's) agent to ``out`` (default: the run
-    folder's ``policy.safetensors``), atomically; returns its path."""
+    folder's ``policy.safetensors``), atomically; returns its path. ``run_dir``: what the header's training
+    config names as the run's folder instead of the path it trained in (an export's relative one)."""
     run = Path(run)
     path = Path(out) if out is not None else (run if run.is_dir() else run.parent) / POLICY_FILE
     tensors, header = policy_payload(load_checkpoint(run))
+    if run_dir is not None:
+        header["train"]["run_dir"] = run_dir
     data = save_safetensors(tensors, metadata={"bcmdp": json.dumps(header)})
     with atomic_write(path) as fh:
         fh.write(data)

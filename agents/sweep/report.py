@@ -218,20 +218,30 @@ def _wall(run: Run) -> str:
 
 def _trained_on(run: Run) -> str:
     """Where a run trained, from its ``config.json``'s ``runtimes`` (one per process that trained it):
-    the CPU (name, family and model where recorded, its matmul extension) or GPU, and the precision."""
-    labels: list[str] = []
-    for stretch in run.config.get("runtimes") or ():
+    the CPU (name, family and model where recorded, its matmul extension) or GPU, and the precision;
+    each change of machine with the step it came at, and "not recorded" for steps no stretch covers."""
+    stretches = run.config.get("runtimes") or ()
+    if not stretches:
+        return "not recorded"
+    parts: list[list[Any]] = []  # [label without cpu_id, cpu_id, from_step]
+    for stretch in stretches:
         if "gpu" in stretch:
             where = stretch["gpu"]
         else:
             features = stretch.get("cpu_features") or ()
             isa = next((name for flag, name in _ISAS if flag in features), "no AVX2")
-            ident = f" {stretch['cpu_id']}" if stretch.get("cpu_id") else ""
-            where = f"{stretch.get('cpu', 'CPU')}{ident}, {isa}"
+            where = f"{stretch.get('cpu', 'CPU')}, {isa}"
         label = f"{where}, {stretch.get('precision', 'precision not recorded')}"
-        if label not in labels:
-            labels.append(label)
-    return " then ".join(labels) or "not recorded"
+        if parts and parts[-1][0] == label:  # the same kind of machine; an older record may lack its id
+            parts[-1][1] = parts[-1][1] or stretch.get("cpu_id")
+            continue
+        parts.append([label, stretch.get("cpu_id"), int(stretch.get("from_step", 0))])
+    text = " then ".join(
+        (label.replace(", ", f" ({ident}), ", 1) if ident else label)
+        + (f" from step {step:,}" if step else "")
+        for label, ident, step in parts
+    )
+    return f"not recorded, then {text}" if parts[0][2] else text
 
 
 _ISAS = (("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))

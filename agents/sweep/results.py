@@ -251,31 +251,60 @@ def export(
         if not (run.path / CHECKPOINT_NAME).is_file() and (run.path / POLICY_FILE).is_file():
             names.append(POLICY_FILE)  # an exported run's policy, copied as it is
         relative = run.path.relative_to(root).as_posix()
-        here = {
-            str(run.path.absolute()): relative,
-            str(run.path.resolve()): relative,
-            sys.executable: "python",
-        }
+        here = _machine_paths(run, root, relative)
         for name in names:
             with open(run.path / name, "rb") as src, atomic_write(target / name) as dst:
                 if name.endswith(".json"):
-                    dst.write(portable(src.read().decode(), here).encode())
+                    dst.write(_exported_record(src.read().decode(), relative, here).encode())
                 else:
                     shutil.copyfileobj(src, dst)
         if (run.path / CHECKPOINT_NAME).is_file():
-            export_policy(run.path, target / POLICY_FILE)
+            export_policy(run.path, target / POLICY_FILE, run_dir=relative)
         out.append(target)
     return out
 
 
+def _machine_paths(run: Run, root: Path, relative: str) -> dict[str, str]:
+    """The absolute paths an exported record of ``run`` may hold, each with what the export writes: the
+    run's folder (as reached, resolved, and as its trainer and sweep recorded it) as its place under the
+    sweep's root, the root as ``.``, and the interpreter (this one and the one the sweep recorded) as
+    ``python``."""
+    paths = {str(root.absolute()): ".", str(root.resolve()): "."}
+    recorded = [run.train.get("run_dir"), (run.state.get("command") or [None])[0]]
+    for path, name in zip(recorded, (relative, "python")):
+        if isinstance(path, str) and os.path.isabs(path):
+            paths[path] = name
+    paths.update({str(run.path.absolute()): relative, str(run.path.resolve()): relative})
+    if sys.executable:
+        paths[sys.executable] = "python"
+    return paths
+
+
+def _exported_record(text: str, relative: str, paths: Mapping[str, str]) -> str:
+    """A JSON record as exported: a run config's ``run_dir`` and a sweep state's interpreter set outright,
+    then every other mention of ``paths`` (a log tail's) rewritten by :func:`portable`."""
+    record = json.loads(text)
+    if isinstance(record.get("train"), dict) and "run_dir" in record["train"]:  # config.json
+        record["train"]["run_dir"] = relative
+    if isinstance(record.get("command"), list) and record["command"]:  # the sweep's cell.json
+        record["command"][0] = "python"
+    ending = "\n" if text.endswith("\n") else ""
+    return portable(json.dumps(record, indent=1) + ending, paths)
+
+
+_PATH_CHAR = r"[\w~-]"
+
+
 def portable(text: str, paths: Mapping[str, str]) -> str:
-    """``text`` (a JSON record) with each absolute path of ``paths`` written as its replacement, longest
-    first, where it stands as a whole path or a path's leading folders: an exported record names its
-    own folder relative to the sweep's root (``Toy-v0/care-toy/bcmdp/2k/s0``) and the interpreter as
-    ``python``, so committed records hold no machine's folders."""
-    for path in sorted(paths, key=len, reverse=True):
+    """``text`` (JSON) with each absolute path of ``paths`` written as its replacement, longest first,
+    where it stands as a whole path or as a path's leading folders (not inside another path or name):
+    an exported record names its own folder relative to the sweep's root (``Toy-v0/care-toy/bcmdp/2k/s0``)
+    and the interpreter as ``python``, so committed records hold no machine's folders."""
+    for path in sorted((p for p in paths if p), key=len, reverse=True):
         replacement = json.dumps(paths[path])[1:-1].replace("\\", "\\\\")  # re.sub reads backslashes
-        text = re.sub(re.escape(json.dumps(path)[1:-1]) + r'(?=[/"\\\s,:;)\]]|$)', replacement, text)
+        before = rf"(?<!{_PATH_CHAR})(?<![./])"
+        after = rf"(?!{_PATH_CHAR}|\.\w|\\u)"  # a longer name, an extension, an escaped letter
+        text = re.sub(before + re.escape(json.dumps(path)[1:-1]) + after, replacement, text)
     return text
 
 

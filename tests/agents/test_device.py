@@ -33,15 +33,19 @@ def test_cpu_features_agree_with_torchs_own_probes() -> None:
 
 
 def test_cpu_id_names_the_generation_the_model_name_does_not() -> None:
-    ident = cpu_id()
-    if platform.system() != "Linux":
-        assert ident is None
+    try:
+        with open("/proc/cpuinfo") as fh:
+            info = fh.read()
+    except OSError:
+        assert cpu_id() is None
         return
-    with open("/proc/cpuinfo") as fh:
-        info = fh.read()
     family = re.search(r"^cpu family\s*:\s*(\d+)", info, re.M)
-    assert ident is not None and family is not None
-    assert re.fullmatch(r"\S+ family \d+ model \d+", ident) and f" family {family.group(1)} " in ident
+    if family is None:  # an ARM or POWER Linux: no x86 family numbers to record
+        assert cpu_id() is None
+        return
+    ident = cpu_id()
+    assert ident is not None and re.fullmatch(r"\S+ family \d+ model \d+", ident)
+    assert f" family {family.group(1)} " in ident
 
 
 def _faults_of_fresh_buffers(n: int = 20) -> int:

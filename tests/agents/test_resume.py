@@ -19,6 +19,7 @@ import torch
 
 import bcmdp  # noqa: F401
 from agents.checkpoint import load_checkpoint, save_checkpoint
+from agents.common.device import cpu_id
 from agents.sweep.state import latest_step
 from agents.trainer import TrainConfig, Trainer
 from tests._runs import tiny_config
@@ -174,7 +175,7 @@ def test_a_run_records_where_it_trained_and_says_when_a_resume_changes_precision
     (first,) = json.loads(ckpt["runtimes"])
     assert first["from_step"] == 0 and first["device"] == "cpu" and first["torch_threads"] == 1
     assert first["precision"] in ("fp32", "bf16 autocast") and isinstance(first["cpu_features"], list)
-    assert "cpu_id" in first  # family and model: "AMD EPYC" alone does not say which generation
+    assert first["cpu_id"] == cpu_id()  # family and model: "AMD EPYC" alone does not say which generation
     stopped_at = ckpt["counters"]["step"]
     other = "fp32" if first["precision"] == "bf16 autocast" else "bf16 autocast"
     ckpt["runtimes"] = json.dumps([{**first, "precision": other, "cpu": "another CPU"}])

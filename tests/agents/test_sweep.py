@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,8 +21,8 @@ import torch
 
 from agents.checkpoint import load_checkpoint
 from agents.policy import RUN_LOADER
-from agents.policy_file import POLICY_FILE, is_policy_file
-from agents.sweep import engine
+from agents.policy_file import POLICY_FILE, is_policy_file, policy_header
+from agents.sweep import engine, report
 from agents.sweep.cli import main
 from agents.sweep.grid import (
     Grid,
@@ -272,6 +273,10 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
         == exported.relative_to(tmp_path / "exported").as_posix()
     )
     assert read_state(exported)["command"][0] == "python"
+    assert (
+        policy_header(exported / POLICY_FILE)["train"]["run_dir"]
+        == exported.relative_to(tmp_path / "exported").as_posix()
+    )
     # a hand-started run's wall time comes from its training log, never from its evaluations alone
     (hand,) = find_runs(tmp_path / "plain")
     seconds, exact = hand.wall_time()
@@ -568,22 +573,60 @@ def test_a_run_that_left_its_experiment_is_adopted_only_into_its_labelled_cell(t
     ]
 
 
-def test_portable_replaces_whole_paths_only():
-    text = json.dumps(
-        {
-            "run_dir": "/m/runs/a",
-            "log": "saved /m/runs/a/checkpoint.pt; /m/runs/ab kept",
-            "cmd": ["/m/bin/py"],
-        }
-    )
-    out = json.loads(portable(text, {"/m/runs/a": "MT10-v0/x/s0", "/m/bin/py": "python"}))
-    assert out == {
-        "run_dir": "MT10-v0/x/s0",
-        "log": "saved MT10-v0/x/s0/checkpoint.pt; /m/runs/ab kept",
-        "cmd": ["python"],
+def test_the_report_says_where_a_run_trained_and_where_it_moved():
+    zen = {"from_step": 0, "precision": "fp32", "cpu": "AMD EPYC", "cpu_features": ["avx2", "fma"]}
+    xeon = {
+        "precision": "bf16 autocast",
+        "cpu": "Intel Xeon",
+        "cpu_features": ["avx2", "avx512f", "amx_tile"],
     }
+    ident = {"cpu_id": "AuthenticAMD family 25 model 1"}
+
+    def where(*stretches):
+        return report._trained_on(SimpleNamespace(config={"runtimes": list(stretches)}))
+
+    # a resume on the same kind of machine whose newer code records the family is one machine, not two
+    assert (
+        where(zen, {**zen, **ident, "from_step": 37050})
+        == "AMD EPYC (AuthenticAMD family 25 model 1), AVX2, fp32"
+    )
+    assert where(zen, {**xeon, "from_step": 9000}, {**zen, "from_step": 12000}) == (
+        "AMD EPYC, AVX2, fp32 then Intel Xeon, AMX, bf16 autocast from step 9,000 then AMD EPYC, AVX2, fp32 "
+        "from step 12,000"
+    )
+    assert (
+        where({**xeon, "from_step": 500}) == "not recorded, then Intel Xeon, AMX, bf16 autocast from step 500"
+    )
+    assert where() == "not recorded"
+
+
+def test_portable_replaces_whole_paths_only():
+    paths = {"/m/runs/a": "MT10-v0/x/s0", "/m/bin/py": "python", "/m/runs": "."}
+    record = {
+        "run_dir": "/m/runs/a",
+        "log": "saved /m/runs/a/checkpoint.pt; /m/runs/ab kept; /m/runs/a.bak kept; ended in /m/runs/a.",
+        "cmd": ["/m/bin/py", "--run-dir", "/m/runs"],
+        "others": [
+            "/mnt/m/runs/a/x",
+            "/m/bin/py3",
+            "PosixPath('/m/runs/a')",
+            "/m/runs/b/x",
+            "/m/runs/a\u00e9",
+        ],
+    }
+    out = json.loads(portable(json.dumps(record), paths))
+    assert out["run_dir"] == "MT10-v0/x/s0" and out["cmd"] == ["python", "--run-dir", "."]
+    assert out["log"] == "saved MT10-v0/x/s0/checkpoint.pt; ./ab kept; ./a.bak kept; ended in MT10-v0/x/s0."
+    assert out["others"] == [
+        "/mnt/m/runs/a/x",
+        "/m/bin/py3",
+        "PosixPath('MT10-v0/x/s0')",
+        "./b/x",
+        "./a\u00e9",
+    ]
     nested = json.dumps({"log_tail": json.dumps({"run_dir": "/m/runs/a"})})  # a JSON printout in the log
-    assert json.loads(json.loads(portable(nested, {"/m/runs/a": "r"}))["log_tail"]) == {"run_dir": "r"}
+    assert json.loads(json.loads(portable(nested, paths))["log_tail"]) == {"run_dir": "MT10-v0/x/s0"}
+    assert portable("{}", {"": "python"}) == "{}"  # an interpreter path Python could not find
 
 
 def test_batch_seeds_trains_a_cells_seeds_in_one_process_with_the_same_records(local_ray, tmp_path):
