@@ -38,13 +38,20 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return resolved
 
 
+def _cpuinfo() -> str | None:
+    """Linux's ``/proc/cpuinfo``, or None where there is none."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return fh.read()
+    except OSError:
+        return None
+
+
 def cpu_features() -> tuple[str, list[str]]:
     """The CPU's model name and which of :data:`CPU_FLAGS` it has (read from Linux's ``/proc/cpuinfo``;
     elsewhere the platform's processor name and no flags)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            info = fh.read()
-    except OSError:
+    info = _cpuinfo()
+    if info is None:
         return platform.processor() or platform.machine() or "unknown CPU", []
     name = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
     flags = re.search(r"^flags\s*:\s*(.+)$", info, re.M)
@@ -56,10 +63,8 @@ def cpu_id() -> str | None:
     """The CPU's vendor, family and model numbers from Linux's ``/proc/cpuinfo``, e.g. ``AuthenticAMD
     family 25 model 1`` (a Zen 3 EPYC; family 23 model 1 is a first-generation Zen): model names such
     as ``AMD EPYC`` do not say the generation, which moves an update's speed 2.6x here. None elsewhere."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            info = fh.read()
-    except OSError:
+    info = _cpuinfo()
+    if info is None:
         return None
     fields = [re.search(rf"^{key}\s*:\s*(\S+)", info, re.M) for key in ("vendor_id", "cpu family", "model")]
     if not all(fields):

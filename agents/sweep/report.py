@@ -223,25 +223,27 @@ def _trained_on(run: Run) -> str:
     stretches = run.config.get("runtimes") or ()
     if not stretches:
         return "not recorded"
-    parts: list[list[Any]] = []  # [label without cpu_id, cpu_id, from_step]
+    parts: list[list[Any]] = []  # [device name, its matmul extension, precision, cpu_id, from_step]
     for stretch in stretches:
-        if "gpu" in stretch:
-            where = stretch["gpu"]
-        else:
-            features = stretch.get("cpu_features") or ()
-            isa = next((name for flag, name in _ISAS if flag in features), "no AVX2")
-            where = f"{stretch.get('cpu', 'CPU')}, {isa}"
-        label = f"{where}, {stretch.get('precision', 'precision not recorded')}"
-        if parts and parts[-1][0] == label:  # the same kind of machine; an older record may lack its id
-            parts[-1][1] = parts[-1][1] or stretch.get("cpu_id")
+        features = stretch.get("cpu_features") or ()
+        isa = (
+            None if "gpu" in stretch else next((name for flag, name in _ISAS if flag in features), "no AVX2")
+        )
+        kind = [
+            stretch.get("gpu") or stretch.get("cpu", "CPU"),
+            isa,
+            stretch.get("precision", "precision not recorded"),
+        ]
+        if parts and parts[-1][:3] == kind:  # the same kind of machine; an older record may lack its id
+            parts[-1][3] = parts[-1][3] or stretch.get("cpu_id")
             continue
-        parts.append([label, stretch.get("cpu_id"), int(stretch.get("from_step", 0))])
+        parts.append([*kind, stretch.get("cpu_id"), int(stretch.get("from_step", 0))])
     text = " then ".join(
-        (label.replace(", ", f" ({ident}), ", 1) if ident else label)
+        ", ".join(x for x in (f"{name} ({ident})" if ident else name, isa, precision) if x)
         + (f" from step {step:,}" if step else "")
-        for label, ident, step in parts
+        for name, isa, precision, ident, step in parts
     )
-    return f"not recorded, then {text}" if parts[0][2] else text
+    return f"not recorded, then {text}" if parts[0][4] else text
 
 
 _ISAS = (("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))
@@ -252,18 +254,15 @@ def _trained_on_line(table: Table) -> str:
     for method, runs in table.runs.items():
         for run in runs:
             groups.setdefault(_trained_on(run), {}).setdefault(method, []).append(f"s{run.seed}")
-    if len(groups) == 1:
-        return (
-            f"Where the runs trained (the `runtimes` of their config.json): {next(iter(groups))}, every run."
-        )
-    return (
-        "Where the runs trained (the `runtimes` of their config.json): "
-        + "; ".join(
+    where = (
+        f"{next(iter(groups))}, every run"
+        if len(groups) == 1
+        else "; ".join(
             f"{label}: " + ", ".join(f"{m} {' '.join(seeds)}" for m, seeds in methods.items())
             for label, methods in groups.items()
         )
-        + "."
     )
+    return f"Where the runs trained (the `runtimes` of their config.json): {where}."
 
 
 def markdown(tables: Sequence[Table], plots: Mapping[str, Sequence[str]], unfinished: Sequence[Run]) -> str:
