@@ -27,7 +27,7 @@ from agents.sweep import engine
 from agents.sweep.batch import describe_groups
 from agents.sweep.grid import Grid, GridError, expand, load_file, parse_budget, parse_seeds
 from agents.sweep.report import write_sweep_report
-from agents.sweep.results import ResultsError, adopt, export
+from agents.sweep.results import ResultsError, add_policies, adopt, export
 from bcmdp.console import plain_warnings
 from bcmdp.io import WRITE_FAILED_EXIT, NotARegularFile, WriteError
 
@@ -249,8 +249,27 @@ def cmd_export(argv: Sequence[str]) -> int:
     p.add_argument(
         "--include-unfinished", action="store_true", help="also copy runs still short of their budget"
     )
+    p.add_argument(
+        "--policies-only",
+        action="store_true",
+        help="add only the final policies, to records exported before the export wrote them, from runs "
+        "trained again with the code that made the records: each run's eval-*.json must equal DEST's apart "
+        "from their run block (time, speed, machine), or nothing is written",
+    )
     args = p.parse_args(argv)
+    if args.policies_only and args.include_unfinished:
+        print(
+            "error: --policies-only adds the policies of finished runs; drop --include-unfinished",
+            file=sys.stderr,
+        )
+        return 2
     try:
+        if args.policies_only:
+            added = add_policies(args.root, args.dest)
+            for path in added:
+                print(path / POLICY_FILE)
+            print(f"{len(added)} policies added to the records under {args.dest}, each run reproducing them")
+            return 0
         copied = export(args.root, args.dest, include_unfinished=args.include_unfinished)
     except (ResultsError, GridError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -264,6 +264,68 @@ def export(
     return out
 
 
+def add_policies(root: str | os.PathLike[str], dest: str | os.PathLike[str]) -> list[Path]:
+    """Add to records exported before their runs' policies were (``dest``) the final policy of each
+    finished run under ``root`` that trained them again: each such run's ``eval-<split>.json`` records,
+    as :func:`export` would write them, must equal the ones at its place under ``dest`` apart from their
+    ``run`` block (when, how fast and on which machine the evaluation ran). Every run is checked before
+    anything is written, and only ``policy.safetensors`` files are written; returns their folders."""
+    root, dest = Path(root), Path(dest)
+    checked = []
+    for run in find_runs(root):
+        if not run.finished:
+            continue
+        relative = run.path.relative_to(root).as_posix()
+        target = dest / relative
+        if not (run.path / CHECKPOINT_NAME).is_file():
+            raise ResultsError(f"{run.path} has no {CHECKPOINT_NAME} to take its policy from")
+        here = _machine_paths(run, root, relative)
+        for record in sorted(run.path.glob("eval-*.json")):
+            if not (target / record.name).is_file():
+                raise ResultsError(
+                    f"{target / record.name} does not exist: --policies-only adds policies to records "
+                    f"exported before; export {root} without it to copy new runs"
+                )
+            ours = json.loads(_exported_record(record.read_text(), relative, here))
+            theirs = json.loads((target / record.name).read_text())
+            ours.pop("run", None)
+            theirs.pop("run", None)
+            where = _first_difference(ours, theirs)
+            if where is not None:
+                raise ResultsError(
+                    f"{record} does not reproduce {target / record.name} (they differ at {where}): train "
+                    f"the run again with the code, settings and versions that made it; nothing was written"
+                )
+        checked.append((run, target, relative))
+    if not checked:
+        raise ResultsError(f"no finished run under {root}")
+    for run, target, relative in checked:
+        export_policy(run.path, target / POLICY_FILE, run_dir=relative)
+    return [target for _, target, _ in checked]
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> str | None:
+    """The path of the first leaf where JSON values ``a`` and ``b`` differ (``tasks[3].success_rate``), or
+    None where they are equal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            if key not in a or key not in b:
+                return f"{where}.{key}".lstrip(".")
+            found = _first_difference(a[key], b[key], f"{where}.{key}")
+            if found is not None:
+                return found
+        return None
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where} (length {len(a)} against {len(b)})".lstrip(".")
+        for i, (x, y) in enumerate(zip(a, b)):
+            found = _first_difference(x, y, f"{where}[{i}]")
+            if found is not None:
+                return found
+        return None
+    return None if a == b and type(a) is type(b) else (where.lstrip(".") or "the top level")
+
+
 def _machine_paths(run: Run, root: Path, relative: str) -> dict[str, str]:
     """The absolute paths an exported record of ``run`` may hold, each with what the export writes: the
     run's folder (as reached, resolved, and as its trainer and sweep recorded it) as its place under the

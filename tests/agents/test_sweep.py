@@ -17,6 +17,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import safetensors.torch
 import torch
 
 from agents.checkpoint import load_checkpoint
@@ -47,6 +48,7 @@ from agents.sweep.paper import (
 from agents.sweep.report import BETTER, WORSE, _marker, tables, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs, portable
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
+from agents.train import main as train_main
 from bcmdp.evaluation import variation_schedule
 
 ray = pytest.importorskip("ray")
@@ -289,6 +291,60 @@ def test_two_methods_two_seeds_make_the_table_and_a_rerun_trains_nothing(local_r
         link.is_symlink()
         and str(link.relative_to(tmp_path / "adopted")) == runs[0].path.relative_to(root).as_posix()
     )
+
+
+def _policy_content(path: Path) -> tuple[dict, dict[str, list]]:
+    """A policy file's header without its creation time, and its tensors as lists."""
+    header = policy_header(path)
+    assert header is not None
+    header.pop("created")
+    return header, {k: v.tolist() for k, v in safetensors.torch.load(path.read_bytes()).items()}
+
+
+def _train_toy(run_dir: Path, seed: int) -> None:
+    """A tiny sac-toy run (100 steps per task, one evaluation at the end), trained in this process."""
+    args = ["--env-id", "bcmdp/Toy-v0", "--agent", "sac-toy", "--seed", str(seed), "--steps-per-task", "100"]
+    args += ["--eval-every", "0", "--eval-episodes", "1", "--no-interpret", "--no-tensorboard"]
+    args += ["--no-progress", "--run-dir", str(run_dir), *[a for o in TINY for a in ("--set", o)]]
+    assert train_main(args) == 0
+
+
+def test_policies_are_added_to_earlier_records_from_runs_that_reproduce_them(tmp_path, capsys):
+    first, again, dest = tmp_path / "first", tmp_path / "again", tmp_path / "records"
+    cell, other = Path("Toy-v0/sac-toy/bcmdp/100/s0"), Path("Toy-v0/sac-toy/bcmdp/100/s1")
+    _train_toy(first / cell, 0)
+    _train_toy(again / cell, 0)  # trained again, as a retrain of committed records is
+    _train_toy(again / other, 1)  # a run with no record yet
+    export(first, dest)
+    exported_policy = _policy_content(dest / cell / POLICY_FILE)
+    (dest / cell / POLICY_FILE).unlink()  # records exported before the export wrote policies
+
+    # a run without records under DEST is the plain export's work: refused, and nothing is written
+    assert main(["export", str(again), str(dest), "--policies-only"]) == 2
+    assert "does not exist" in capsys.readouterr().err and not list(dest.rglob(POLICY_FILE))
+
+    export(again, tmp_path / "new")
+    shutil.copytree(tmp_path / "new" / other, dest / other, ignore=shutil.ignore_patterns(POLICY_FILE))
+    records = {p: p.read_bytes() for p in dest.rglob("*") if p.is_file()}
+    assert main(["export", str(again), str(dest), "--policies-only"]) == 0
+    assert "2 policies added" in capsys.readouterr().out
+    assert _policy_content(dest / cell / POLICY_FILE) == exported_policy  # the retrain gives the same policy
+    assert {p: p.read_bytes() for p in records} == records  # the records are as they were
+    assert {p for p in dest.rglob("*") if p.is_file()} - set(records) == {
+        dest / cell / POLICY_FILE,
+        dest / other / POLICY_FILE,
+    }
+
+    # a record that its run does not reproduce: refused, naming where they differ, and nothing written
+    for policy in dest.rglob(POLICY_FILE):
+        policy.unlink()
+    record = json.loads((dest / other / "eval-all.json").read_text())
+    record["tasks"][2]["success_rate"] += 0.5
+    (dest / other / "eval-all.json").write_text(json.dumps(record))
+    assert main(["export", str(again), str(dest), "--policies-only"]) == 2
+    err = capsys.readouterr().err
+    assert "does not reproduce" in err and "tasks[2].success_rate" in err and "nothing was written" in err
+    assert not list(dest.rglob(POLICY_FILE))
 
 
 @pytest.mark.slow  # three sweeps of one cell, one of them a separate driver process (about 2 minutes)
