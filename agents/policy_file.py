@@ -87,10 +87,36 @@ def export_policy(
     tensors, header = policy_payload(load_checkpoint(run))
     if run_dir is not None:
         header["train"]["run_dir"] = run_dir
-    data = save_safetensors(tensors, metadata={"bcmdp": json.dumps(header)})
+    write_policy(path, tensors, header)
+    return path
+
+
+def write_policy(
+    path: str | os.PathLike[str], tensors: Mapping[str, torch.Tensor], header: dict[str, Any]
+) -> None:
+    """Write a policy file from :func:`policy_payload`'s tensors and header, atomically."""
+    data = save_safetensors(dict(tensors), metadata={"bcmdp": json.dumps(header)})
     with atomic_write(path) as fh:
         fh.write(data)
-    return path
+
+
+def same_policy(
+    path: str | os.PathLike[str], tensors: Mapping[str, torch.Tensor], header: dict[str, Any]
+) -> bool:
+    """Whether the policy file at ``path`` holds these tensors and this header, its creation time aside."""
+    theirs = policy_header(path)
+    if theirs is None:
+        return False
+    try:
+        stored = load_safetensors(Path(path).read_bytes())
+    except Exception:  # a damaged file is not the same policy
+        return False
+    ours = json.loads(json.dumps(header))  # as the file would hold it (tuples as lists)
+    theirs.pop("created", None)
+    ours.pop("created", None)
+    if theirs != ours:
+        return False
+    return stored.keys() == tensors.keys() and all(torch.equal(stored[k], tensors[k]) for k in tensors)
 
 
 def policy_header(path: str | os.PathLike[str]) -> dict[str, Any] | None:

@@ -268,7 +268,7 @@ def cmd_export(argv: Sequence[str]) -> int:
             added = add_policies(args.root, args.dest)
             for path in added:
                 print(path / POLICY_FILE)
-            print(f"{len(added)} policies added to the records under {args.dest}, each run reproducing them")
+            print(f"{len(added)} policies under {args.dest}, each from the run that gives its records back")
             return 0
         copied = export(args.root, args.dest, include_unfinished=args.include_unfinished)
     except (ResultsError, GridError) as err:

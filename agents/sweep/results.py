@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import bcmdp
-from agents.checkpoint import CHECKPOINT_NAME, CheckpointError
+from agents.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint
 from agents.common.config import apply_overrides
-from agents.policy_file import POLICY_FILE, export_policy
+from agents.policy_file import POLICY_FILE, export_policy, policy_payload, same_policy, write_policy
 from agents.registry import config_from_dict, get_config
 from agents.run_folder import check_config_matches, is_finished, is_train_config, total_steps
 from agents.sweep.grid import Cell, GridError, budget_name, method_label
@@ -266,42 +266,77 @@ def export(
 
 def add_policies(root: str | os.PathLike[str], dest: str | os.PathLike[str]) -> list[Path]:
     """Add to records exported before their runs' policies were (``dest``) the final policy of each
-    finished run under ``root`` that trained them again: each such run's ``eval-<split>.json`` records,
-    as :func:`export` would write them, must equal the ones at its place under ``dest`` apart from their
-    ``run`` block (when, how fast and on which machine the evaluation ran). Every run is checked before
-    anything is written, and only ``policy.safetensors`` files are written; returns their folders."""
+    finished run under ``root`` that trained them again. Each such run must give back the records at its
+    place under ``dest``: its ``config.json`` and ``eval-<split>.json`` records, as :func:`export` would
+    write them, equal the ones there apart from what says when, how fast and on which machine it ran (a
+    config's ``runtimes``, a record's ``run`` block), and every training record there has its own. Every
+    run is checked and its policy built before anything is written; a policy already there is left as it
+    is when it is the same (so a stopped call can be run again) and refused when not. Returns the folders
+    that hold the runs' policies."""
     root, dest = Path(root), Path(dest)
-    checked = []
+    if dest.resolve() == root.resolve() or root.resolve() in dest.resolve().parents:
+        raise ResultsError(f"add policies to records outside the sweep's own folder ({root})")
+    planned: list[tuple[Path, dict[str, Any], dict[str, Any]]] = []
+    done: list[Path] = []
     for run in find_runs(root):
         if not run.finished:
             continue
         relative = run.path.relative_to(root).as_posix()
         target = dest / relative
-        if not (run.path / CHECKPOINT_NAME).is_file():
-            raise ResultsError(f"{run.path} has no {CHECKPOINT_NAME} to take its policy from")
-        here = _machine_paths(run, root, relative)
-        for record in sorted(run.path.glob("eval-*.json")):
-            if not (target / record.name).is_file():
+        ours_names = {p.name for p in run.path.glob("eval-*.json")}
+        for theirs in sorted(target.glob("eval-*.json")):
+            if theirs.name not in ours_names and _read_json(theirs).get("time_series") is not None:
                 raise ResultsError(
-                    f"{target / record.name} does not exist: --policies-only adds policies to records "
-                    f"exported before; export {root} without it to copy new runs"
+                    f"{theirs} is a training record that {run.path} did not write: it is not the run that "
+                    "made these records; nothing was written"
                 )
-            ours = json.loads(_exported_record(record.read_text(), relative, here))
-            theirs = json.loads((target / record.name).read_text())
-            ours.pop("run", None)
-            theirs.pop("run", None)
+        here = _machine_paths(run, root, relative)
+        for name in ["config.json", *sorted(ours_names)]:
+            if not (target / name).is_file():
+                raise ResultsError(
+                    f"{target / name} does not exist: --policies-only adds policies to records exported "
+                    f"before; export {root} without it to copy new runs"
+                )
+            ours = json.loads(_exported_record((run.path / name).read_text(), relative, here))
+            theirs = _read_json(target / name)
+            for record in (ours, theirs):
+                record.pop("runtimes" if name == "config.json" else "run", None)
             where = _first_difference(ours, theirs)
             if where is not None:
                 raise ResultsError(
-                    f"{record} does not reproduce {target / record.name} (they differ at {where}): train "
-                    f"the run again with the code, settings and versions that made it; nothing was written"
+                    f"{run.path / name} does not reproduce {target / name} (they differ at {where}): "
+                    f"train the run again with the code, settings and versions that made it; nothing was "
+                    "written"
                 )
-        checked.append((run, target, relative))
-    if not checked:
+        try:
+            tensors, header = policy_payload(load_checkpoint(run.path))
+        except CheckpointError as err:
+            raise ResultsError(f"{run.path}: {err}; nothing was written") from err
+        header["train"]["run_dir"] = relative
+        if (target / POLICY_FILE).is_file():
+            if not same_policy(target / POLICY_FILE, tensors, header):
+                raise ResultsError(
+                    f"{target / POLICY_FILE} holds another policy than {run.path}'s final one; delete it "
+                    "to replace it; nothing was written"
+                )
+            done.append(target)
+            continue
+        planned.append((target, tensors, header))
+    if not planned and not done:
         raise ResultsError(f"no finished run under {root}")
-    for run, target, relative in checked:
-        export_policy(run.path, target / POLICY_FILE, run_dir=relative)
-    return [target for _, target, _ in checked]
+    for target, tensors, header in planned:
+        write_policy(target / POLICY_FILE, tensors, header)
+    return sorted(done + [target for target, _, _ in planned])
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ResultsError(f"{path} cannot be read as JSON ({err}); restore it from git") from err
+    if not isinstance(record, dict):
+        raise ResultsError(f"{path} is not a record (a JSON object); restore it from git")
+    return record
 
 
 def _first_difference(a: Any, b: Any, where: str = "") -> str | None:

@@ -327,24 +327,42 @@ def test_policies_are_added_to_earlier_records_from_runs_that_reproduce_them(tmp
     shutil.copytree(tmp_path / "new" / other, dest / other, ignore=shutil.ignore_patterns(POLICY_FILE))
     records = {p: p.read_bytes() for p in dest.rglob("*") if p.is_file()}
     assert main(["export", str(again), str(dest), "--policies-only"]) == 0
-    assert "2 policies added" in capsys.readouterr().out
+    assert "2 policies under" in capsys.readouterr().out
     assert _policy_content(dest / cell / POLICY_FILE) == exported_policy  # the retrain gives the same policy
     assert {p: p.read_bytes() for p in records} == records  # the records are as they were
-    assert {p for p in dest.rglob("*") if p.is_file()} - set(records) == {
-        dest / cell / POLICY_FILE,
-        dest / other / POLICY_FILE,
-    }
+    policies = {dest / cell / POLICY_FILE, dest / other / POLICY_FILE}
+    assert {p for p in dest.rglob("*") if p.is_file()} - set(records) == policies
+    # run again (a stopped call, say): the same policies are left as they are
+    written = {p: p.stat().st_mtime_ns for p in policies}
+    assert main(["export", str(again), str(dest), "--policies-only"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in policies} == written
+    capsys.readouterr()
 
-    # a record that its run does not reproduce: refused, naming where they differ, and nothing written
-    for policy in dest.rglob(POLICY_FILE):
+    def refused(*words: str) -> None:
+        before = {p: p.read_bytes() for p in dest.rglob("*") if p.is_file()}
+        assert main(["export", str(again), str(dest), "--policies-only"]) == 2
+        err = capsys.readouterr().err
+        assert all(w in err for w in words), err
+        assert {p: p.read_bytes() for p in dest.rglob("*") if p.is_file()} == before  # nothing written
+
+    # another policy already there is not replaced
+    shutil.copyfile(dest / other / POLICY_FILE, dest / cell / POLICY_FILE)
+    refused("holds another policy", "delete it")
+    for policy in policies:
         policy.unlink()
+    # a record its run does not reproduce, or a training record its run did not write
     record = json.loads((dest / other / "eval-all.json").read_text())
-    record["tasks"][2]["success_rate"] += 0.5
+    changed = json.loads(json.dumps(record))
+    changed["tasks"][2]["success_rate"] += 0.5
+    (dest / other / "eval-all.json").write_text(json.dumps(changed))
+    refused("does not reproduce", "tasks[2].success_rate", "nothing was written")
     (dest / other / "eval-all.json").write_text(json.dumps(record))
-    assert main(["export", str(again), str(dest), "--policies-only"]) == 2
-    err = capsys.readouterr().err
-    assert "does not reproduce" in err and "tasks[2].success_rate" in err and "nothing was written" in err
-    assert not list(dest.rglob(POLICY_FILE))
+    (dest / other / "eval-test.json").write_text(json.dumps(record))
+    refused("eval-test.json is a training record", "did not write")
+    (dest / other / "eval-test.json").unlink()
+    # a run whose checkpoint cannot be read: one line, not a traceback
+    (again / other / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    refused(str(again / other / "checkpoint.pt"), "not a readable checkpoint")
 
 
 @pytest.mark.slow  # three sweeps of one cell, one of them a separate driver process (about 2 minutes)
@@ -463,7 +481,8 @@ def test_runs_of_other_context_settings_get_tables_of_their_own():
     former = "+squash_log_det=exact+actor_attention=shared+target_context=copy"
     bcmdp_context = ["care-mt10+bcmdp-context", f"care-mtrl-mt10+bcmdp-context{former}"]
     assert sorted(by_text["bcmdp"].runs) == bcmdp_context
-    assert sorted(by_text["mtrl"].runs) == ["care-mt10", f"care-mtrl-mt10{former}", "sac-mt10"]
+    paper_context = ["care-mt10", f"care-mtrl-mt10{former}", "sac-mt10", "sac-notask-mt10"]
+    assert sorted(by_text["mtrl"].runs) == paper_context
     assert by_text["bcmdp"].title.endswith(
         "experiment 'paper' (descriptions 'bcmdp', embedding_model 'all-MiniLM-L6-v2')"
     )
@@ -787,6 +806,7 @@ def test_cells_whose_finished_records_are_committed_are_skipped_as_recorded(tmp_
     assert recorded == sorted(
         [f"MT10-v0/{m}/paper/100k/s{s}" for m in ("care-mt10", "sac-mt10") for s in (0, 1, 2)]
         + ["MT10-v0/care-mt10+bcmdp-context/paper/100k/s0"]
+        + [f"MT10-v0/sac-notask-mt10/paper/100k/s{s}" for s in (0, 1)]
     )
     assert all(
         p.step == 100_050 and p.describe().startswith("skip (recorded) at 100,050")
@@ -836,4 +856,4 @@ def test_cells_whose_finished_records_are_committed_are_skipped_as_recorded(tmp_
     )
     out = capsys.readouterr().out
     assert f"{cell}" in out and "skip (recorded) at 100,050 steps per task" in out
-    assert "18 cells under" in out and "7 recorded, 11 start" in out
+    assert "18 cells under" in out and "9 recorded, 9 start" in out

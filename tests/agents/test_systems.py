@@ -35,7 +35,10 @@ def test_each_run_sits_in_its_systems_row_and_its_budgets_column():
     assert care["MT10, 2M"] == "paper 0.84 ± 0.051<br>bcmdp not run"
     assert care["MT10 held out, 2M"] == "paper 0.30 ± 0.077<br>bcmdp not run"
     # the state-only SAC is the paper's multi-task SAC; the one-hot one is a row the paper lacks
-    assert rows[MT_SAC]["MT10, 100K"] == "paper 0.13 ± 0.022<br>bcmdp not run"
+    assert rows[MT_SAC]["MT10, 100K"] == (
+        "paper 0.13 ± 0.022<br>bcmdp 0.50 ± 0.100 † (`sac-notask-mt10`, 2 seeds) [a]"
+    )
+    assert rows[MT_SAC]["MT10, 500K"] == "paper 0.38 ± 0.041<br>bcmdp not run"
     assert rows[MT_SAC_ONE_HOT]["MT10, 100K"].startswith(
         "not in the paper<br>bcmdp 0.37 ± 0.067 † (`sac-mt10`"
     )
