@@ -35,6 +35,7 @@ from bcmdp.evaluation import (
     best_figure,
     compare,
     few_seeds,
+    mean_stderr,
     plot_learning_curves,
     plot_task_heatmap,
     welch_ttest,
@@ -169,6 +170,12 @@ def table_markdown(table: Table) -> list[str]:
     for cadence in cadences:
         header += [f"best mean over training, {CADENCE_NAMES[cadence]}", "at step"]
     header += ["final", "IQM of final per-task success [95% CI]"]
+    scored = {
+        m: [r.new_goals[table.split] for r in rs if table.split in r.new_goals]
+        for m, rs in table.runs.items()
+    }
+    if any(scored.values()):
+        header.append(NEW_GOALS_HEADER)
     if table.paper is not None:
         header.append(f"paper (`{table.paper.label}`, {PAPER_SEEDS} seeds)")
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
@@ -190,12 +197,31 @@ def table_markdown(table: Table) -> list[str]:
         mark, _ = _marker(final["values"], ref_final)
         cells.append(_pm(final["mean"], final["stderr"]) + (f" {mark}" if mark else ""))
         cells.append(f"{row.iqm:.2f} [{row.iqm_ci[0]:.2f}, {row.iqm_ci[1]:.2f}]")
+        if any(scored.values()):
+            cells.append(_new_goals_cell(scored[row.method], len(table.runs[row.method])))
         if table.paper is not None:
             cells.append(_paper_cell(table.paper, table.runs[row.method][0].preset))
         lines.append("| " + " | ".join(cells) + " |")
     if any(few_seeds(best_figure(r.figures, c)) for r in comp.rows for c in cadences):
         lines += ["", FEW_SEEDS_NOTE]
+    if any(scored.values()):
+        lines += ["", NEW_GOALS_NOTE]
     return lines
+
+
+NEW_GOALS_HEADER = "final policy on new goals (`metaworld`)"
+NEW_GOALS_NOTE = (
+    "**On new goals**: each seed's final policy (its `policy.safetensors`) scored by `bcmdp evaluate "
+    "--protocol metaworld` (every episode on another of the task's goal variations), mean ± standard error "
+    "over the seeds that have that record (`eval-new-goals.json`); `-` where none has."
+)
+
+
+def _new_goals_cell(records: Sequence[Mapping[str, Any]], n_seeds: int) -> str:
+    if not records:
+        return "-"
+    mean, se = mean_stderr([r["overall"]["success_rate"] for r in records])
+    return _pm(mean, se) + (f" ({len(records)} of {n_seeds} seeds)" if len(records) < n_seeds else "")
 
 
 def _paper_cell(paper: PaperTable, preset: str) -> str:

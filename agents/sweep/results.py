@@ -60,6 +60,9 @@ class Run:
     folder_method: str | None = None
     """The method its folder names when it sits at a cell's place under a sweep root (an adopted run's
     link, or an export of one): ``.../<method>/<experiment>/<budget>/s<seed>``."""
+    new_goals: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """``{split: record}`` of its final policy scored under the ``metaworld`` protocol (each episode on
+    another of the task's goal variations; ``bcmdp evaluate --protocol metaworld``), where it has one."""
 
     @property
     def train(self) -> dict[str, Any]:
@@ -170,7 +173,7 @@ def read_run(path: Path) -> Run | None:
     if not is_train_config(config):
         return None
     _check_against_checkpoint(path, config)
-    records = {}
+    records, new_goals = {}, {}
     for rec_path in sorted(path.glob("eval-*.json")):
         try:
             record = load_result(rec_path)
@@ -178,13 +181,15 @@ def read_run(path: Path) -> Run | None:
             raise ResultsError(str(err)) from None
         if record.get("time_series"):
             records[record["split"]] = dict(record)
+        elif record["protocol"]["name"] == "metaworld":
+            new_goals[record["split"]] = dict(record)
     if not records:
         return None
     try:
         state = read_state(path) or {}
     except GridError as err:
         raise ResultsError(str(err)) from None
-    return Run(path, config, records, state)
+    return Run(path, config, records, state, new_goals=new_goals)
 
 
 def _check_against_checkpoint(path: Path, config: dict[str, Any]) -> None:

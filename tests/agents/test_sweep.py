@@ -532,6 +532,15 @@ def test_mt10_report_gives_both_cadences_and_the_right_paper_rows(tmp_path):
     assert sac[-1] == "none: Multi-task SAC + one-hot id (not in the paper)"
     assert care[-1] == "0.36 ± 0.035 (CARE (SAC + Metadata + ME))"
     assert "† Best over training over fewer than 10 seeds: biased upward against the CARE paper's" in md
+    # the final policies scored on new goals: the mean of the seeds' metaworld-protocol records, where any
+    notask = rows["sac-notask-mt10"]
+    assert header.split(" | ")[8] == "final policy on new goals (`metaworld`)"
+    scores = [
+        json.loads((p / "eval-new-goals.json").read_text())["overall"]["success_rate"]
+        for p in sorted((records / "MT10-v0" / "sac-notask-mt10").glob("paper/100k/s*"))
+    ]
+    assert len(scores) == 2 and notask[8] == f"{np.mean(scores):.2f} ± {np.std(scores, ddof=1) / 2**0.5:.3f}"
+    assert care[8] == sac[8] == "-" and "**On new goals**" in md
     # each row says where its runs trained: CPU (and its matmul extension) and precision, from the records
     assert (
         "Where the runs trained (the `runtimes` of their config.json): not recorded: care-mt10 s0, "
