@@ -47,8 +47,12 @@ class PolicyFileError(CheckpointError):
     """A policy file that cannot be used; the message names the file and what to do."""
 
 
-def policy_payload(state: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """The tensors and JSON header of a policy file, from a training checkpoint's contents."""
+def policy_payload(
+    state: Mapping[str, Any], run_dir: str | None = None
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The tensors and JSON header of a policy file, from a training checkpoint's contents. ``run_dir``:
+    what the header's training config names as the run's folder instead of the path it trained in (an
+    export's relative one)."""
     nets = state["agent"]["nets"]
     # the network the actor reads: its own stack when it has one, else the encoder it shares
     reads = "actor_encoder." if any(k.startswith("actor_encoder.") for k in nets) else "encoder."
@@ -73,6 +77,8 @@ def policy_payload(state: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], d
         "step": int(state["counters"]["step"]),
         "context": context,
     }
+    if run_dir is not None:
+        header["train"]["run_dir"] = run_dir
     return {k: v.detach().contiguous() for k, v in tensors.items()}, header
 
 
@@ -84,10 +90,7 @@ def export_policy(
     config names as the run's folder instead of the path it trained in (an export's relative one)."""
     run = Path(run)
     path = Path(out) if out is not None else (run if run.is_dir() else run.parent) / POLICY_FILE
-    tensors, header = policy_payload(load_checkpoint(run))
-    if run_dir is not None:
-        header["train"]["run_dir"] = run_dir
-    write_policy(path, tensors, header)
+    write_policy(path, *policy_payload(load_checkpoint(run), run_dir))
     return path
 
 

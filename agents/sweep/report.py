@@ -174,7 +174,8 @@ def table_markdown(table: Table) -> list[str]:
         m: [r.new_goals[table.split] for r in rs if table.split in r.new_goals]
         for m, rs in table.runs.items()
     }
-    if any(scored.values()):
+    with_new_goals = any(scored.values())
+    if with_new_goals:
         header.append(NEW_GOALS_HEADER)
     if table.paper is not None:
         header.append(f"paper (`{table.paper.label}`, {PAPER_SEEDS} seeds)")
@@ -197,14 +198,14 @@ def table_markdown(table: Table) -> list[str]:
         mark, _ = _marker(final["values"], ref_final)
         cells.append(_pm(final["mean"], final["stderr"]) + (f" {mark}" if mark else ""))
         cells.append(f"{row.iqm:.2f} [{row.iqm_ci[0]:.2f}, {row.iqm_ci[1]:.2f}]")
-        if any(scored.values()):
+        if with_new_goals:
             cells.append(_new_goals_cell(scored[row.method], len(table.runs[row.method])))
         if table.paper is not None:
             cells.append(_paper_cell(table.paper, table.runs[row.method][0].preset))
         lines.append("| " + " | ".join(cells) + " |")
     if any(few_seeds(best_figure(r.figures, c)) for r in comp.rows for c in cadences):
         lines += ["", FEW_SEEDS_NOTE]
-    if any(scored.values()):
+    if with_new_goals:
         lines += ["", NEW_GOALS_NOTE]
     return lines
 

@@ -35,7 +35,7 @@ from agents.sweep.state import (
     read_run_config,
     read_state,
 )
-from bcmdp.evaluation import ResultFileError, load_result
+from bcmdp.evaluation import ResultFileError, comparable, load_result
 from bcmdp.experiments import ENV_KEYWORDS
 from bcmdp.io import atomic_write
 
@@ -304,8 +304,11 @@ def add_policies(root: str | os.PathLike[str], dest: str | os.PathLike[str]) -> 
                 )
             ours = json.loads(_exported_record((run.path / name).read_text(), relative, here))
             theirs = _read_json(target / name)
-            for record in (ours, theirs):
-                record.pop("runtimes" if name == "config.json" else "run", None)
+            if name == "config.json":  # where the run trained; the records' run blocks, when and how fast
+                ours.pop("runtimes", None)
+                theirs.pop("runtimes", None)
+            else:
+                ours, theirs = comparable(ours), comparable(theirs)
             where = _first_difference(ours, theirs)
             if where is not None:
                 raise ResultsError(
@@ -314,10 +317,9 @@ def add_policies(root: str | os.PathLike[str], dest: str | os.PathLike[str]) -> 
                     "written"
                 )
         try:
-            tensors, header = policy_payload(load_checkpoint(run.path))
+            tensors, header = policy_payload(load_checkpoint(run.path), relative)
         except CheckpointError as err:
             raise ResultsError(f"{run.path}: {err}; nothing was written") from err
-        header["train"]["run_dir"] = relative
         if (target / POLICY_FILE).is_file():
             if not same_policy(target / POLICY_FILE, tensors, header):
                 raise ResultsError(
