@@ -48,8 +48,9 @@ from agents.sweep.paper import (
 from agents.sweep.report import BETTER, WORSE, _marker, tables, write_sweep_report
 from agents.sweep.results import adopt, export, find_runs, portable
 from agents.sweep.state import FAILED, FINISHED, STOPPED, latest_step, read_state
-from agents.train import main as train_main
+from agents.trainer import Trainer
 from bcmdp.evaluation import variation_schedule
+from tests._runs import tiny_config
 
 ray = pytest.importorskip("ray")
 
@@ -302,16 +303,17 @@ def _policy_content(path: Path) -> tuple[dict, dict[str, list]]:
 
 
 def _train_toy(run_dir: Path, seed: int) -> None:
-    """A tiny sac-toy run (100 steps per task, one evaluation at the end), trained in this process."""
-    args = ["--env-id", "bcmdp/Toy-v0", "--agent", "sac-toy", "--seed", str(seed), "--steps-per-task", "100"]
-    args += ["--eval-every", "0", "--eval-episodes", "1", "--no-interpret", "--no-tensorboard"]
-    args += ["--no-progress", "--run-dir", str(run_dir), *[a for o in TINY for a in ("--set", o)]]
-    assert train_main(args) == 0
+    """A tiny care-toy run (100 steps per task, one evaluation at the end), trained in this process."""
+    trainer = Trainer(tiny_config(run_dir, seed=seed), quiet=True)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
 
 
 def test_policies_are_added_to_earlier_records_from_runs_that_reproduce_them(tmp_path, capsys):
     first, again, dest = tmp_path / "first", tmp_path / "again", tmp_path / "records"
-    cell, other = Path("Toy-v0/sac-toy/bcmdp/100/s0"), Path("Toy-v0/sac-toy/bcmdp/100/s1")
+    cell, other = Path("Toy-v0/care-toy/bcmdp/100/s0"), Path("Toy-v0/care-toy/bcmdp/100/s1")
     _train_toy(first / cell, 0)
     _train_toy(again / cell, 0)  # trained again, as a retrain of committed records is
     _train_toy(again / other, 1)  # a run with no record yet
